@@ -1,0 +1,104 @@
+"""The ``emgps`` command line: ``emgps rollout`` (more subcommands follow the pipeline)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    tmp.replace(path)
+
+
+def cmd_rollout(args) -> int:
+    from .config import load_task
+    from .controllers import LinearGaussianController
+    from .envs import PointMass, exact_linear_dynamics
+    from .evaluation.plots import plot_trajectories
+    from .rollouts import sample_rollouts
+    from .trajopt import finite_horizon_lqr
+
+    task = load_task(args.task)
+    env = PointMass(task)
+    K = task.horizon
+    if args.controller == "zero":
+        controller = LinearGaussianController.constant(K, task.nx, task.nu, variance=args.variance)
+    else:
+        A, B, c = exact_linear_dynamics(task)
+        controller = finite_horizon_lqr(A, B, c, env.cost, K, variance=args.variance)
+    conditions = range(len(task.conditions)) if args.condition is None else [args.condition]
+    traj = sample_rollouts(env, controller, conditions, args.n, seed=args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    traj.save(out / "rollouts.npz")
+    fig = plot_trajectories(traj, task.cost.x_target, title=f"{task.name}: {args.controller} controller")
+    fig.savefig(out / "trajectories.png", dpi=110)
+    dist = np.linalg.norm(traj.states[:, -1, :2] - np.asarray(task.cost.x_target[:2]), axis=1)
+    summary = {
+        "task": task.name,
+        "controller": args.controller,
+        "rollouts": int(traj.N),
+        "seed": args.seed,
+        "mean_cost_to_go": float(traj.cost_to_go().mean()),
+        "median_final_distance": float(np.median(dist)),
+    }
+    _write_json(out / "summary.json", summary)
+    print(
+        f"{traj.N} rollouts of the {args.controller} controller on {task.name}: mean cost-to-go "
+        f"{summary['mean_cost_to_go']:.1f}, median final distance {summary['median_final_distance']:.2f}"
+    )
+    print(f"results in {out}/ (rollouts.npz, trajectories.png, summary.json)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="emgps", description="EM-based Guided Policy Search on the noisy point mass (emgps-casadi)."
+    )
+    parser.add_argument("--version", action="version", version=f"emgps-casadi {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser(
+        "rollout",
+        help="sample rollouts of a simple controller and plot them",
+        description="Sample rollouts of a zero or exact-model LQR controller on a task and write "
+        "DIR/rollouts.npz, DIR/trajectories.png and DIR/summary.json.",
+    )
+    p.add_argument("task", help="task file, e.g. models/pointmass.toml")
+    p.add_argument(
+        "--controller",
+        choices=("zero", "lqr"),
+        default="lqr",
+        help="zero: zero-mean actions; lqr: finite-horizon LQR on the exact linear point mass (default)",
+    )
+    p.add_argument("--n", type=int, default=10, help="rollouts per condition (default 10)")
+    p.add_argument("--condition", type=int, default=None, help="only this condition (default: all)")
+    p.add_argument("--variance", type=float, default=0.01, help="exploration variance of the controller (default 0.01)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--out", default="results/rollout", help="output folder (default results/rollout)")
+    p.set_defaults(func=cmd_rollout)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .config import ConfigError
+
+    try:
+        return args.func(args)
+    except (ConfigError, ValueError) as err:
+        print(f"emgps {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

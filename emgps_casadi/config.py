@@ -1,0 +1,294 @@
+"""Task definitions: documented dataclasses loaded from TOML files in ``models/`` (SPEC §1).
+
+A task file holds the physics, the measurement noise, the horizon, the cost and the training
+conditions. :func:`load_task` validates everything and raises :class:`ConfigError` with a
+one-line message naming the offending key (``cost.Qx: must be symmetric positive
+semidefinite``), so a typo never becomes a silent default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .costs import QuadraticCost, check_psd
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+
+class ConfigError(ValueError):
+    """An invalid task file or setting; the message names the key."""
+
+
+ACTUATIONS = ("velocity", "acceleration")
+NOISE_MODES = ("measurement", "initial")
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """Point-mass physics (SPEC §1); defaults reproduce GPS's Box2D point mass with gravity on."""
+
+    dt: float = 0.05
+    """Time step in seconds."""
+    gravity: tuple[float, float] = (0.0, -10.0)
+    """Gravity vector g."""
+    damping: float = 0.1
+    """Box2D-style linear damping c: the velocity is scaled by (1 - c·dt) each step."""
+    actuation: str = "velocity"
+    """``"velocity"``: the action sets the velocity (GPS); ``"acceleration"``: a second-order mass."""
+    walls: bool = False
+    """GPS's walls, px ∈ [-20, 20], py ∈ [0, 40] (collisions break the linear model)."""
+    speed_cap: float | None = None
+    """Cap on the speed (GPS: 40); ``None`` for no cap."""
+    action_limit: float = 1000.0
+    """Actions are clipped to ±action_limit (a safety bound far outside the useful range)."""
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Measurement noise ``x̃_k = x_k + ε_k``, ``ε_k ~ N(0, ϖ I)`` (SPEC §1)."""
+
+    variance: float = 0.3
+    """ϖ, the noise *variance* (paper: 0.3)."""
+    mode: str = "measurement"
+    """``"measurement"``: every step is measured with noise; ``"initial"``: the noise perturbs
+    the initial true state only and measurements are exact (SPEC §1 [fill])."""
+
+
+@dataclass(frozen=True)
+class CostConfig:
+    """Quadratic cost ``Y = (x-x*)ᵀQx(x-x*) + (u-u*)ᵀQu(u-u*)`` and ``y = exp(-βY)``."""
+
+    x_target: tuple[float, ...] = (5.0, 20.0, 0.0, 0.0)
+    u_target: tuple[float, ...] = (0.0, 0.0)
+    Qx: tuple[tuple[float, ...], ...] = ((1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 0, 0), (0, 0, 0, 0))
+    """State weight (symmetric PSD). Default: positions only (SPEC §1 [fill])."""
+    Qu: tuple[tuple[float, ...], ...] = ((5e-5, 0.0), (0.0, 5e-5))
+    """Action weight (symmetric PD)."""
+    beta: float = 1.0
+    """Scale of the observed-cost transform y = exp(-βY)."""
+
+
+@dataclass(frozen=True)
+class Condition:
+    """An initial-state distribution ``x_1 ~ N(mean, cov)``."""
+
+    mean: tuple[float, ...]
+    cov: tuple[tuple[float, ...], ...]
+
+
+@dataclass(frozen=True)
+class Task:
+    """A complete task: physics, noise, horizon, cost and training conditions."""
+
+    name: str = "pointmass"
+    horizon: int = 30
+    """K, the number of control steps."""
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    cost: CostConfig = field(default_factory=CostConfig)
+    conditions: tuple[Condition, ...] = (
+        Condition(mean=(0.0, 5.0, 0.0, 0.0), cov=tuple(tuple(r) for r in np.diag([0.1, 0.1, 0, 0]))),
+        Condition(mean=(2.0, 5.5, 0.0, 0.0), cov=tuple(tuple(r) for r in np.diag([0.1, 0.1, 0, 0]))),
+    )
+
+    nx = 4
+    nu = 2
+
+    def make_cost(self) -> QuadraticCost:
+        """Return the task's :class:`QuadraticCost`."""
+        c = self.cost
+        return QuadraticCost(np.array(c.Qx), np.array(c.Qu), np.array(c.x_target), np.array(c.u_target), c.beta)
+
+    def condition_mean(self, c: int) -> np.ndarray:
+        return np.array(self.conditions[c].mean, dtype=float)
+
+    def condition_cov(self, c: int) -> np.ndarray:
+        return np.array(self.conditions[c].cov, dtype=float)
+
+    def replace(self, **changes) -> "Task":
+        """Return a validated copy with top-level fields or ``section__field`` keys replaced.
+
+        ``task.replace(horizon=10, noise__variance=0.03)``.
+        """
+        data = to_dict(self)
+        for key, value in changes.items():
+            if "__" in key:
+                section, name = key.split("__", 1)
+                if section not in data or not isinstance(data[section], dict):
+                    raise ConfigError(f"{key}: unknown section {section!r}")
+                data[section][name] = value
+            else:
+                data[key] = value
+        return task_from_dict(data)
+
+    def to_json(self) -> str:
+        return json.dumps(to_dict(self), indent=2)
+
+
+def to_dict(task: Task) -> dict:
+    """Return the task as plain Python data (round-trips through :func:`task_from_dict`)."""
+    return json.loads(json.dumps(dataclasses.asdict(task)))
+
+
+# -- validation --------------------------------------------------------------------------------
+
+
+def _number(key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{key}: expected a number, got {type(value).__name__} {value!r}")
+    if not np.isfinite(value):
+        raise ConfigError(f"{key}: must be finite, got {value!r}")
+    return float(value)
+
+
+def _vector(key: str, value: Any, n: int | None = None) -> tuple[float, ...]:
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"{key}: expected a list of numbers, got {type(value).__name__}")
+    out = tuple(_number(f"{key}[{i}]", v) for i, v in enumerate(value))
+    if n is not None and len(out) != n:
+        raise ConfigError(f"{key}: expected {n} entries, got {len(out)}")
+    return out
+
+
+def _matrix(key: str, value: Any, n: int) -> tuple[tuple[float, ...], ...]:
+    """Accept a full n×n matrix or a length-n diagonal."""
+    if isinstance(value, (list, tuple)) and value and all(not isinstance(v, (list, tuple)) for v in value):
+        return tuple(tuple(r) for r in np.diag(_vector(key, value, n)))
+    if not isinstance(value, (list, tuple)) or len(value) != n:
+        raise ConfigError(f"{key}: expected an {n}x{n} matrix or a diagonal of {n} entries")
+    return tuple(_vector(f"{key}[{i}]", row, n) for i, row in enumerate(value))
+
+
+def _check_keys(key: str, data: dict, cls) -> None:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{key or 'task'}: expected a table, got {type(data).__name__}")
+    known = {f.name for f in dataclasses.fields(cls)}
+    for name in data:
+        if name not in known:
+            prefix = f"{key}." if key else ""
+            raise ConfigError(f"{prefix}{name}: unknown key (known: {', '.join(sorted(known))})")
+
+
+def _psd(key: str, M, strict: bool) -> None:
+    try:
+        check_psd(key, np.array(M), strict=strict)
+    except ValueError as err:
+        raise ConfigError(f"{key}: {str(err).split(' ', 1)[1]}") from None
+
+
+def _physics(d: dict) -> PhysicsConfig:
+    _check_keys("physics", d, PhysicsConfig)
+    p = PhysicsConfig()
+    out = {}
+    out["dt"] = _number("physics.dt", d.get("dt", p.dt))
+    if out["dt"] <= 0:
+        raise ConfigError(f"physics.dt: must be positive, got {out['dt']}")
+    out["gravity"] = _vector("physics.gravity", d.get("gravity", p.gravity), 2)
+    out["damping"] = _number("physics.damping", d.get("damping", p.damping))
+    if not 0 <= out["damping"] * out["dt"] < 1:
+        raise ConfigError(f"physics.damping: need 0 <= damping*dt < 1, got {out['damping']}")
+    act = d.get("actuation", p.actuation)
+    if act not in ACTUATIONS:
+        raise ConfigError(f"physics.actuation: unknown value {act!r} (choose from {', '.join(ACTUATIONS)})")
+    out["actuation"] = act
+    walls = d.get("walls", p.walls)
+    if not isinstance(walls, bool):
+        raise ConfigError(f"physics.walls: expected true or false, got {walls!r}")
+    out["walls"] = walls
+    cap = d.get("speed_cap", p.speed_cap)
+    if cap is not None:
+        cap = _number("physics.speed_cap", cap)
+        if cap <= 0:
+            raise ConfigError(f"physics.speed_cap: must be positive (omit it for no cap), got {cap}")
+    out["speed_cap"] = cap
+    out["action_limit"] = _number("physics.action_limit", d.get("action_limit", p.action_limit))
+    if out["action_limit"] <= 0:
+        raise ConfigError(f"physics.action_limit: must be positive, got {out['action_limit']}")
+    return PhysicsConfig(**out)
+
+
+def _noise(d: dict) -> NoiseConfig:
+    _check_keys("noise", d, NoiseConfig)
+    var = _number("noise.variance", d.get("variance", NoiseConfig.variance))
+    if var < 0:
+        raise ConfigError(f"noise.variance: must be non-negative, got {var}")
+    mode = d.get("mode", NoiseConfig.mode)
+    if mode not in NOISE_MODES:
+        raise ConfigError(f"noise.mode: unknown value {mode!r} (choose from {', '.join(NOISE_MODES)})")
+    return NoiseConfig(variance=var, mode=mode)
+
+
+def _cost(d: dict, nx: int, nu: int) -> CostConfig:
+    _check_keys("cost", d, CostConfig)
+    c = CostConfig()
+    out = dict(
+        x_target=_vector("cost.x_target", d.get("x_target", c.x_target), nx),
+        u_target=_vector("cost.u_target", d.get("u_target", c.u_target), nu),
+        Qx=_matrix("cost.Qx", d.get("Qx", c.Qx), nx),
+        Qu=_matrix("cost.Qu", d.get("Qu", c.Qu), nu),
+        beta=_number("cost.beta", d.get("beta", c.beta)),
+    )
+    _psd("cost.Qx", out["Qx"], strict=False)
+    _psd("cost.Qu", out["Qu"], strict=True)
+    if out["beta"] <= 0:
+        raise ConfigError(f"cost.beta: must be positive, got {out['beta']}")
+    return CostConfig(**out)
+
+
+def _conditions(items, nx: int) -> tuple[Condition, ...]:
+    if not isinstance(items, (list, tuple)) or not items:
+        raise ConfigError("conditions: expected a non-empty array of tables [[conditions]]")
+    out = []
+    for i, d in enumerate(items):
+        key = f"conditions[{i}]"
+        _check_keys(key, d, Condition)
+        if "mean" not in d:
+            raise ConfigError(f"{key}.mean: missing")
+        mean = _vector(f"{key}.mean", d["mean"], nx)
+        cov = _matrix(f"{key}.cov", d.get("cov", [0.0] * nx), nx)
+        _psd(f"{key}.cov", cov, strict=False)
+        out.append(Condition(mean=mean, cov=cov))
+    return tuple(out)
+
+
+def task_from_dict(data: dict) -> Task:
+    """Return a validated :class:`Task` from plain data (as read from TOML)."""
+    _check_keys("", data, Task)
+    name = data.get("name", Task.name)
+    if not isinstance(name, str):
+        raise ConfigError(f"name: expected a string, got {name!r}")
+    horizon = data.get("horizon", Task.horizon)
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise ConfigError(f"horizon: expected a positive integer, got {horizon!r}")
+    default = Task()
+    conditions = data.get("conditions")
+    return Task(
+        name=name,
+        horizon=horizon,
+        physics=_physics(data.get("physics", {})),
+        noise=_noise(data.get("noise", {})),
+        cost=_cost(data.get("cost", {}), Task.nx, Task.nu),
+        conditions=default.conditions if conditions is None else _conditions(conditions, Task.nx),
+    )
+
+
+def load_task(path) -> Task:
+    """Return the validated :class:`Task` of a TOML task file (see ``models/pointmass.toml``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such task file")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML ({err})") from None
+    return task_from_dict(data)

@@ -1,0 +1,10 @@
+"""Environments: the GPS-style point mass (SPEC §1), registered as ``emgps/PointMass-v0``."""
+
+import gymnasium as gym
+
+from .pointmass import PointMass, exact_linear_dynamics
+
+if "emgps/PointMass-v0" not in gym.registry:
+    gym.register(id="emgps/PointMass-v0", entry_point="emgps_casadi.envs.pointmass:PointMass")
+
+__all__ = ["PointMass", "exact_linear_dynamics"]

@@ -1,0 +1,159 @@
+"""Sampling rollouts of a policy on an environment (SPEC §1)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .costs import QuadraticCost
+
+Policy = Callable[[int, np.ndarray, np.random.Generator], np.ndarray]
+"""Any callable ``policy(k, observation, rng) -> action``; a controller or a network policy."""
+
+
+@dataclass(frozen=True)
+class Trajectories:
+    """A batch of ``N`` rollouts of horizon ``K`` (time-major within each rollout).
+
+    Attributes
+    ----------
+    states : [N, K+1, nx]   true states ``x_1 .. x_{K+1}`` (evaluation only)
+    observations : [N, K+1, nx]   measured states ``x̃_k`` the learner sees
+    actions : [N, K, nu]   applied actions ``u_1 .. u_K``
+    costs : [N, K]   quadratic costs ``Y_k(x_k, u_k)`` on the true states
+    observed_costs : [N, K]   cost channel ``y_k = exp(-β Y_k)``
+    condition : [N]   index of the initial-state condition of each rollout
+    """
+
+    states: np.ndarray
+    observations: np.ndarray
+    actions: np.ndarray
+    costs: np.ndarray
+    observed_costs: np.ndarray
+    condition: np.ndarray
+
+    def __post_init__(self):
+        N, K1, nx = np.shape(self.states)
+        K = K1 - 1
+        expected = {
+            "observations": (N, K1, nx),
+            "actions": (N, K, np.shape(self.actions)[-1]),
+            "costs": (N, K),
+            "observed_costs": (N, K),
+            "condition": (N,),
+        }
+        for name, shape in expected.items():
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(f"Trajectories.{name} must have shape {shape}, got {np.shape(getattr(self, name))}")
+
+    @property
+    def N(self) -> int:
+        return self.states.shape[0]
+
+    @property
+    def K(self) -> int:
+        return self.actions.shape[1]
+
+    @property
+    def nx(self) -> int:
+        return self.states.shape[2]
+
+    @property
+    def nu(self) -> int:
+        return self.actions.shape[2]
+
+    def cost_to_go(self) -> np.ndarray:
+        """Return ``Σ_k Y_k`` on the true states for each rollout, shape [N]."""
+        return self.costs.sum(axis=1)
+
+    def select(self, mask) -> "Trajectories":
+        """Return the rollouts selected by a boolean mask or index array."""
+        return Trajectories(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
+
+    @staticmethod
+    def concatenate(batches: Sequence["Trajectories"]) -> "Trajectories":
+        """Stack several batches of equal horizon into one."""
+        return Trajectories(
+            **{f.name: np.concatenate([getattr(b, f.name) for b in batches]) for f in fields(Trajectories)}
+        )
+
+    def save(self, path) -> None:
+        """Write the arrays to an ``.npz`` file (atomically: temp file, then rename)."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, **{f.name: getattr(self, f.name) for f in fields(self)})
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path) -> "Trajectories":
+        with np.load(path) as data:
+            return cls(**{f.name: data[f.name] for f in fields(cls)})
+
+
+def sample_rollouts(
+    env,
+    policy: Policy,
+    conditions: Sequence[int] | int,
+    n_per_condition: int,
+    seed: int | None = None,
+    cost: QuadraticCost | None = None,
+) -> Trajectories:
+    """Return ``n_per_condition`` rollouts of ``policy`` from each condition in ``conditions``.
+
+    The policy sees only the measured state (``obs``); the true state comes from
+    ``info["state"]``. One seed drives the environment (initial states, measurement noise)
+    and the policy's exploration noise, so the result is reproducible.
+
+    Parameters
+    ----------
+    env : PointMass (or any env with ``conditions``, ``horizon``, ``cost`` and ``info["state"]``)
+    policy : callable ``policy(k, obs, rng) -> action``
+    conditions : condition indices, or an int ``C`` meaning ``range(C)``
+    n_per_condition : rollouts per condition
+    seed : seed of the whole batch
+    cost : cost to record; defaults to ``env.cost``
+    """
+    if isinstance(conditions, (int, np.integer)):
+        conditions = range(int(conditions))
+    conditions = list(conditions)
+    if n_per_condition < 1:
+        raise ValueError(f"n_per_condition must be at least 1, got {n_per_condition}")
+    env = getattr(env, "unwrapped", env)
+    cost = env.cost if cost is None else cost
+    K = env.horizon
+    root = np.random.SeedSequence(seed)
+    child_seeds = root.spawn(len(conditions) * n_per_condition)
+    states, obs_all, actions, cond_idx = [], [], [], []
+    for j, c in enumerate(conditions):
+        for s in range(n_per_condition):
+            ss = child_seeds[j * n_per_condition + s]
+            env_seed, pol_seed = ss.generate_state(2)
+            rng = np.random.default_rng(int(pol_seed))
+            obs, info = env.reset(seed=int(env_seed), options={"condition": c})
+            xs, os_, us = [info["state"]], [obs], []
+            for k in range(K):
+                u = np.asarray(policy(k, obs, rng), dtype=float).reshape(-1)
+                if not np.all(np.isfinite(u)):
+                    raise FloatingPointError(f"policy returned a non-finite action at step {k} (condition {c})")
+                obs, _, terminated, truncated, info = env.step(u)
+                us.append(u)
+                xs.append(info["state"])
+                os_.append(obs)
+            states.append(xs)
+            obs_all.append(os_)
+            actions.append(us)
+            cond_idx.append(c)
+    states = np.asarray(states)
+    actions = np.asarray(actions)
+    Y = cost.Y(states[:, :-1], actions)
+    return Trajectories(
+        states=states,
+        observations=np.asarray(obs_all),
+        actions=actions,
+        costs=Y,
+        observed_costs=np.exp(-cost.beta * Y),
+        condition=np.asarray(cond_idx, dtype=int),
+    )

@@ -1,0 +1,45 @@
+"""End-to-end: the `emgps` console script."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from emgps_casadi.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_rollout_lqr_writes_results(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["rollout", str(ROOT / "models/pointmass.toml"), "--controller", "lqr", "--n", "3", "--out", str(out)]) == 0
+    data = np.load(out / "rollouts.npz")
+    assert data["states"].shape == (6, 31, 4)
+    assert (out / "trajectories.png").stat().st_size > 10_000
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["median_final_distance"] < 1.5  # LQR brings the mass to the target, up to the noise
+    assert "results in" in capsys.readouterr().out
+
+
+def test_rollout_zero_controller_falls(tmp_path):
+    out = tmp_path / "zero"
+    assert main(["rollout", str(ROOT / "models/pointmass.toml"), "--controller", "zero", "--n", "2", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["median_final_distance"] > 10
+
+
+def test_bad_task_is_a_clean_error(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[noise]\nvariance = -1\n")
+    assert main(["rollout", str(bad), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "noise.variance" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("args", [["--help"], ["rollout", "--help"]])
+def test_help(args):
+    res = subprocess.run([sys.executable, "-m", "emgps_casadi.cli", *args], capture_output=True, text=True)
+    assert res.returncode == 0 and "usage: emgps" in res.stdout

@@ -1,0 +1,72 @@
+"""sample_rollouts: shapes, seeding, costs on true states, any callable policy."""
+
+import numpy as np
+import pytest
+
+from emgps_casadi import LinearGaussianController, Trajectories, sample_rollouts
+from emgps_casadi.envs import PointMass
+
+
+def test_shapes_and_condition_index():
+    env = PointMass()
+    ctl = LinearGaussianController.constant(env.horizon, 4, 2, variance=0.5)
+    tr = sample_rollouts(env, ctl, [0, 1], 3, seed=0)
+    assert tr.states.shape == (6, 31, 4) and tr.observations.shape == (6, 31, 4)
+    assert tr.actions.shape == (6, 30, 2) and tr.costs.shape == (6, 30) and tr.observed_costs.shape == (6, 30)
+    np.testing.assert_array_equal(tr.condition, [0, 0, 0, 1, 1, 1])
+    np.testing.assert_allclose(tr.costs, env.cost.Y(tr.states[:, :-1], tr.actions))
+    np.testing.assert_allclose(tr.observed_costs, np.exp(-tr.costs))
+
+
+def test_seeding():
+    env = PointMass()
+    ctl = LinearGaussianController.constant(env.horizon, 4, 2, variance=0.5)
+    a = sample_rollouts(env, ctl, 2, 2, seed=11)
+    b = sample_rollouts(env, ctl, 2, 2, seed=11)
+    c = sample_rollouts(env, ctl, 2, 2, seed=12)
+    np.testing.assert_array_equal(a.observations, b.observations)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    assert not np.array_equal(a.actions, c.actions)
+
+
+def test_policy_sees_only_the_measurement():
+    env = PointMass(noise=0.3)
+    seen = []
+
+    def policy(k, obs, rng):
+        seen.append(obs.copy())
+        return np.zeros(2)
+
+    tr = sample_rollouts(env, policy, [0], 1, seed=0)
+    np.testing.assert_array_equal(np.array(seen), tr.observations[0, :-1])
+    assert np.abs(tr.observations - tr.states).max() > 0.1
+
+
+def test_true_states_follow_the_physics_under_feedback():
+    from emgps_casadi.envs import exact_linear_dynamics
+
+    env = PointMass()
+    A, B, c = exact_linear_dynamics(env.task)
+    ctl = LinearGaussianController.constant(env.horizon, 4, 2, variance=0.5, F=-np.eye(2, 4))
+    tr = sample_rollouts(env, ctl, [0], 2, seed=0)
+    pred = tr.states[:, :-1] @ A.T + tr.actions @ B.T + c
+    np.testing.assert_allclose(tr.states[:, 1:], pred, atol=1e-9)
+
+
+def test_save_load_select_concatenate(tmp_path):
+    env = PointMass()
+    ctl = LinearGaussianController.constant(env.horizon, 4, 2, variance=0.5)
+    tr = sample_rollouts(env, ctl, [0, 1], 2, seed=0)
+    tr.save(tmp_path / "r.npz")
+    back = Trajectories.load(tmp_path / "r.npz")
+    np.testing.assert_array_equal(back.actions, tr.actions)
+    both = Trajectories.concatenate([tr.select(tr.condition == 0), tr.select(tr.condition == 1)])
+    np.testing.assert_array_equal(both.states, tr.states)
+
+
+def test_errors():
+    env = PointMass()
+    with pytest.raises(ValueError, match="n_per_condition"):
+        sample_rollouts(env, lambda k, x, r: np.zeros(2), [0], 0)
+    with pytest.raises(FloatingPointError, match="non-finite action at step 0"):
+        sample_rollouts(env, lambda k, x, r: np.full(2, np.nan), [0], 1)
