@@ -1,0 +1,43 @@
+"""E-step machinery: the closed loop, Kalman filter and RTS smoother, numeric and symbolic (SPEC §3–§5)."""
+
+from .kalman import (
+    FilterResult,
+    Moments,
+    SmootherResult,
+    expected_loglik,
+    expected_moments,
+    kalman_filter,
+    kalman_smoother,
+)
+from .lgssm import LGSSM, TVLGModel, closed_loop, closed_loop_gamma, closed_loop_noise
+from .symbolic import (
+    SymbolicInference,
+    pack_data,
+    pack_lgssm,
+    pack_model,
+    pack_moments,
+    symbolic_inference,
+    symbolic_lgssm_loglik,
+)
+
+__all__ = [
+    "LGSSM",
+    "TVLGModel",
+    "closed_loop",
+    "closed_loop_gamma",
+    "closed_loop_noise",
+    "kalman_filter",
+    "kalman_smoother",
+    "FilterResult",
+    "SmootherResult",
+    "Moments",
+    "expected_moments",
+    "expected_loglik",
+    "SymbolicInference",
+    "symbolic_inference",
+    "symbolic_lgssm_loglik",
+    "pack_model",
+    "pack_moments",
+    "pack_data",
+    "pack_lgssm",
+]
