@@ -1,0 +1,295 @@
+"""The global policy ``Π(u_k | x) = N(μ^L(x), Σ^L_k)``: a torch MLP mean and a per-step diagonal covariance.
+
+SPEC §9, paper §4.3 (Problem II). The mean network is GPS's: fully connected, 2 hidden layers of
+42 ReLU units, linear output, with the input standardised by statistics computed on the first fit
+and frozen afterwards (cbfinn/gps ``policy_opt``). The mean does not depend on the
+step ``k``; the covariance does (SPEC eq. 22 gives one ``Σ^L_k`` per step).
+
+The policy is a plain callable ``policy(k, obs, rng) -> action``, so it drops into
+:func:`emgps_casadi.rollouts.sample_rollouts` like a :class:`LinearGaussianController`. It is not
+itself a ``torch.nn.Module`` (whose ``__call__`` is the forward pass); the network is its
+:attr:`~GaussianMLPPolicy.network` attribute.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+DTYPE = torch.float64
+"""All tensors are float64: the networks are tiny, and double precision makes full-batch L-BFGS
+converge cleanly and save → load round-trip bit for bit."""
+
+FORMAT_VERSION = 1
+
+ACTIVATIONS = {
+    "relu": torch.nn.ReLU,
+    "tanh": torch.nn.Tanh,
+    "elu": torch.nn.ELU,
+    "softplus": torch.nn.Softplus,
+    "gelu": torch.nn.GELU,
+}
+"""Hidden-layer activations by name."""
+
+INITIALISATIONS = ("torch", "gps")
+"""``"torch"``: PyTorch's default ``U(±1/√fan_in)`` for weights and biases; ``"gps"``: GPS's Caffe
+``N(0, 0.01²)`` weights and zero biases (cbfinn/gps ``construct_fc_network``)."""
+
+STD_FLOOR = 1e-3
+"""GPS's floor on the input standard deviation: ``scale = 1 / max(std, 1e-3)``."""
+
+
+def _check_activation(activation: str) -> str:
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+    return activation
+
+
+def _check_init(init: str) -> str:
+    if init not in INITIALISATIONS:
+        raise ValueError(f"init must be one of {INITIALISATIONS}, got {init!r}")
+    return init
+
+
+def build_mlp(
+    n_in: int,
+    n_out: int,
+    hidden_sizes: Sequence[int],
+    activation: str = "relu",
+    init: str = "torch",
+    generator: torch.Generator | None = None,
+) -> torch.nn.Sequential:
+    """Return a float64 MLP ``n_in → hidden_sizes → n_out`` with a linear output layer.
+
+    The weights are drawn from ``generator`` (never from torch's global RNG), so building a
+    network does not disturb other code's random streams.
+    """
+    act = ACTIVATIONS[_check_activation(activation)]
+    _check_init(init)
+    sizes = [int(n_in), *(int(h) for h in hidden_sizes), int(n_out)]
+    if any(s < 1 for s in sizes):
+        raise ValueError(f"hidden_sizes must be positive integers, got {tuple(hidden_sizes)}")
+    layers: list[torch.nn.Module] = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        # skip_init: nn.Linear's own initialisation would draw from (and advance) the global RNG.
+        lin = torch.nn.utils.skip_init(torch.nn.Linear, a, b, dtype=DTYPE)
+        with torch.no_grad():
+            if init == "torch":
+                bound = 1.0 / math.sqrt(a)
+                lin.weight.copy_((torch.rand(b, a, generator=generator, dtype=DTYPE) * 2 - 1) * bound)
+                lin.bias.copy_((torch.rand(b, generator=generator, dtype=DTYPE) * 2 - 1) * bound)
+            else:
+                lin.weight.copy_(0.01 * torch.randn(b, a, generator=generator, dtype=DTYPE))
+                lin.bias.zero_()
+        layers.append(lin)
+        if i < len(sizes) - 2:
+            layers.append(act())
+    return torch.nn.Sequential(*layers)
+
+
+class GaussianMLPPolicy:
+    """A Gaussian policy ``N(μ^L(x̃), Σ^L_k)`` with an MLP mean and a per-step diagonal covariance.
+
+    Parameters
+    ----------
+    nx : int
+        Input (observation) dimension.
+    nu : int
+        Action dimension.
+    horizon : int
+        Number of control steps ``K``; ``Σ^L_k`` is stored for ``k = 0 .. K-1``.
+    hidden_sizes : sequence of int
+        Widths of the hidden layers (SPEC §9: ``(42, 42)``).
+    activation : str
+        Hidden activation, a key of :data:`ACTIVATIONS`.
+    init : str
+        Weight initialisation, one of :data:`INITIALISATIONS`.
+    seed : int
+        Seed of the weight initialisation.
+    initial_variance : float
+        ``Σ^L_k = initial_variance · I`` until a fit sets it (GPS's ``init_var = 0.1``).
+
+    Attributes
+    ----------
+    network : torch.nn.Sequential
+        The mean network, acting on standardised inputs.
+    input_mean, input_scale : torch.Tensor [nx]
+        Standardisation ``(x - input_mean) * input_scale``; identity until :meth:`freeze_standardisation`.
+    variance : torch.Tensor [K, nu]
+        Diagonal of ``Σ^L_k``.
+    """
+
+    def __init__(
+        self,
+        nx: int,
+        nu: int,
+        horizon: int,
+        hidden_sizes: Sequence[int] = (42, 42),
+        activation: str = "relu",
+        init: str = "torch",
+        seed: int = 0,
+        initial_variance: float = 0.1,
+    ):
+        for name, val in (("nx", nx), ("nu", nu), ("horizon", horizon)):
+            if int(val) != val or val < 1:
+                raise ValueError(f"{name} must be a positive integer, got {val!r}")
+        if not initial_variance > 0:
+            raise ValueError(f"initial_variance must be positive, got {initial_variance!r}")
+        self.nx, self.nu, self.horizon = int(nx), int(nu), int(horizon)
+        self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        self.activation = _check_activation(activation)
+        self.init = _check_init(init)
+        self.seed = int(seed)
+        gen = torch.Generator().manual_seed(self.seed)
+        self.network = build_mlp(nx, nu, self.hidden_sizes, activation, init, gen)
+        self.input_mean = torch.zeros(self.nx, dtype=DTYPE)
+        self.input_scale = torch.ones(self.nx, dtype=DTYPE)
+        self.standardisation_frozen = False
+        self.variance = torch.full((self.horizon, self.nu), float(initial_variance), dtype=DTYPE)
+
+    # -- standardisation (GPS: computed on the first update only, then frozen) -----------------
+    def freeze_standardisation(self, states: np.ndarray) -> None:
+        """Set the input standardisation from ``states [N, nx]`` and freeze it (no-op if frozen)."""
+        if self.standardisation_frozen:
+            return
+        x = np.asarray(states, dtype=float).reshape(-1, self.nx)
+        self.input_mean = torch.as_tensor(x.mean(axis=0), dtype=DTYPE).clone()
+        self.input_scale = torch.as_tensor(1.0 / np.maximum(x.std(axis=0), STD_FLOOR), dtype=DTYPE).clone()
+        self.standardisation_frozen = True
+
+    # -- covariance ------------------------------------------------------------------------------
+    def set_variance(self, variance: np.ndarray) -> None:
+        """Set the diagonal of ``Σ^L_k``, ``variance [K, nu]`` (strictly positive)."""
+        v = np.asarray(variance, dtype=float)
+        if v.shape != (self.horizon, self.nu):
+            raise ValueError(f"variance must have shape (K, nu) = {(self.horizon, self.nu)}, got {v.shape}")
+        if not np.all(np.isfinite(v)) or np.any(v <= 0):
+            raise ValueError("variance must be finite and strictly positive")
+        self.variance = torch.as_tensor(v, dtype=DTYPE).clone()
+
+    @property
+    def cov(self) -> np.ndarray:
+        """Return the covariances ``Σ^L_k`` (diagonal), shape [K, nu, nu]."""
+        v = self.variance.numpy()
+        return v[:, :, None] * np.eye(self.nu)
+
+    # -- mean and sampling ------------------------------------------------------------------------
+    def mean_tensor(self, x: torch.Tensor) -> torch.Tensor:
+        """Return ``μ^L(x)`` for a float64 tensor ``x [..., nx]``, differentiably (used in training)."""
+        return self.network((x - self.input_mean) * self.input_scale)
+
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        """Return the mean action ``μ^L(obs)``; ``obs [..., nx]`` → ``[..., nu]``."""
+        x = np.asarray(obs, dtype=float)
+        if x.shape[-1:] != (self.nx,):
+            raise ValueError(f"obs must end in dimension nx = {self.nx}, got shape {x.shape}")
+        with torch.no_grad():
+            return self.mean_tensor(torch.as_tensor(x, dtype=DTYPE)).numpy()
+
+    def act(self, k: int, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Return an action sampled from ``N(μ^L(obs), Σ^L_k)``."""
+        if not 0 <= k < self.horizon:
+            raise ValueError(f"k must lie in [0, {self.horizon}), got {k}")
+        mu = self.mean(obs)
+        return mu + rng.standard_normal(mu.shape) * np.sqrt(self.variance[k].numpy())
+
+    def __call__(self, k: int, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return self.act(k, obs, rng)
+
+    def parameters(self):
+        """Return the trainable parameters of the mean network."""
+        return self.network.parameters()
+
+    # -- persistence -----------------------------------------------------------------------------
+    def metadata(self) -> dict:
+        """Return the JSON-serialisable description needed to rebuild the policy."""
+        return {
+            "format_version": FORMAT_VERSION,
+            "class": type(self).__name__,
+            "nx": self.nx,
+            "nu": self.nu,
+            "horizon": self.horizon,
+            "hidden_sizes": list(self.hidden_sizes),
+            "activation": self.activation,
+            "init": self.init,
+            "seed": self.seed,
+        }
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Return every tensor of the policy: network weights, standardisation and ``Σ^L``."""
+        sd = {f"network.{k}": v.detach().clone() for k, v in self.network.state_dict().items()}
+        sd["input_mean"] = self.input_mean.clone()
+        sd["input_scale"] = self.input_scale.clone()
+        sd["variance"] = self.variance.clone()
+        sd["standardisation_frozen"] = torch.tensor(self.standardisation_frozen)
+        return sd
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Load tensors produced by :meth:`state_dict` (strict: every key must match)."""
+        state = dict(state)
+        own = {"input_mean", "input_scale", "variance", "standardisation_frozen"}
+        missing = own - state.keys()
+        if missing:
+            raise ValueError(f"state dict lacks {sorted(missing)}")
+        net = {k[len("network.") :]: v for k, v in state.items() if k.startswith("network.")}
+        extra = set(state) - own - {f"network.{k}" for k in net}
+        if extra:
+            raise ValueError(f"state dict has unexpected keys {sorted(extra)}")
+        self.network.load_state_dict(net, strict=True)
+        self.input_mean = state["input_mean"].to(DTYPE).clone()
+        self.input_scale = state["input_scale"].to(DTYPE).clone()
+        self.standardisation_frozen = bool(state["standardisation_frozen"])
+        self.set_variance(state["variance"].numpy())
+
+    @staticmethod
+    def metadata_path(path) -> Path:
+        """Return where :meth:`save` writes the JSON metadata for weights at ``path``."""
+        return Path(path).with_suffix(".json")
+
+    def save(self, path) -> None:
+        """Write the ``state_dict`` to ``path`` (``torch.save``) and the metadata to ``path`` with suffix ``.json``.
+
+        Both files are written to a temporary name first and then renamed, so a crash never
+        leaves a half-written policy behind.
+        """
+        path = Path(path)
+        meta_path = self.metadata_path(path)
+        if meta_path == path:
+            raise ValueError(f"path must not end in .json (the metadata goes there): {path}")
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, path)
+        tmp_meta = meta_path.with_name(meta_path.name + ".tmp")
+        tmp_meta.write_text(json.dumps(self.metadata(), indent=2) + "\n")
+        os.replace(tmp_meta, meta_path)
+
+    @classmethod
+    def load(cls, path) -> "GaussianMLPPolicy":
+        """Return the policy saved by :meth:`save` at ``path`` (reads ``path`` and its ``.json``)."""
+        path = Path(path)
+        meta = json.loads(cls.metadata_path(path).read_text())
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"unsupported policy format version {meta.get('format_version')!r} in {path}")
+        policy = cls(
+            nx=meta["nx"],
+            nu=meta["nu"],
+            horizon=meta["horizon"],
+            hidden_sizes=meta["hidden_sizes"],
+            activation=meta["activation"],
+            init=meta["init"],
+            seed=meta["seed"],
+        )
+        policy.load_state_dict(torch.load(path, weights_only=True))
+        return policy
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(nx={self.nx}, nu={self.nu}, horizon={self.horizon}, "
+            f"hidden_sizes={self.hidden_sizes}, activation={self.activation!r})"
+        )
