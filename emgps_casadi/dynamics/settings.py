@@ -1,0 +1,241 @@
+"""Settings of the dynamics fit (SPEC §2): one documented, frozen dataclass.
+
+Every default lives here. :meth:`DynamicsSettings.to_dict` and :meth:`DynamicsSettings.from_dict`
+round-trip through JSON/TOML; unknown keys and unknown option values raise ``ValueError``
+naming them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+METHODS = ("latent-ipopt", "latent-em", "bcls", "naive")
+"""Identification methods: latent-state maximum likelihood by IPOPT or by EM (SPEC §2.5),
+bias-compensated least squares, and the plain regression on the measured states."""
+
+COST_CHANNELS = ("linear", "exp")
+"""Transforms of the cost modelled as the output ``y_k``: ``-β·Y_k`` or ``exp(-β·Y_k)``."""
+
+CONDITIONING_MEANS = ("empirical", "posterior")
+"""Which mean the NIW posterior is conditioned at (SPEC §2.2)."""
+
+
+@dataclass(frozen=True)
+class DynamicsSettings:
+    """Settings of :func:`~emgps_casadi.dynamics.fit_dynamics` (SPEC §2).
+
+    Only ``measurement_noise`` has no default: the noise level is a property of the task
+    (:meth:`for_task` reads it), and guessing it would silently bias the fit (SPEC §2.5).
+    """
+
+    measurement_noise: float | tuple[float, ...]
+    """ϖ, the known measurement-noise *variance* of ``x̃ = x + N(0, ϖ I)``: a number, or one
+    variance per state dimension. ``0`` means the states are measured exactly."""
+
+    method: str = "latent-ipopt"
+    """How the pooled time-invariant model is identified (SPEC §2.5): ``"latent-ipopt"``
+    (default: the Kalman likelihood with the true states latent, maximised by IPOPT with exact
+    derivatives; tens of iterations), ``"latent-em"`` (the same likelihood by Shumway–Stoffer
+    EM; thousands of iterations), ``"bcls"`` (least squares with the known noise moments
+    subtracted) or ``"naive"`` (least squares on the measured states; biased, SPEC §2.5)."""
+
+    buffer_length: int = 5
+    """Number of recent fits (iterations) whose rollouts are pooled for the identification
+    and for the GMM prior (GPS keeps 20 trajectories). Used by :class:`DynamicsFitter` and
+    :class:`GMMPrior`; :func:`fit_dynamics` pools what it is given."""
+
+    exploration_variance: float = 2.0
+    """Smallest exploration variance the data-collecting controller should have. The fit
+    cannot change the data it gets, but more exploration helps the identification more than
+    more rollouts do (sysid-prototype-findings: 20 rollouts at variance 2 ≈ 50 at 0.5);
+    :func:`~emgps_casadi.dynamics.with_exploration` applies it to a controller."""
+
+    prior_strength: float = 10.0
+    """NIW prior strength in pseudo-samples, ``k0 = n0`` of SPEC §2.2. Per-step variation
+    around the pooled fit is worth ``M / (M + prior_strength)``; GPS's GMM prior uses about 1.
+    On the point mass (a time-invariant truth) 10 and 50 predict as well as the pooled fit,
+    1 slightly worse (sysid-prototype-findings: TV n0 = 50 ≈ EM-TI)."""
+
+    tv_iterations: int = 1
+    """Refinement passes of the per-step (time-varying) model: each re-smooths the rollouts
+    under the current per-step model and redoes the NIW posterior (a MAP-EM step with the
+    prior held at the pooled fit). ``0`` smooths under the pooled model only, which leaves a
+    bias that more data do not remove when the truth varies over time; each pass costs one
+    smoother call. For a truly time-varying system use about 10 (the convergence test does);
+    on the time-invariant point mass extra passes only add per-step noise (3 passes: +10 %
+    one-step velocity error), hence the default of 1."""
+
+    use_gmm: bool = True
+    """Whether :class:`DynamicsFitter` fits a VB-GMM prior over the tuples (SPEC §2.1);
+    without it, the NIW prior's ``[x; u]`` marginal and cost row are pooled over time."""
+
+    gmm_max_clusters: int = 20
+    """Most mixture components (GPS: 20)."""
+
+    gmm_min_samples_per_cluster: int = 40
+    """Components are capped at ``points / gmm_min_samples_per_cluster`` (GPS: 40)."""
+
+    gmm_min_weight: float = 0.02
+    """Components lighter than this are dropped (the authors: 2 %)."""
+
+    gmm_max_iter: int = 100
+    """VB iterations per GMM fit (the authors: 100)."""
+
+    gmm_tol: float = 1e-5
+    """Convergence tolerance of the GMM fit (the authors: 1e-5)."""
+
+    gmm_mean_precision_prior: float = 1e-2
+    """``mean_precision_prior`` of scikit-learn's ``BayesianGaussianMixture`` (the authors: 1e-2)."""
+
+    regularization: float = 1e-6
+    """Added to the ``[x, u]`` block of every joint covariance before conditioning (SPEC §2.2)."""
+
+    min_variance: float = 1e-6
+    """Eigenvalue floor of the noise covariances (``Σ^P_k``, the identified ``Q``, ``x1_cov``),
+    so every output is symmetric positive definite."""
+
+    cost_channel: str = "linear"
+    """What the output row models: ``"linear"``, ``y = -β·Y`` (default: well conditioned at
+    every cost level), or ``"exp"``, the paper's ``y = exp(-β·Y)``, which underflows to 0 for
+    costs of a few hundred at ``β = 1`` (SPEC §1, §6)."""
+
+    cost_scale: float = 0.01
+    """β of the cost channel. With ``"linear"`` it only sets units (``-Y/100`` keeps the
+    point-mass channel of order one); with ``"exp"`` it decides whether ``y`` underflows."""
+
+    conditioning_mean: str = "empirical"
+    """Mean at which the NIW joint is conditioned: ``"empirical"`` (GPS: the rollouts' mean, so
+    the fitted offset passes through the data) or ``"posterior"`` (the NIW posterior mean)."""
+
+    max_iterations: int = 3000
+    """Iteration cap of the identification (EM iterations, or IPOPT's ``max_iter``)."""
+
+    tolerance: float = 2e-4
+    """EM stops when the log-likelihood gains less than this many nats in one iteration."""
+
+    ipopt_tolerance: float = 1e-8
+    """IPOPT's ``tol`` for the latent-state maximum likelihood."""
+
+    random_state: int | None = 0
+    """Seed of the GMM's initialisation."""
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method: unknown value {self.method!r} (choose from {', '.join(METHODS)})")
+        if self.cost_channel not in COST_CHANNELS:
+            raise ValueError(
+                f"cost_channel: unknown value {self.cost_channel!r} (choose from {', '.join(COST_CHANNELS)})"
+            )
+        if self.conditioning_mean not in CONDITIONING_MEANS:
+            raise ValueError(
+                f"conditioning_mean: unknown value {self.conditioning_mean!r} "
+                f"(choose from {', '.join(CONDITIONING_MEANS)})"
+            )
+        w = np.atleast_1d(np.asarray(self.measurement_noise, dtype=float))
+        if w.ndim != 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError(
+                f"measurement_noise: must be a non-negative variance or one per state, got {self.measurement_noise!r}"
+            )
+        if w.size > 1 and (np.any(w == 0) and np.any(w > 0)):
+            raise ValueError("measurement_noise: either all state dimensions are noisy or none is")
+        object.__setattr__(
+            self, "measurement_noise", float(w[0]) if w.size == 1 else tuple(float(v) for v in w)
+        )
+        positive = ("exploration_variance", "cost_scale", "tolerance", "ipopt_tolerance", "min_variance")
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be a positive number, got {v!r}")
+        nonneg = ("prior_strength", "regularization", "gmm_min_weight", "gmm_mean_precision_prior", "gmm_tol")
+        for name in nonneg:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: must be a non-negative number, got {v!r}")
+        if self.gmm_min_weight >= 1:
+            raise ValueError(f"gmm_min_weight: must be below 1, got {self.gmm_min_weight}")
+        ints = {
+            "buffer_length": 1, "max_iterations": 1, "gmm_max_clusters": 1, "gmm_min_samples_per_cluster": 1,
+            "gmm_max_iter": 1, "tv_iterations": 0,
+        }
+        for name, low in ints.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+                raise ValueError(f"{name}: must be an integer >= {low}, got {v!r}")
+        if not isinstance(self.use_gmm, bool):
+            raise ValueError(f"use_gmm: expected True or False, got {self.use_gmm!r}")
+
+    # -- helpers ---------------------------------------------------------------------------
+    def noise_cov(self, nx: int) -> np.ndarray:
+        """Return the measurement covariance ``ϖ I`` (or ``diag(ϖ)``), shape [nx, nx]."""
+        w = np.atleast_1d(np.asarray(self.measurement_noise, dtype=float))
+        if w.size not in (1, nx):
+            raise ValueError(f"measurement_noise has {w.size} entries but the state has {nx} dimensions")
+        return np.diag(np.broadcast_to(w, (nx,)).astype(float))
+
+    @property
+    def noise_free(self) -> bool:
+        """Whether the states are measured exactly (``ϖ = 0``)."""
+        return not np.any(np.asarray(self.measurement_noise) > 0)
+
+    def replace(self, **changes) -> "DynamicsSettings":
+        """Return a validated copy with some fields replaced (unknown names raise ``ValueError``)."""
+        known = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise ValueError(f"{unknown[0]}: unknown dynamics setting (known: {', '.join(sorted(known))})")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """Return the settings as plain data (JSON/TOML-ready)."""
+        d = dataclasses.asdict(self)
+        if isinstance(d["measurement_noise"], tuple):
+            d["measurement_noise"] = list(d["measurement_noise"])
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "DynamicsSettings":
+        """Return validated settings from plain data; unknown keys raise ``ValueError``."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"{unknown[0]}: unknown dynamics setting (known: {', '.join(sorted(known))})")
+        if "measurement_noise" not in data:
+            raise ValueError("measurement_noise: missing (the known noise variance of the task)")
+        data = dict(data)
+        if isinstance(data["measurement_noise"], list):
+            data["measurement_noise"] = tuple(data["measurement_noise"])
+        return cls(**data)
+
+    @classmethod
+    def for_task(cls, task, **overrides) -> "DynamicsSettings":
+        """Return settings whose ``measurement_noise`` is the task's (0 under ``noise.mode = "initial"``)."""
+        noise = task.noise
+        varpi = noise.variance if noise.mode == "measurement" else 0.0
+        return cls(measurement_noise=varpi).replace(**overrides)
+
+
+def with_exploration(controller, variance: float):
+    """Return ``controller`` with every covariance ``Σ_k`` raised to at least ``variance·I``.
+
+    How :attr:`DynamicsSettings.exploration_variance` is applied when collecting rollouts for
+    the fit: the eigenvalues of ``Σ_k`` below ``variance`` are lifted to it; ``F`` and ``e``
+    are unchanged.
+
+    Parameters
+    ----------
+    controller : LinearGaussianController
+    variance : float
+
+    Returns
+    -------
+    LinearGaussianController
+    """
+    from .posterior import floor_eigenvalues
+
+    if not (np.isfinite(variance) and variance > 0):
+        raise ValueError(f"variance must be a positive number, got {variance!r}")
+    cov = floor_eigenvalues(controller.cov, float(variance))
+    return type(controller).from_covariance(controller.F, controller.e, cov)

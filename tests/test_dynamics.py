@@ -1,0 +1,439 @@
+"""Dynamics fitting (SPEC §2): NIW posterior, GMM prior, noise-aware identification, robustness.
+
+References are independent computations: direct formulas from raw samples, ordinary least
+squares, the numeric Kalman smoother of the inference package for the symbolic likelihood,
+finite differences, and the known truth of simulated systems and of the point mass.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from emgps_casadi.controllers import LinearGaussianController
+from emgps_casadi.dynamics import (
+    DynamicsFitter,
+    DynamicsSettings,
+    GMMPrior,
+    condition_gaussian,
+    cost_channel_values,
+    dynamics_tuples,
+    em_fit,
+    fit_dynamics,
+    identification_loglik_function,
+    identify,
+    ipopt_fit,
+    joint_from_conditional,
+    naive_fit,
+    niw_posterior,
+    pack_theta,
+    smooth_states,
+    unpack_theta,
+    with_exploration,
+)
+from emgps_casadi.dynamics.likelihood import pack_data
+from emgps_casadi.envs import PointMass, exact_linear_dynamics
+from emgps_casadi.inference import kalman_smoother
+from emgps_casadi.inference.lgssm import LGSSM, TVLGModel
+from emgps_casadi.rollouts import Trajectories, sample_rollouts
+
+BETA = 0.01  # cost-channel scale of the simulated systems (the default of DynamicsSettings)
+
+
+# -- a known linear time-varying system with a linear cost channel -------------------------------
+
+NX, NU, KS = 2, 1, 8
+
+
+def ltv_truth():
+    """Return the true ``Ad, Bd, cd, Ay, By, cy, Σ^P`` (with ``Σ^yd ≠ 0``) of the test system."""
+    k = np.arange(KS)
+    A = np.zeros((KS, NX, NX))
+    A[:, 0, 0], A[:, 0, 1] = 1.0, 0.1
+    A[:, 1, 0], A[:, 1, 1] = -0.2 * (1 + 0.5 * np.sin(k)), 0.9 - 0.05 * k / KS
+    B = np.zeros((KS, NX, NU))
+    B[:, 0, 0], B[:, 1, 0] = 0.05, 0.5 + 0.2 * np.cos(k)
+    c = np.stack([0.1 * np.sin(k), -0.1 + 0.02 * k], axis=1)
+    Ay = np.stack([0.5 + 0.1 * k / KS, -0.3 * np.ones(KS)], axis=1)[:, None, :]
+    By = 0.2 * np.ones((KS, 1, NU))
+    cy = np.linspace(-1.0, 1.0, KS)[:, None]
+    L = np.array([[0.15, 0.0, 0.0], [0.05, 0.2, 0.0], [0.05, -0.05, 0.1]])
+    Sig = np.stack([L @ L.T * (1 + 0.3 * np.cos(kk)) for kk in k])
+    return A, B, c, Ay, By, cy, Sig
+
+
+def simulate_ltv(M, varpi, seed, truth=None, gain=-0.5, exploration=1.0) -> Trajectories:
+    """Return ``M`` rollouts of the test system under feedback on the *measured* state."""
+    A, B, c, Ay, By, cy, Sig = ltv_truth() if truth is None else truth
+    K = A.shape[0]
+    rng = np.random.default_rng(seed)
+    x = np.zeros((M, K + 1, NX))
+    obs = np.zeros_like(x)
+    u = np.zeros((M, K, NU))
+    y = np.zeros((M, K))
+    x[:, 0] = rng.normal([1.0, 0.0], 1.0, size=(M, NX))
+    obs[:, 0] = x[:, 0] + np.sqrt(varpi) * rng.standard_normal((M, NX))
+    for k in range(K):
+        u[:, k] = gain * obs[:, k, :1] + 0.2 + np.sqrt(exploration) * rng.standard_normal((M, NU))
+        n = rng.multivariate_normal(np.zeros(NX + 1), Sig[k], size=M)
+        x[:, k + 1] = x[:, k] @ A[k].T + u[:, k] @ B[k].T + c[k] + n[:, :NX]
+        y[:, k] = (x[:, k] @ Ay[k].T + u[:, k] @ By[k].T + cy[k] + n[:, NX:])[:, 0]
+        obs[:, k + 1] = x[:, k + 1] + np.sqrt(varpi) * rng.standard_normal((M, NX))
+    Y = -y / BETA  # so that the "linear" cost channel -β·Y is exactly the linear output y
+    return Trajectories(
+        states=x, observations=obs, actions=u, costs=Y, observed_costs=np.exp(-BETA * Y), condition=np.zeros(M, int)
+    )
+
+
+def ti_truth():
+    """A time-invariant version of the test system (for the EM/IPOPT comparisons)."""
+    A, B, c, Ay, By, cy, Sig = ltv_truth()
+    return tuple(np.broadcast_to(a[0], a.shape).copy() for a in (A, B, c, Ay, By, cy, Sig))
+
+
+def model_errors(model: TVLGModel, truth) -> dict:
+    A, B, c, Ay, By, cy, Sig = truth
+    return {
+        "A": np.abs(model.Ad - A).max(), "B": np.abs(model.Bd - B).max(), "c": np.abs(model.cd - c).max(),
+        "Sigma": np.abs(model.Sigma_P - Sig).max(), "Ay": np.abs(model.Ay - Ay).max(),
+    }
+
+
+def assert_spd(M, what):
+    M = np.asarray(M)
+    np.testing.assert_allclose(M, np.swapaxes(M, -1, -2), atol=1e-12, err_msg=f"{what} not symmetric")
+    assert np.linalg.eigvalsh(M).min() > 0, f"{what} not positive definite"
+
+
+def assert_valid_model(model: TVLGModel):
+    for name in ("Ad", "Bd", "Ay", "By", "cd", "cy", "Sigma_P", "x1_mean", "x1_cov"):
+        assert np.all(np.isfinite(getattr(model, name))), name
+    assert_spd(model.Sigma_P, "Sigma_P")
+    assert_spd(model.x1_cov, "x1_cov")
+
+
+# -- NIW posterior and conditioning (SPEC §2.2–2.3) ----------------------------------------------
+
+
+def test_niw_posterior_matches_direct_formulas():
+    rng = np.random.default_rng(0)
+    M, K, D = 7, 3, 5
+    samples = rng.normal(size=(M, K, D)) * [1, 2, 0.5, 3, 1]
+    mu0 = rng.normal(size=(K, D))
+    L0 = np.stack([np.cov(rng.normal(size=(D, 20))) for _ in range(K)])
+    k0, n0 = 2.5, 1.5
+    mean_hat = samples.mean(0)
+    cov_hat = np.einsum("mki,mkj->kij", samples - mean_hat, samples - mean_hat) / M
+    mean, cov = niw_posterior(mean_hat, cov_hat, M, mu0, L0, k0, n0)
+    for k in range(K):
+        t = samples[:, k]
+        # Direct: sums over samples, SPEC §2.2 written out term by term.
+        w_hat = sum(t) / M
+        S = sum(np.outer(ti - w_hat, ti - w_hat) for ti in t)
+        d = w_hat - mu0[k]
+        np.testing.assert_allclose(mean[k], (k0 * mu0[k] + sum(t)) / (k0 + M), rtol=1e-12)
+        expected = (k0 * L0[k] + S + k0 * M / (k0 + M) * np.outer(d, d)) / (M + n0)
+        np.testing.assert_allclose(cov[k], expected, rtol=1e-12)
+
+
+def test_conditioning_is_least_squares_and_inverts_joint():
+    rng = np.random.default_rng(1)
+    n, nz, nzeta = 4000, 3, 2
+    Z = rng.normal(size=(n, nz)) @ rng.normal(size=(nz, nz))
+    Atrue, ctrue = rng.normal(size=(nzeta, nz)), rng.normal(size=nzeta)
+    zeta = Z @ Atrue.T + ctrue + 0.3 * rng.normal(size=(n, nzeta))
+    X = np.hstack([Z, zeta])
+    A, c, S = condition_gaussian(X.mean(0), np.cov(X.T, bias=True), nz)
+    # Reference: ordinary least squares with an intercept, residual covariance (biased).
+    design = np.hstack([Z, np.ones((n, 1))])
+    coef, *_ = np.linalg.lstsq(design, zeta, rcond=None)
+    res = zeta - design @ coef
+    np.testing.assert_allclose(A, coef[:nz].T, atol=1e-10)
+    np.testing.assert_allclose(c, coef[nz], atol=1e-10)
+    np.testing.assert_allclose(S, res.T @ res / n, atol=1e-10)
+    mean, cov = joint_from_conditional(X.mean(0)[:nz], np.cov(Z.T, bias=True), A, c, S)
+    np.testing.assert_allclose(mean, X.mean(0), atol=1e-10)
+    np.testing.assert_allclose(cov, np.cov(X.T, bias=True), atol=1e-10)
+
+
+# -- the GMM prior (SPEC §2.1) ---------------------------------------------------------------
+
+
+def test_gmm_prior_weights_and_moments():
+    tr = simulate_ltv(30, 0.05, seed=2)
+    tuples = dynamics_tuples(tr.observations, tr.actions, cost_channel_values(tr.costs))
+    prior = GMMPrior(min_samples_per_cluster=20, random_state=0).fit(tuples)
+    pm = prior.per_step(tuples)
+    D = tuples.shape[2]
+    assert pm.mean.shape == (KS, D) and pm.cov.shape == (KS, D, D)
+    np.testing.assert_allclose(pm.weights.sum(axis=1), 1.0, atol=1e-12)
+    assert np.all(pm.weights >= 0)
+    assert np.all(prior.weights_ >= prior.min_weight / 1.0 - 1e-12)
+    np.testing.assert_allclose(prior.weights_.sum(), 1.0)
+    # Direct computation of SPEC §2.1 at one step.
+    k, w = 3, pm.weights[3]
+    mu = sum(wf * m for wf, m in zip(w, prior.means_))
+    Lam = sum(wf * (C + np.outer(m - mu, m - mu)) for wf, m, C in zip(w, prior.means_, prior.covariances_))
+    np.testing.assert_allclose(pm.mean[k], mu, atol=1e-10)
+    np.testing.assert_allclose(pm.cov[k], Lam, atol=1e-9)
+    assert_spd(pm.cov, "prior covariance")
+
+
+def test_gmm_prior_buffer_and_warm_start():
+    prior = GMMPrior(buffer_length=2, min_samples_per_cluster=20, random_state=0)
+    sizes = []
+    for seed in range(3):
+        tr = simulate_ltv(20, 0.05, seed=seed)
+        prior.fit(dynamics_tuples(tr.observations, tr.actions, cost_channel_values(tr.costs)))
+        sizes.append(prior.n_points_)
+    assert sizes == [20 * KS, 40 * KS, 40 * KS]  # the buffer keeps two iterations
+    assert prior._gmm.warm_start
+
+
+# -- the identification likelihood: symbolic vs numeric (SPEC §2.5, §4) ---------------------------
+
+
+@pytest.mark.parametrize("nx,nu,K,N", [(2, 1, 6, 3), (4, 2, 5, 2)])
+def test_symbolic_identification_loglik_equals_kalman_smoother(nx, nu, K, N):
+    rng = np.random.default_rng(3)
+    A = np.eye(nx) + 0.1 * rng.normal(size=(nx, nx))
+    B, c = 0.3 * rng.normal(size=(nx, nu)), 0.1 * rng.normal(size=nx)
+    Lq, Lp = 0.2 * rng.normal(size=(nx, nx)), rng.normal(size=(nx, nx))
+    Q, P1 = Lq @ Lq.T + 0.01 * np.eye(nx), Lp @ Lp.T + 0.1 * np.eye(nx)
+    m1 = rng.normal(size=nx)
+    R = np.diag(rng.uniform(0.1, 0.5, size=nx))
+    obs, act = rng.normal(size=(N, K + 1, nx)), rng.normal(size=(N, K, nu))
+    theta = pack_theta(A, B, c, Q, m1, P1)
+    for got, want in zip(unpack_theta(theta, nx, nu), (A, B, c, Q, m1, P1)):
+        np.testing.assert_allclose(got, want, atol=1e-12)
+    f = identification_loglik_function(nx, nu, K, N, R)
+    Y, U = pack_data(obs, act)
+    ll_sym = float(f(theta, Y, U))
+    # Numeric reference: the inference package's smoother on the padded identification LGSSM,
+    # built here by hand (C = I, known R, a dummy last transition with zero input).
+    lgssm = LGSSM(
+        A=np.broadcast_to(A, (K + 1, nx, nx)), b=np.broadcast_to(c, (K + 1, nx)),
+        C=np.broadcast_to(np.eye(nx), (K + 1, nx, nx)), d=np.zeros((K + 1, nx)),
+        Q=np.broadcast_to(Q, (K + 1, nx, nx)), R=np.broadcast_to(R, (K + 1, nx, nx)), S=np.zeros((K + 1, nx, nx)),
+        B=np.broadcast_to(B, (K + 1, nx, nu)), D=np.zeros((K + 1, nx, nu)),
+    )
+    u_pad = np.concatenate([act, np.zeros((N, 1, nu))], axis=1)
+    ll_num = kalman_smoother(lgssm, obs, m1, P1, u=u_pad).loglik.sum()
+    np.testing.assert_allclose(ll_sym, ll_num, rtol=1e-11)
+    np.testing.assert_allclose(smooth_states(A, B, c, Q, m1, P1, R, obs, act).loglik.sum(), ll_num, rtol=1e-12)
+    # Exact gradient against central differences.
+    import casadi as ca
+
+    th = ca.MX.sym("th", theta.size)
+    grad = ca.Function("g", [th], [ca.gradient(f(th, Y, U), th)])(theta).full().ravel()
+    h = 1e-6
+    for i in rng.choice(theta.size, size=6, replace=False):
+        e = np.zeros_like(theta)
+        e[i] = h
+        fd = (float(f(theta + e, Y, U)) - float(f(theta - e, Y, U))) / (2 * h)
+        np.testing.assert_allclose(grad[i], fd, rtol=1e-5, atol=1e-5)
+
+
+# -- EM and IPOPT on the same likelihood ----------------------------------------------------------
+
+
+def test_em_monotone_and_agrees_with_ipopt():
+    truth = ti_truth()
+    tr = simulate_ltv(40, 0.05, seed=4, truth=truth)
+    R = 0.05 * np.eye(NX)
+    init = naive_fit(tr.observations, tr.actions, R)
+    em = em_fit(tr.observations, tr.actions, R, init, max_iterations=3000, tolerance=1e-6)
+    ip = ipopt_fit(tr.observations, tr.actions, R, init)
+    hist = em.history
+    assert np.all(np.diff(hist) >= -1e-8 * np.abs(hist[:-1])), "EM log-likelihood decreased"
+    assert ip.converged and ip.n_iter < 60, ip.n_iter
+    assert em.n_iter > 2 * ip.n_iter, (em.n_iter, ip.n_iter)
+    assert ip.loglik >= em.loglik - 1e-2
+    np.testing.assert_allclose(np.c_[em.A, em.B, em.c], np.c_[ip.A, ip.B, ip.c], atol=5e-3)
+    np.testing.assert_allclose(em.Q, ip.Q, atol=5e-3)
+    print(f"\nEM {em.n_iter} iterations, {em.wall_time:.2f} s; IPOPT {ip.n_iter} iterations, {ip.wall_time:.2f} s")
+
+
+def test_bcls_removes_the_noise_bias():
+    truth = ti_truth()
+    tr = simulate_ltv(400, 0.3, seed=5, truth=truth, exploration=2.0)
+    A = truth[0][0]
+    R = 0.3 * np.eye(NX)
+    naive = naive_fit(tr.observations, tr.actions, R, with_loglik=False)
+    bcls = identify(tr.observations, tr.actions, DynamicsSettings(0.3, method="bcls"))
+    assert np.abs(naive.A - A).max() > 0.1
+    assert np.abs(bcls.A - A).max() < 0.6 * np.abs(naive.A - A).max()
+
+
+# -- convergence on a known time-varying system -------------------------------------------------
+
+
+def test_time_varying_fit_converges_like_one_over_sqrt_m():
+    truth = ltv_truth()
+    settings = DynamicsSettings(measurement_noise=0.05, tv_iterations=10, prior_strength=5.0)
+    sizes = (50, 200, 800)
+    errs = {M: [model_errors(fit_dynamics(simulate_ltv(M, 0.05, seed=s), None, settings), truth)
+                for s in range(2)] for M in sizes}
+    mean = {M: {k: np.mean([e[k] for e in errs[M]]) for k in errs[M][0]} for M in sizes}
+    print("\nmax abs error by M:", {M: {k: round(float(v), 4) for k, v in mean[M].items()} for M in sizes})
+    for name in ("A", "B", "c", "Sigma", "Ay"):
+        e = [mean[M][name] for M in sizes]
+        assert e[0] > e[1] > e[2], (name, e)
+        # 16x the data: 1/√M predicts a factor 4; allow 2.5..8 (prior bias shrinks like 1/M).
+        assert 2.5 < e[0] / e[2] < 8.0, (name, e)
+    naive = DynamicsSettings(measurement_noise=0.05, method="naive")
+    e_naive = model_errors(fit_dynamics(simulate_ltv(800, 0.05, seed=0), None, naive), truth)
+    assert e_naive["A"] > 2 * mean[800]["A"]  # the naive fit stays biased however large M is
+
+
+def test_small_m_prior_backed_fit_beats_plain_least_squares():
+    truth = ltv_truth()
+    M = 3  # below the tuple dimension 2·nx + nu + 1 = 6
+    settings = DynamicsSettings(measurement_noise=0.05)
+    e_fit, e_ls = [], []
+    for seed in range(3):
+        tr = simulate_ltv(M, 0.05, seed=10 + seed)
+        model = fit_dynamics(tr, GMMPrior(min_samples_per_cluster=10), settings)
+        assert_valid_model(model)
+        # Plain per-step least squares on the measured tuples (minimum-norm: underdetermined).
+        ls = []
+        for k in range(KS):
+            Z = np.hstack([tr.observations[:, k], tr.actions[:, k], np.ones((M, 1))])
+            coef, *_ = np.linalg.lstsq(Z, tr.observations[:, k + 1], rcond=None)
+            ls.append(coef[:NX].T)
+        e_fit.append(np.abs(model.Ad - truth[0]).mean())
+        e_ls.append(np.abs(np.array(ls) - truth[0]).mean())
+    assert np.mean(e_fit) < 0.5 * np.mean(e_ls), (e_fit, e_ls)
+
+
+# -- the point mass at the task's noise (SPEC §1, §2.5) -----------------------------------------
+
+
+def point_mass_data(noise, M, exploration, seed, gain=4.0):
+    """Rollouts under proportional feedback on the noisy position, ``u = -gain (p̃ - p*) + η``."""
+    env = PointMass(noise=noise)
+    F = np.zeros((2, 4))
+    F[0, 0] = F[1, 1] = -gain
+    e = gain * np.array([5.0, 20.0])
+    ctl = LinearGaussianController.constant(env.horizon, 4, 2, e=e, variance=exploration, F=F)
+    return env, sample_rollouts(env, ctl, [0], M, seed=seed)
+
+
+def coefficients(model: TVLGModel, A0, B0):
+    """Return the position coefficients and the relative error of the non-zero input ones."""
+    A, B = model.Ad.mean(0), model.Bd.mean(0)
+    nz = np.abs(B0) > 1e-9
+    return A[0, 0], A[1, 1], np.max(np.abs(B[nz] / B0[nz] - 1))
+
+
+@pytest.mark.parametrize(
+    "noise,M,exploration",
+    [(0.3, 50, 0.5), (0.3, 20, 2.0), (0.03, 10, 0.5)],
+    ids=["w0.3-M50", "w0.3-M20-s2", "w0.03-M10"],
+)
+def test_point_mass_noise_aware_vs_naive(noise, M, exploration):
+    rows = []
+    for seed in range(3):
+        env, tr = point_mass_data(noise, M, exploration, seed)
+        A0, B0, _ = exact_linear_dynamics(env.task)
+        aware = fit_dynamics(tr, None, DynamicsSettings.for_task(env.task))
+        naive = fit_dynamics(tr, None, DynamicsSettings.for_task(env.task, method="naive"))
+        assert_valid_model(aware)
+        rows.append(coefficients(aware, A0, B0) + coefficients(naive, A0, B0))
+    rows = np.array(rows)
+    print(f"\nϖ={noise} M={M} s={exploration}: per dataset (A00, A11, max rel. err of B) noise-aware | naive")
+    for r in rows:
+        print(f"  {r[0]:.3f} {r[1]:.3f} {r[2]:.2f} | {r[3]:.3f} {r[4]:.3f} {r[5]:.2f}")
+    med = np.median(rows, axis=0)
+    assert abs(med[0] - 1) < 0.1 and abs(med[1] - 1) < 0.1, med  # position coefficients
+    assert med[2] < 0.2, med  # input coefficients within 20 %
+    assert abs(med[3] - 1) > 0.3  # the naive position coefficient is far off
+
+
+# -- robustness ---------------------------------------------------------------------------------
+
+
+def test_constant_dimensions_and_tiny_samples():
+    tr = simulate_ltv(6, 0.05, seed=6)
+    # A constant action dimension (no exploration in it) and an exactly measured run with a
+    # constant state dimension: GPS issue #24 turned these into NaNs.
+    u = np.concatenate([tr.actions, np.full(tr.actions.shape, 0.7)], axis=2)
+    const_u = Trajectories(tr.states, tr.observations, u, tr.costs, tr.observed_costs, tr.condition)
+    for prior in (None, GMMPrior(min_samples_per_cluster=10)):
+        assert_valid_model(fit_dynamics(const_u, prior, DynamicsSettings(0.05)))
+    obs = tr.states.copy()
+    obs[..., 1] = 3.0
+    const_x = Trajectories(obs, obs, tr.actions, tr.costs, tr.observed_costs, tr.condition)
+    for method in ("latent-ipopt", "naive"):
+        model = fit_dynamics(const_x, GMMPrior(min_samples_per_cluster=10), DynamicsSettings(0.0, method=method))
+        assert_valid_model(model)
+    for M in (1, 2):
+        small = simulate_ltv(M, 0.05, seed=7)
+        for method in ("latent-ipopt", "naive", "bcls"):
+            assert_valid_model(fit_dynamics(small, None, DynamicsSettings(0.05, method=method)))
+
+
+@pytest.mark.parametrize("field,value", [("observations", np.nan), ("actions", np.inf), ("costs", -np.inf)])
+def test_non_finite_data_names_rollout_and_step(field, value):
+    tr = simulate_ltv(4, 0.05, seed=8)
+    arrays = {f: getattr(tr, f).copy() for f in ("states", "observations", "actions", "costs", "observed_costs")}
+    arrays[field][2, 5] = value
+    bad = Trajectories(condition=tr.condition, **arrays)
+    with pytest.raises(ValueError, match=rf"{field}.*rollout \(sample\) 2, time step 5"):
+        fit_dynamics(bad, None, DynamicsSettings(0.05))
+
+
+def test_settings_validation_and_round_trip():
+    with pytest.raises(ValueError, match="method"):
+        DynamicsSettings(0.3, method="kalman")
+    with pytest.raises(ValueError, match="cost_channel"):
+        DynamicsSettings(0.3, cost_channel="log")
+    with pytest.raises(ValueError, match="buffer_lenght"):
+        DynamicsSettings(0.3).replace(buffer_lenght=3)
+    with pytest.raises(ValueError, match="bogus"):
+        DynamicsSettings.from_dict({"measurement_noise": 0.3, "bogus": 1})
+    with pytest.raises(ValueError, match="measurement_noise"):
+        DynamicsSettings(-1.0)
+    with pytest.raises(ValueError, match="settings"):
+        fit_dynamics(simulate_ltv(3, 0.05, seed=0))
+    s = DynamicsSettings((0.1, 0.2), method="latent-em", prior_strength=3.0)
+    assert DynamicsSettings.from_dict(json.loads(json.dumps(s.to_dict()))) == s
+    np.testing.assert_allclose(s.noise_cov(2), np.diag([0.1, 0.2]))
+    env = PointMass(noise=0.03)
+    assert DynamicsSettings.for_task(env.task).measurement_noise == 0.03
+    assert DynamicsSettings.for_task(PointMass(noise_mode="initial").task).measurement_noise == 0.0
+
+
+def test_cost_channel_transforms():
+    Y = np.array([0.0, 100.0, 5000.0])
+    np.testing.assert_allclose(cost_channel_values(Y, "linear", 0.01), [0.0, -1.0, -50.0])
+    np.testing.assert_allclose(cost_channel_values(Y, "exp", 0.01), np.exp([0.0, -1.0, -50.0]))
+    tr = simulate_ltv(20, 0.05, seed=9)
+    costs = 800.0 + np.abs(tr.costs)
+    big = Trajectories(tr.states, tr.observations, tr.actions, costs, tr.observed_costs, tr.condition)
+    m_exp = fit_dynamics(big, None, DynamicsSettings(0.05, cost_channel="exp", cost_scale=1.0))
+    assert_valid_model(m_exp)  # y = exp(-Y) underflows to exactly 0: a constant channel, still defined
+    assert np.all(np.abs(m_exp.Ay) < 1e-6)
+
+
+def test_with_exploration_raises_the_covariance_floor():
+    ctl = LinearGaussianController.constant(5, 4, 2, variance=0.1)
+    out = with_exploration(ctl, 2.0)
+    np.testing.assert_allclose(out.cov, np.broadcast_to(2.0 * np.eye(2), (5, 2, 2)))
+    np.testing.assert_array_equal(out.F, ctl.F)
+
+
+def test_dynamics_fitter_buffers_and_warm_starts():
+    settings = DynamicsSettings(0.05, buffer_length=2, gmm_min_samples_per_cluster=20)
+    fitter = DynamicsFitter(settings)
+    iters, pooled = [], []
+    for seed in range(3):
+        fitter.fit(simulate_ltv(20, 0.05, seed=20 + seed, truth=ti_truth()))
+        assert_valid_model(fitter.model_)
+        iters.append(fitter.report_.identified.n_iter)
+        pooled.append(fitter.report_.n_pooled)
+    assert pooled == [20, 40, 40]
+    assert fitter.report_.prior == "gmm" and fitter.report_.cost_channel == "linear"
+    assert max(iters[1:]) < iters[0], iters  # warm start from the previous identification
