@@ -1,0 +1,234 @@
+"""The M-step as one IPOPT NLP with the exact Hessian (SPEC §5).
+
+The auxiliary function separates over time steps, so the NLP maps one SX kernel
+``q_k(θ_k, params_k)`` over ``k`` with the smoothed moments passed as parameters; its Hessian
+is exact and block-diagonal. The NLP is built once per problem shape and reused by every
+iteration (:func:`mstep_solver` caches it).
+
+Kernels (``latent=``):
+
+- ``"state"``: ``q_k`` of ``𝓛(θ, θ^i)`` (SPEC §5, actions marginalised), from
+  :attr:`emgps_casadi.inference.SymbolicInference.q_step`; ``params_k`` = model column and
+  moments column.
+- ``"state-action"``: ``E log N(u_k; G_k z̄_k, Σ_k)`` with the action moments of
+  :func:`~emgps_casadi.em.closed_form.action_moments`; it has a closed-form maximiser, which
+  the tests use as a cross-check.
+
+Safeguards (SPEC §5 [fill]): bounds ``U_k[i, i] ≥ chol_floor`` and, optionally, an
+inverse-Wishart prior ``-(a/2)(log det Σ_k + s·tr Σ_k⁻¹)`` (mode ``s·I``), which keeps EM
+monotone in the log posterior. The constraint row ``g_k = tr Σ_k = ‖U_k‖²_F`` is always present
+and bounded only for the trace-constrained update (SPEC §7 alternative).
+"""
+
+from __future__ import annotations
+
+import time
+from functools import lru_cache
+from typing import NamedTuple
+
+import casadi as ca
+import numpy as np
+import scipy.linalg as sla
+
+from ..controllers import LinearGaussianController, theta_step_layout
+from ..inference import Moments, TVLGModel, pack_model, pack_moments, symbolic_inference
+from .closed_form import ActionMoments
+
+LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+class MStepResult(NamedTuple):
+    """The M-step's solution and IPOPT's statistics."""
+
+    controller: LinearGaussianController
+    objective: float
+    """The maximised auxiliary function (plus log prior) at the solution."""
+    status: str
+    success: bool
+    iterations: int
+    seconds: float
+
+
+def _chol_sx(theta_k, nx: int, nu: int):
+    lay = theta_step_layout(nx, nu)
+    c = theta_k[lay.chol]
+    U = ca.SX.zeros(nu, nu)
+    for j, (r, s) in enumerate(zip(lay.triu_rows, lay.triu_cols)):
+        U[int(r), int(s)] = c[j]
+    return U
+
+
+def _gain_sx(theta_k, nx: int, nu: int):
+    lay = theta_step_layout(nx, nu)
+    F = ca.reshape(theta_k[lay.F], nu, nx)  # vec F is column-major, as casadi's reshape
+    return ca.horzcat(F, theta_k[lay.e])
+
+
+def _log_iw_prior_sx(U, nu: int, dof: float, scale: float):
+    """``-(a/2)(log det Σ + s tr Σ⁻¹)`` with ``Σ = UᵀU``; its maximiser is ``Σ = s I``."""
+    logdet = 2.0 * ca.sum1(ca.log(ca.diag(U)))
+    Uinv = ca.solve(U, ca.SX.eye(nu))  # upper-triangular solve, small and exact in SX
+    tr_inv = ca.sumsqr(Uinv)  # tr Σ⁻¹ = ‖U⁻¹‖²_F
+    return -0.5 * dof * (logdet + scale * tr_inv)
+
+
+def _state_action_q_sx(theta_k, par, nx: int, nu: int):
+    n1 = nx + 1
+    Euu = ca.reshape(par[: nu * nu], nu, nu)
+    Euz = ca.reshape(par[nu * nu : nu * nu + nu * n1], nu, n1)
+    o = nu * nu + nu * n1
+    S = ca.reshape(par[o : o + n1 * n1], n1, n1)
+    N = par[o + n1 * n1]
+    G = _gain_sx(theta_k, nx, nu)
+    U = _chol_sx(theta_k, nx, nu)
+    W = Euu - G @ Euz.T - Euz @ G.T + G @ S @ G.T
+    Uinv = ca.solve(U, ca.SX.eye(nu))
+    logdet = 2.0 * ca.sum1(ca.log(ca.diag(U)))
+    tr = ca.trace(Uinv.T @ W @ Uinv)  # tr(Σ⁻¹ W), Σ⁻¹ = U⁻¹U⁻ᵀ
+    return -0.5 * (N * (nu * LOG_2PI + logdet) + tr)
+
+
+def pack_action_moments(am: ActionMoments) -> np.ndarray:
+    """Return the u-latent kernel's parameter columns [nu² + nu(nx+1) + (nx+1)² + 1, K]."""
+    K = am.Euu.shape[0]
+    cols = [
+        np.stack([a.reshape(-1, order="F") for a in am.Euu]),
+        np.stack([a.reshape(-1, order="F") for a in am.Euz]),
+        np.stack([a.reshape(-1, order="F") for a in am.S]),
+        np.full((K, 1), float(am.N)),
+    ]
+    return np.concatenate(cols, axis=1).T
+
+
+class MStepSolver:
+    """One IPOPT NLP over ``θ = col(θ_1..θ_K)`` for a problem shape; built once, solved many times."""
+
+    def __init__(self, K: int, nx: int, nu: int, ny: int, latent: str, iw_dof: float, iw_scale: float,
+                 tol: float, max_iter: int):
+        self.K, self.nx, self.nu, self.ny, self.latent = K, nx, nu, ny, latent
+        lay = theta_step_layout(nx, nu)
+        self.layout = lay
+        p = lay.size
+        th = ca.SX.sym("theta_k", p)
+        if latent == "state":
+            sym = symbolic_inference(K, nx, nu, ny)
+            n_model, n_mom = sym.model_layout.size, sym.moments_layout.size
+            par = ca.SX.sym("params_k", n_model + n_mom)
+            q = sym.q_step(th, par[:n_model], par[n_model:])
+        elif latent == "state-action":
+            n1 = nx + 1
+            par = ca.SX.sym("params_k", nu * nu + nu * n1 + n1 * n1 + 1)
+            q = _state_action_q_sx(th, par, nx, nu)
+        else:
+            raise ValueError(f"latent: unknown value {latent!r} (choose from state, state-action)")
+        U = _chol_sx(th, nx, nu)
+        prior = _log_iw_prior_sx(U, nu, iw_dof, iw_scale) if iw_dof > 0 else ca.SX(0.0)
+        kernel = ca.Function("q_k", [th, par], [q + prior, prior, ca.sumsqr(U)], {"cse": True})
+        # Per-step Hessians: the auxiliary function separates over k, so its Hessian is the
+        # block diagonal of these (cheap to build, unlike a Hessian of the expanded NLP).
+        H_k, _ = ca.hessian(q + prior, th)
+        Hp_k, _ = ca.hessian(prior, th)
+        self._kernel = kernel.map(K)
+        self._kernel_hess = ca.Function("q_k_hess", [th, par], [H_k, Hp_k], {"cse": True}).map(K)
+        self.n_params = par.numel()
+
+        theta = ca.MX.sym("theta", K * p)
+        params = ca.MX.sym("params", self.n_params * K)
+        q_all, _, tr_all = self._kernel(ca.reshape(theta, p, K), ca.reshape(params, self.n_params, K))
+        nlp = {"x": theta, "p": params, "f": -ca.sum2(q_all), "g": tr_all.T}
+        opts = {
+            "expand": True,
+            "print_time": False,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.tol": tol,
+            "ipopt.max_iter": max_iter,
+            "ipopt.hessian_approximation": "exact",
+        }
+        t0 = time.perf_counter()
+        self.solver = ca.nlpsol("mstep", "ipopt", nlp, opts)
+        self.build_seconds = time.perf_counter() - t0
+        # bounds: the Cholesky diagonal is floored; off-diagonals and gains are free
+        self._diag = (np.arange(K)[:, None] * p + lay.diag_positions[None, :]).reshape(-1)
+        self._chol = (np.arange(K)[:, None] * p + np.arange(lay.chol.start, lay.chol.stop)[None, :]).reshape(-1)
+
+    @property
+    def sigma_index(self) -> np.ndarray:
+        """Positions of the ``vech U_k`` entries in ``θ``, time-major (``σ = col_k vech U_k``)."""
+        return self._chol
+
+    def params(self, model: TVLGModel | None = None, moments: Moments | None = None, action_moments=None) -> np.ndarray:
+        """Return the flat parameter vector of the NLP for this kernel."""
+        if self.latent == "state":
+            cols = np.vstack([pack_model(model), pack_moments(moments)])
+        else:
+            cols = pack_action_moments(action_moments)
+        return cols.reshape(-1, order="F")
+
+    def solve(self, theta0: np.ndarray, params: np.ndarray, chol_floor: float, fix_covariance: bool = False,
+              trace_bound: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+        """Return ``(θ*, stats)`` maximising the auxiliary function from ``θ0``.
+
+        ``fix_covariance`` holds every ``vech U_k`` at ``θ0`` (the ECM step); ``trace_bound``
+        [K] imposes ``tr Σ_k ≤ trace_bound[k]``.
+        """
+        n = theta0.size
+        lbx = np.full(n, -np.inf)
+        ubx = np.full(n, np.inf)
+        lbx[self._diag] = chol_floor
+        x0 = theta0.copy()
+        x0[self._diag] = np.maximum(x0[self._diag], chol_floor)
+        if fix_covariance:
+            lbx[self._chol] = ubx[self._chol] = theta0[self._chol]
+        ubg = np.full(self.K, np.inf) if trace_bound is None else np.asarray(trace_bound, float)
+        t0 = time.perf_counter()
+        sol = self.solver(x0=x0, p=params, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=ubg)
+        seconds = time.perf_counter() - t0
+        st = self.solver.stats()
+        stats = {
+            "status": st["return_status"],
+            "success": bool(st["success"]),
+            "iterations": int(st["iter_count"]),
+            "seconds": seconds,
+            "objective": -float(sol["f"]),
+        }
+        return np.asarray(sol["x"]).reshape(-1), stats
+
+    def _steps(self, theta, params):
+        p = self.layout.size
+        P = np.zeros((self.n_params, self.K)) if params is None else np.reshape(params, (self.n_params, self.K), order="F")
+        return np.reshape(theta, (p, self.K), order="F"), P
+
+    def _block_hessians(self, theta, params):
+        H, Hp = self._kernel_hess(*self._steps(theta, params))
+        p = self.layout.size
+        split = lambda M: np.asarray(M).reshape(p, self.K, p).transpose(1, 0, 2)  # noqa: E731
+        return split(H), split(Hp)
+
+    def hessian(self, theta: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """Return the dense exact Hessian ``∇²_θ`` of the auxiliary function (plus log prior)."""
+        return sla.block_diag(*self._block_hessians(theta, params)[0])
+
+    def objective(self, theta: np.ndarray, params: np.ndarray) -> float:
+        """Return the auxiliary function (plus log prior) at ``θ``."""
+        return float(np.sum(np.asarray(self._kernel(*self._steps(theta, params))[0])))
+
+    def log_prior(self, theta: np.ndarray) -> float:
+        """Return the inverse-Wishart log prior of ``θ``'s covariances (0 without a prior)."""
+        return float(np.sum(np.asarray(self._kernel(*self._steps(theta, None))[1])))
+
+    def prior_hessian(self, theta: np.ndarray) -> np.ndarray:
+        """Return the dense Hessian of the log prior (zeros without a prior)."""
+        return sla.block_diag(*self._block_hessians(theta, None)[1])
+
+
+@lru_cache(maxsize=32)
+def _cached_solver(K, nx, nu, ny, latent, iw_dof, iw_scale, tol, max_iter) -> MStepSolver:
+    return MStepSolver(K, nx, nu, ny, latent, iw_dof, iw_scale, tol, max_iter)
+
+
+def mstep_solver(K: int, nx: int, nu: int, ny: int, latent: str = "state", iw_dof: float = 0.0,
+                 iw_scale: float = 0.1, tol: float = 1e-10, max_iter: int = 200) -> MStepSolver:
+    """Return the cached :class:`MStepSolver` of a problem shape and its options."""
+    return _cached_solver(int(K), int(nx), int(nu), int(ny), str(latent), float(iw_dof), float(iw_scale),
+                          float(tol), int(max_iter))

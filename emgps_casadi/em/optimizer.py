@@ -1,0 +1,260 @@
+"""EM trajectory optimisation of local controllers (Problem I, SPEC §5–7).
+
+One EM iteration on a fitted model: the closed loop under ``θ^i`` (SPEC §3), the Kalman
+smoother on the observation problem of the chosen mode (SPEC §4, §6), the IPOPT M-step with
+the exact Hessian (SPEC §5), and the covariance update (SPEC §7). :meth:`EMTrajectoryOptimizer.fit`
+iterates on a fixed model; :meth:`EMTrajectoryOptimizer.run` is the real loop, which re-samples
+the system and refits the dynamics every iteration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..controllers import LinearGaussianController
+from ..costs import QuadraticCost
+from ..inference import closed_loop, expected_moments, kalman_filter, kalman_smoother, symbolic_inference
+from .closed_form import action_moments
+from .cost_to_go import predicted_cost_to_go
+from .information import information_update
+from .mstep import mstep_solver
+from .observations import ObservationProblem, make_observations, resample
+from .settings import EMSettings
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EMIteration:
+    """What one EM iteration did (one entry of the history)."""
+
+    iteration: int
+    loglik: float
+    """``L_{θ^i}(Y)`` (plus the log prior of θ, if any) before the iteration."""
+    loglik_new: float
+    """``L_{θ^{i+1}}(Y)`` on the same ``Y``; EM guarantees ``loglik_new ≥ loglik``."""
+    aux_before: float
+    """``𝓛(θ^i, θ^i)``."""
+    aux_after: float
+    """``𝓛(θ^{i+1}_M, θ^i)`` at the M-step's solution."""
+    predicted_cost: float
+    """Predicted cost-to-go of ``θ^{i+1}`` under the model (closed form)."""
+    trace_sum_before: float
+    """``Σ_k tr Σ_k^i``."""
+    trace_sum: float
+    """``Σ_k tr Σ_k^{i+1}``."""
+    covariance_update: str
+    accepted: bool | None = None
+    """Whether the information update was taken (``None`` for other updates)."""
+    step: float | None = None
+    """Fraction of the information update kept after backtracking (1 = all of it)."""
+    info_eigenvalues: list | None = None
+    """Eigenvalues (real parts) of the raw ``𝓘_Σ``."""
+    solver: dict = field(default_factory=dict)
+    """IPOPT's status, iteration count and time of the M-step."""
+    seconds: dict = field(default_factory=dict)
+    """Wall time of the E-step, M-step and covariance update."""
+
+
+class EMHistory(list):
+    """A list of :class:`EMIteration` with column access: ``history.column("loglik")``."""
+
+    def column(self, name: str) -> np.ndarray:
+        return np.array([getattr(it, name) for it in self])
+
+    def to_dicts(self) -> list[dict]:
+        return [dataclasses.asdict(it) for it in self]
+
+
+def _loglik(problem: ObservationProblem, controller, m1, P1) -> float:
+    return float(np.sum(kalman_filter(closed_loop(problem.model, controller), problem.y, m1, P1).loglik))
+
+
+class EMTrajectoryOptimizer:
+    """Optimises linear-Gaussian controllers by EM on a fitted model (SPEC §5–7).
+
+    Parameters
+    ----------
+    cost : QuadraticCost
+        The task's cost (the ``quadratic`` mode and the predicted cost-to-go use it).
+    settings : EMSettings, optional
+    cost_channel : "linear" | "exp"
+        The transform of the cost the model's output row carries (what the dynamics fit used).
+    measurement_noise : float
+        ϖ of the measured states the controller acts on; only the predicted cost-to-go uses it.
+    """
+
+    def __init__(self, cost: QuadraticCost, settings: EMSettings | None = None, cost_channel: str = "linear",
+                 measurement_noise: float = 0.0):
+        self.cost = cost
+        self.settings = EMSettings() if settings is None else settings
+        self.cost_channel = cost_channel
+        self.measurement_noise = float(measurement_noise)
+
+    # -- one fixed model ---------------------------------------------------------------------
+    def problem(self, model, y=None) -> ObservationProblem:
+        """Return the observation problem of the configured mode on ``model`` (SPEC §6)."""
+        s = self.settings
+        return make_observations(s.mode, model, self.cost, y, self.cost_channel, s.temperature)
+
+    def fit(self, model, controller0: LinearGaussianController, y=None, m1=None, P1=None, iterations: int = 10,
+            rng: np.random.Generator | None = None):
+        """Return ``(controller, history)`` after ``iterations`` EM iterations on a fixed ``model``.
+
+        Parameters
+        ----------
+        model : TVLGModel with the cost channel as output (``ny = 1``)
+        controller0 : the initial ``θ^0``; its Cholesky diagonal is raised to ``chol_floor``
+        y : [N, K, 1] the rollouts' cost channel (needed by ``mode="data"``)
+        m1, P1 : initial-state mean and covariance (default: the model's)
+        iterations : EM iterations
+        rng : generator of the ``simulated`` mode (default: seeded by ``settings.seed``)
+        """
+        if (controller0.K, controller0.nx, controller0.nu) != (model.K, model.nx, model.nu):
+            raise ValueError(
+                f"controller0 (K, nx, nu) = {(controller0.K, controller0.nx, controller0.nu)} does not match "
+                f"the model's {(model.K, model.nx, model.nu)}"
+            )
+        m1 = np.asarray(model.x1_mean if m1 is None else m1, dtype=float)
+        P1 = np.asarray(model.x1_cov if P1 is None else P1, dtype=float)
+        rng = np.random.default_rng(self.settings.seed) if rng is None else rng
+        problem = self.problem(model, y)
+        controller = self._floored(controller0)
+        history = EMHistory()
+        for i in range(iterations):
+            if problem.resample:
+                problem = resample(problem, controller, rng, m1, P1)
+            controller, record = self.iterate(problem, controller, m1, P1, model)
+            record.iteration = i
+            history.append(record)
+        return controller, history
+
+    def _floored(self, controller: LinearGaussianController) -> LinearGaussianController:
+        chol = controller.chol.copy()
+        idx = np.arange(controller.nu)
+        chol[:, idx, idx] = np.maximum(chol[:, idx, idx], self.settings.chol_floor)
+        return controller.with_params(chol=chol)
+
+    def iterate(self, problem: ObservationProblem, controller: LinearGaussianController, m1, P1, model=None):
+        """Return ``(θ^{i+1}, record)`` of one EM iteration on ``problem`` from ``θ^i = controller``."""
+        s = self.settings
+        pm, Y = problem.model, problem.y
+        K, nx, nu, ny = pm.K, pm.nx, pm.nu, pm.ny
+        solver = mstep_solver(K, nx, nu, ny, s.latent, s.iw_prior_dof, s.iw_prior_scale, s.ipopt_tol, s.ipopt_max_iter)
+        theta_i = controller.to_theta()
+        sig_idx = solver.sigma_index
+
+        t0 = time.perf_counter()
+        sm = kalman_smoother(closed_loop(pm, controller), Y, m1, P1)
+        moments = expected_moments(sm, Y)
+        if s.latent == "state":
+            params = solver.params(pm, moments)
+        else:
+            params = solver.params(action_moments=action_moments(pm, controller, moments))
+        L0 = float(np.sum(sm.loglik)) + solver.log_prior(theta_i)
+        t_e = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        aux0 = solver.objective(theta_i, params)
+        tr_i = np.sum(controller.chol**2, axis=(1, 2))
+        bound = tr_i if s.covariance_update == "trace-constrained" else None
+        theta_m, stats = solver.solve(theta_i, params, s.chol_floor, trace_bound=bound)
+        if not np.isfinite(stats["objective"]) or stats["objective"] < aux0:
+            # EM's guarantee needs 𝓛(θ^{i+1}) ≥ 𝓛(θ^i); never take a step that lowers it.
+            log.warning("M-step did not improve the auxiliary function (%s); keeping θ^i", stats["status"])
+            theta_m, stats["objective"] = theta_i.copy(), aux0
+        t_m = time.perf_counter() - t0
+
+        def L(theta):
+            c = LinearGaussianController.from_theta(theta, K, nx, nu)
+            return _loglik(problem, c, m1, P1) + solver.log_prior(theta)
+
+        t0 = time.perf_counter()
+        accepted = step = eig = None
+        theta_new = theta_m
+        if s.covariance_update == "information":
+            theta_new, accepted, step, eig = self._information_step(problem, solver, params, theta_i, theta_m, L0, L, m1, P1)
+        t_c = time.perf_counter() - t0
+
+        new = LinearGaussianController.from_theta(theta_new, K, nx, nu)
+        L1 = L(theta_new)
+        pred_model = model if model is not None else pm
+        record = EMIteration(
+            iteration=0,
+            loglik=L0,
+            loglik_new=L1,
+            aux_before=aux0,
+            aux_after=float(stats["objective"]),
+            predicted_cost=predicted_cost_to_go(pred_model, new, self.cost, m1, P1, self.measurement_noise),
+            trace_sum_before=float(tr_i.sum()),
+            trace_sum=float(np.sum(new.chol**2)),
+            covariance_update=s.covariance_update,
+            accepted=accepted,
+            step=step,
+            info_eigenvalues=None if eig is None else [float(v) for v in eig],
+            solver={k: stats[k] for k in ("status", "success", "iterations", "seconds")},
+            seconds={"estep": t_e, "mstep": t_m, "covariance": t_c},
+        )
+        return new, record
+
+    def _information_step(self, problem, solver, params, theta_i, theta_m, L0, L, m1, P1):
+        """Apply ``σ ← clip(𝓘_Σ) σ^i`` on top of the M-step, with the SPEC §7 safeguards.
+
+        The candidate is accepted if its likelihood does not fall. Otherwise it is blended
+        towards the trace-constrained M-step (``tr Σ_k ≤ tr Σ_k^i``, monotone by construction);
+        both ends have ``‖σ‖ ≤ ‖σ^i‖``, so every blend keeps Theorem VI.4's ``Σ tr Σ`` non-increasing.
+        """
+        s = self.settings
+        pm, Y = problem.model, problem.y
+        K, nx, nu, ny = pm.K, pm.nx, pm.nu, pm.ny
+        sig_idx = solver.sigma_index
+        sym = symbolic_inference(K, nx, nu, ny, N=Y.shape[0])
+        H_aux = solver.hessian(theta_m, params)
+        H_obs = np.asarray(sym.loglik_hess_cov(*sym.inputs(theta_i, pm, Y, m1, P1)))
+        H_obs = H_obs + solver.prior_hessian(theta_i)[:, sig_idx]
+        upd = information_update(H_aux, H_obs, sig_idx, theta_i[sig_idx])
+        cand = theta_m.copy()
+        cand[sig_idx] = upd.sigma
+        diag = np.arange(K)[:, None] * solver.layout.size + solver.layout.diag_positions[None, :]
+
+        def admissible(theta):
+            return np.all(theta[diag] >= s.chol_floor * (1 - 1e-12)) and L(theta) >= L0
+
+        if admissible(cand):
+            return cand, True, 1.0, upd.raw_eigenvalues
+        tr_i = np.sum(LinearGaussianController.from_theta(theta_i, K, nx, nu).chol ** 2, axis=(1, 2))
+        theta_tc, st = solver.solve(theta_i, params, s.chol_floor, trace_bound=tr_i)
+        if not np.isfinite(st["objective"]) or st["objective"] < solver.objective(theta_i, params):
+            theta_tc = theta_i
+        alpha = 1.0
+        for _ in range(s.backtracking_steps):
+            alpha *= 0.5
+            blend = alpha * cand + (1 - alpha) * theta_tc
+            if admissible(blend):
+                return blend, False, alpha, upd.raw_eigenvalues
+        return theta_tc, False, 0.0, upd.raw_eigenvalues
+
+    # -- the real loop -------------------------------------------------------------------------
+    def run(self, env, task, controller0, iterations: int = 9, dynamics_settings=None, conditions=None,
+            out_dir=None, progress: bool = False):
+        """Return ``(controllers, records)`` of the real loop on ``env`` (see :func:`~.loop.run_em_loop`).
+
+        ``env`` is the true system; with ``env=None`` a :class:`~emgps_casadi.envs.PointMass` of
+        ``task`` is made (``task`` may be ``None`` when ``env`` is given).
+        """
+        from .loop import run_em_loop
+
+        if env is None:
+            from ..envs import PointMass
+
+            env = PointMass(task)
+        elif task is not None and task != env.unwrapped.task:
+            raise ValueError("task differs from env's task; pass env=None to build the system from task")
+        return run_em_loop(self, env, controller0, iterations, dynamics_settings, conditions, out_dir, progress)

@@ -1,0 +1,225 @@
+"""EM trajectory optimisation on fixed models (SPEC §5–7): monotonicity, closed forms, Hessians."""
+
+import numpy as np
+import pytest
+
+from emgps_casadi.controllers import LinearGaussianController
+from emgps_casadi.costs import QuadraticCost
+from emgps_casadi.em import EMSettings, EMTrajectoryOptimizer, ecm_gains, mstep_solver, predicted_cost_to_go
+from emgps_casadi.em.closed_form import action_moments, state_action_mstep
+from emgps_casadi.em.information import clip_unit_interval, information_sigma_block
+from emgps_casadi.em.observations import factor_weight, make_observations, sample_lgssm
+from emgps_casadi.inference import (
+    TVLGModel,
+    closed_loop,
+    expected_loglik,
+    expected_moments,
+    kalman_smoother,
+    symbolic_inference,
+)
+
+K, NX, NU, NY = 4, 3, 2, 1
+
+
+def random_model(rng, K=K, nx=NX, nu=NU, ny=NY, noise=0.1):
+    n = nx + ny
+    M = rng.normal(size=(K, n, n))
+    Sigma_P = noise * (M @ M.transpose(0, 2, 1) / n + np.eye(n))
+    return TVLGModel(
+        Ad=np.eye(nx) + 0.2 * rng.normal(size=(K, nx, nx)),
+        Bd=rng.normal(size=(K, nx, nu)),
+        Ay=rng.normal(size=(K, ny, nx)),
+        By=rng.normal(size=(K, ny, nu)),
+        cd=rng.normal(size=(K, nx)),
+        cy=rng.normal(size=(K, ny)),
+        Sigma_P=Sigma_P,
+        x1_mean=rng.normal(size=nx),
+        x1_cov=0.3 * np.eye(nx),
+    )
+
+
+def random_controller(rng, K=K, nx=NX, nu=NU, variance=0.5):
+    return LinearGaussianController.constant(K, nx, nu, variance=variance).with_params(
+        F=0.3 * rng.normal(size=(K, nu, nx)), e=rng.normal(size=(K, nu))
+    )
+
+
+def small_cost(nx=NX, nu=NU):
+    return QuadraticCost(np.diag([1.0, 0.5, 0.0][:nx]), 0.1 * np.eye(nu), np.ones(nx), np.zeros(nu))
+
+
+@pytest.fixture(scope="module")
+def problem():
+    rng = np.random.default_rng(0)
+    model = random_model(rng)
+    ctl = random_controller(rng)
+    y = sample_lgssm(closed_loop(model, random_controller(rng)), model.x1_mean, model.x1_cov, rng, n=6)
+    return model, ctl, y
+
+
+@pytest.mark.parametrize("mode", ["quadratic", "target", "data", "simulated"])
+@pytest.mark.parametrize("update", ["information", "mstep", "trace-constrained"])
+def test_loglik_never_decreases_on_a_fixed_model(problem, mode, update):
+    model, ctl, y = problem
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings(mode=mode, covariance_update=update))
+    _, hist = opt.fit(model, ctl, y=y, iterations=20)
+    L0, L1 = hist.column("loglik"), hist.column("loglik_new")
+    tol = 1e-9 * np.maximum(1.0, np.abs(L0))
+    assert np.all(L1 >= L0 - tol), f"likelihood fell: {np.min(L1 - L0)}"
+    if mode != "simulated":  # the same Y every iteration: the chain itself is monotone
+        np.testing.assert_allclose(L0[1:], L1[:-1], rtol=1e-10, atol=1e-9)
+    assert np.all(hist.column("aux_after") >= hist.column("aux_before") - 1e-9 * np.abs(hist.column("aux_before")))
+    if update in ("information", "trace-constrained"):
+        # Theorem VI.4 (reconstructed): Σ_k tr Σ_k never grows
+        assert np.all(hist.column("trace_sum") <= hist.column("trace_sum_before") * (1 + 1e-9) + 1e-12)
+
+
+def test_monotone_with_inverse_wishart_prior(problem):
+    model, ctl, y = problem
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings(mode="data", iw_prior_dof=3.0, iw_prior_scale=0.2))
+    _, hist = opt.fit(model, ctl, y=y, iterations=15)
+    assert np.all(hist.column("loglik_new") >= hist.column("loglik") - 1e-9 * np.abs(hist.column("loglik")))
+
+
+@pytest.mark.parametrize("mode", ["data", "quadratic"])
+def test_ipopt_with_fixed_covariance_equals_weighted_least_squares(problem, mode):
+    model, ctl, y = problem
+    prob = make_observations(mode, model, small_cost(), y)
+    sm = kalman_smoother(closed_loop(prob.model, ctl), prob.y, model.x1_mean, model.x1_cov)
+    mom = expected_moments(sm, prob.y)
+    solver = mstep_solver(K, NX, NU, prob.model.ny)
+    theta, stats = solver.solve(ctl.to_theta(), solver.params(prob.model, mom), chol_floor=1e-3, fix_covariance=True)
+    assert stats["success"]
+    ref = ecm_gains(prob.model, ctl, mom).to_theta()
+    np.testing.assert_allclose(theta, ref, rtol=0, atol=1e-8)
+
+
+def test_state_action_ipopt_equals_closed_form(problem):
+    model, ctl, y = problem
+    sm = kalman_smoother(closed_loop(model, ctl), y, model.x1_mean, model.x1_cov)
+    mom = expected_moments(sm, y)
+    solver = mstep_solver(K, NX, NU, NY, latent="state-action")
+    params = solver.params(action_moments=action_moments(model, ctl, mom))
+    theta, stats = solver.solve(ctl.to_theta(), params, chol_floor=1e-6)
+    assert stats["success"]
+    np.testing.assert_allclose(theta, state_action_mstep(model, ctl, mom).to_theta(), rtol=0, atol=1e-8)
+
+
+def test_ipopt_hessian_equals_finite_differences_of_the_auxiliary(problem):
+    model, ctl, y = problem
+    sm = kalman_smoother(closed_loop(model, ctl), y, model.x1_mean, model.x1_cov)
+    mom = expected_moments(sm, y)
+    solver = mstep_solver(K, NX, NU, NY)
+    params = solver.params(model, mom)
+    rng = np.random.default_rng(5)
+    theta = ctl.to_theta() + 0.05 * rng.normal(size=ctl.to_theta().size)
+    # the Hessian of the Lagrangian IPOPT evaluates (objective -𝓛, weight 1, no active constraint)
+    hess_l = solver.solver.get_function("nlp_hess_l")
+    H_ipopt = -np.asarray(hess_l(theta, params, 1.0, np.zeros(K)))
+    H_ipopt = np.triu(H_ipopt) + np.triu(H_ipopt, 1).T
+
+    def aux(th):  # the NumPy twin of 𝓛, independent of the CasADi graph
+        return expected_loglik(model, LinearGaussianController.from_theta(th, K, NX, NU), mom)
+
+    n, h = theta.size, 1e-4
+    H_fd = np.empty((n, n))
+    E = np.eye(n) * h
+    for i in range(n):
+        for j in range(i, n):
+            H_fd[i, j] = H_fd[j, i] = (
+                aux(theta + E[i] + E[j]) - aux(theta + E[i] - E[j]) - aux(theta - E[i] + E[j]) + aux(theta - E[i] - E[j])
+            ) / (4 * h * h)
+    scale = np.abs(H_fd).max()
+    np.testing.assert_allclose(H_ipopt, H_fd, rtol=0, atol=1e-5 * scale)
+    np.testing.assert_allclose(solver.hessian(theta, params), H_fd, rtol=0, atol=1e-5 * scale)
+
+
+def test_information_matrix_in_unit_interval_at_a_converged_point():
+    """At a stationary point of EM the eigenvalues of 𝓘 = I - I_com⁻¹ I_obs lie in [0, 1] (SPEC §7)."""
+    rng = np.random.default_rng(2)
+    k, nx, nu, ny = 2, 2, 1, 2
+    model = random_model(rng, K=k, nx=nx, nu=nu, ny=ny, noise=0.2)
+    truth = random_controller(rng, K=k, nx=nx, nu=nu, variance=0.8)
+    y = sample_lgssm(closed_loop(model, truth), model.x1_mean, model.x1_cov, rng, n=200)
+    opt = EMTrajectoryOptimizer(small_cost(nx, nu), EMSettings(mode="data", covariance_update="mstep", chol_floor=1e-3))
+    theta_star, hist = opt.fit(model, random_controller(rng, K=k, nx=nx, nu=nu), y=y, iterations=150)
+    assert hist[-1].loglik_new - hist[-1].loglik < 1e-8  # converged
+    sm = kalman_smoother(closed_loop(model, theta_star), y, model.x1_mean, model.x1_cov)
+    solver = mstep_solver(k, nx, nu, ny)
+    params = solver.params(model, expected_moments(sm, y))
+    th = theta_star.to_theta()
+    sym = symbolic_inference(k, nx, nu, ny, N=y.shape[0])
+    H_obs_cols = np.asarray(sym.loglik_hess_cov(*sym.inputs(th, model, y)))
+    I_sigma = information_sigma_block(solver.hessian(th, params), H_obs_cols, solver.sigma_index)
+    eig = np.linalg.eigvals(I_sigma)
+    assert np.abs(eig.imag).max() < 1e-8
+    assert eig.real.min() > -1e-6 and eig.real.max() < 1 + 1e-6, eig
+
+
+def test_clip_unit_interval():
+    rng = np.random.default_rng(3)
+    M = rng.normal(size=(5, 5)) * 3
+    C = clip_unit_interval(M)
+    w = np.linalg.eigvalsh(C)
+    np.testing.assert_allclose(C, C.T)
+    assert w.min() >= -1e-12 and w.max() <= 1 + 1e-12
+
+
+def test_predicted_cost_to_go_matches_monte_carlo():
+    rng = np.random.default_rng(4)
+    model = random_model(rng, noise=0.05)
+    ctl = random_controller(rng, variance=0.3)
+    cost = small_cost()
+    V = predicted_cost_to_go(model, ctl, cost, measurement_noise=0.2)
+    n = 200_000
+    x = model.x1_mean + rng.normal(size=(n, NX)) @ np.linalg.cholesky(model.x1_cov).T
+    total = np.zeros(n)
+    for k in range(K):
+        x_meas = x + np.sqrt(0.2) * rng.normal(size=x.shape)
+        u = x_meas @ ctl.F[k].T + ctl.e[k] + rng.normal(size=(n, NU)) @ ctl.chol[k]
+        total += cost.Y(x, u)
+        w = rng.multivariate_normal(np.zeros(NX), model.Sigma_P[k, :NX, :NX], size=n)
+        x = x @ model.Ad[k].T + u @ model.Bd[k].T + model.cd[k] + w
+    assert V == pytest.approx(total.mean(), rel=5e-3)
+
+
+def test_quadratic_pseudo_observations_carry_the_cost():
+    """log N(y*; [Lx x; Lu u], I/(2t)) differs from -t·Y(x, u) by a constant (soc-em-math-notes G2)."""
+    rng = np.random.default_rng(6)
+    cost = QuadraticCost(np.diag([1.0, 1.0, 0.0, 0.0]), 5e-5 * np.eye(2), [5.0, 20.0, 0.0, 0.0], [0.0, 0.0])
+    t = 3.0
+    Lx, Lu = factor_weight(cost.Qx), factor_weight(cost.Qu)
+    assert Lx.shape == (2, 4)
+    ystar = np.concatenate([Lx @ cost.x_target, Lu @ cost.u_target])
+    vals = []
+    for _ in range(5):
+        x, u = rng.normal(size=4) * 5, rng.normal(size=2) * 5
+        r = ystar - np.concatenate([Lx @ x, Lu @ u])
+        vals.append(-t * r @ r + t * cost.Y(x, u))
+    np.testing.assert_allclose(vals, 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(mode="targets"), "mode: unknown value"),
+        (dict(covariance_update="fisher"), "covariance_update: unknown value"),
+        (dict(latent="action"), "latent: unknown value"),
+        (dict(chol_floor=0.0), "chol_floor: must be a positive number"),
+        (dict(inner_iterations=0), "inner_iterations: must be an integer"),
+    ],
+)
+def test_settings_errors(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        EMSettings(**kwargs)
+    with pytest.raises(ValueError, match="unknown EM setting"):
+        EMSettings().replace(bogus=1)
+
+
+def test_data_mode_needs_data(problem):
+    model, ctl, _ = problem
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings(mode="data"))
+    with pytest.raises(ValueError, match="needs the rollouts' cost channel"):
+        opt.fit(model, ctl, iterations=1)
+    with pytest.raises(ValueError, match="NaN or infinite value in sequence 0 at step 1"):
+        opt.fit(model, ctl, y=np.array([[[0.0], [np.nan], [0.0], [0.0]]]), iterations=1)
