@@ -17,25 +17,10 @@ from emgps_casadi.inference import (
     kalman_smoother,
     symbolic_inference,
 )
+from random_problems import rand_model
 
 K, NX, NU, NY = 4, 3, 2, 1
 
-
-def random_model(rng, K=K, nx=NX, nu=NU, ny=NY, noise=0.1):
-    n = nx + ny
-    M = rng.normal(size=(K, n, n))
-    Sigma_P = noise * (M @ M.transpose(0, 2, 1) / n + np.eye(n))
-    return TVLGModel(
-        Ad=np.eye(nx) + 0.2 * rng.normal(size=(K, nx, nx)),
-        Bd=rng.normal(size=(K, nx, nu)),
-        Ay=rng.normal(size=(K, ny, nx)),
-        By=rng.normal(size=(K, ny, nu)),
-        cd=rng.normal(size=(K, nx)),
-        cy=rng.normal(size=(K, ny)),
-        Sigma_P=Sigma_P,
-        x1_mean=rng.normal(size=nx),
-        x1_cov=0.3 * np.eye(nx),
-    )
 
 
 def random_controller(rng, K=K, nx=NX, nu=NU, variance=0.5):
@@ -51,7 +36,7 @@ def small_cost(nx=NX, nu=NU):
 @pytest.fixture(scope="module")
 def problem():
     rng = np.random.default_rng(0)
-    model = random_model(rng)
+    model = rand_model(rng, K, NX, NU, NY)
     ctl = random_controller(rng)
     y = sample_lgssm(closed_loop(model, random_controller(rng)), model.x1_mean, model.x1_cov, rng, n=6)
     return model, ctl, y
@@ -137,12 +122,12 @@ def test_ipopt_hessian_equals_finite_differences_of_the_auxiliary(problem):
 def test_information_matrix_in_unit_interval_at_a_converged_point():
     """At a stationary point of EM the eigenvalues of 𝓘 = I - I_com⁻¹ I_obs lie in [0, 1] (SPEC §7)."""
     rng = np.random.default_rng(2)
-    k, nx, nu, ny = 2, 2, 1, 2
-    model = random_model(rng, K=k, nx=nx, nu=nu, ny=ny, noise=0.2)
+    k, nx, nu, ny = 2, 2, 1, 3  # three output channels: identifiable, so EM converges
+    model = rand_model(rng, k, nx, nu, ny, noise=1.0)
     truth = random_controller(rng, K=k, nx=nx, nu=nu, variance=0.8)
     y = sample_lgssm(closed_loop(model, truth), model.x1_mean, model.x1_cov, rng, n=200)
     opt = EMTrajectoryOptimizer(small_cost(nx, nu), EMSettings(mode="data", covariance_update="mstep", chol_floor=1e-3))
-    theta_star, hist = opt.fit(model, random_controller(rng, K=k, nx=nx, nu=nu), y=y, iterations=150)
+    theta_star, hist = opt.fit(model, random_controller(rng, K=k, nx=nx, nu=nu), y=y, iterations=300)
     assert hist[-1].loglik_new - hist[-1].loglik < 1e-8  # converged
     sm = kalman_smoother(closed_loop(model, theta_star), y, model.x1_mean, model.x1_cov)
     solver = mstep_solver(k, nx, nu, ny)
@@ -167,7 +152,7 @@ def test_clip_unit_interval():
 
 def test_predicted_cost_to_go_matches_monte_carlo():
     rng = np.random.default_rng(4)
-    model = random_model(rng, noise=0.05)
+    model = rand_model(rng, K, NX, NU, NY, noise=0.05)
     ctl = random_controller(rng, variance=0.3)
     cost = small_cost()
     V = predicted_cost_to_go(model, ctl, cost, measurement_noise=0.2)

@@ -5,31 +5,7 @@ import pytest
 
 from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.inference import LGSSM, TVLGModel, closed_loop, kalman_smoother
-
-
-def rand_pd(rng, n, scale=1.0, floor=0.1):
-    W = rng.standard_normal((n, n))
-    return scale * W @ W.T / n + floor * np.eye(n)
-
-
-def rand_model(rng, K, nx, nu, ny):
-    return TVLGModel(
-        Ad=np.eye(nx) + 0.2 * rng.standard_normal((K, nx, nx)),
-        Bd=0.5 * rng.standard_normal((K, nx, nu)),
-        Ay=rng.standard_normal((K, ny, nx)),
-        By=0.5 * rng.standard_normal((K, ny, nu)),
-        cd=rng.standard_normal((K, nx)),
-        cy=rng.standard_normal((K, ny)),
-        Sigma_P=np.stack([rand_pd(rng, nx + ny, 0.3, 0.05) for _ in range(K)]),
-        x1_mean=rng.standard_normal(nx),
-        x1_cov=rand_pd(rng, nx, 0.5, 0.1),
-    )
-
-
-def rand_controller(rng, K, nx, nu):
-    chol = np.triu(0.3 * rng.standard_normal((K, nu, nu)), 1)
-    chol[:, np.arange(nu), np.arange(nu)] = 0.5 + rng.random((K, nu))
-    return LinearGaussianController(F=0.3 * rng.standard_normal((K, nu, nx)), e=rng.standard_normal((K, nu)), chol=chol)
+from random_problems import rand_pd, rand_model, rand_controller
 
 
 def lgssm_arrays(rng, K=3, nx=2, ny=1):

@@ -185,14 +185,26 @@ class MStepSolver:
         sol = self.solver(x0=x0, p=params, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=ubg)
         seconds = time.perf_counter() - t0
         st = self.solver.stats()
+        theta = np.asarray(sol["x"]).reshape(-1)
+        objective = -float(sol["f"])
+        if trace_bound is not None:
+            # IPOPT relaxes bounds by ~1e-8 (bound_relax_factor); rescale U_k so that
+            # tr Σ_k ≤ bound holds exactly, as Theorem VI.4's bookkeeping needs.
+            steps = theta.reshape(self.K, self.layout.size)
+            tr = np.sum(steps[:, self.layout.chol] ** 2, axis=1)
+            over = tr > ubg
+            if np.any(over):
+                steps[over, self.layout.chol] *= np.sqrt(ubg[over] / tr[over])[:, None]
+                theta = steps.reshape(-1)
+                objective = self.objective(theta, params)
         stats = {
             "status": st["return_status"],
             "success": bool(st["success"]),
             "iterations": int(st["iter_count"]),
             "seconds": seconds,
-            "objective": -float(sol["f"]),
+            "objective": objective,
         }
-        return np.asarray(sol["x"]).reshape(-1), stats
+        return theta, stats
 
     def _steps(self, theta, params):
         p = self.layout.size

@@ -168,7 +168,9 @@ class EMTrajectoryOptimizer:
         theta_m, stats = solver.solve(theta_i, params, s.chol_floor, trace_bound=bound)
         if not np.isfinite(stats["objective"]) or stats["objective"] < aux0:
             # EM's guarantee needs 𝓛(θ^{i+1}) ≥ 𝓛(θ^i); never take a step that lowers it.
-            log.warning("M-step did not improve the auxiliary function (%s); keeping θ^i", stats["status"])
+            # At convergence the gain is at rounding level, and keeping θ^i is the answer.
+            if not np.isfinite(stats["objective"]) or aux0 - stats["objective"] > 1e-8 * max(1.0, abs(aux0)):
+                log.warning("M-step did not improve the auxiliary function (%s); keeping θ^i", stats["status"])
             theta_m, stats["objective"] = theta_i.copy(), aux0
         t_m = time.perf_counter() - t0
 
