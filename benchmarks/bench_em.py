@@ -30,12 +30,14 @@ from emgps_casadi.inference import TVLGModel, closed_loop, expected_loglik, expe
 
 
 def exact_point_mass_model(task: Task, K: int) -> TVLGModel:
+    """The exact linear point mass (SPEC §1) with small process noise, a controller seeing x̃ (ϖ = 0.3)."""
     A, B, c = exact_linear_dynamics(task)
     Sigma_P = np.diag([1e-3, 1e-3, 1e-2, 1e-2, 1.0])
     rep = lambda M: np.broadcast_to(M, (K,) + np.shape(M)).copy()  # noqa: E731
     return TVLGModel(
         Ad=rep(A), Bd=rep(B), Ay=np.zeros((K, 1, 4)), By=np.zeros((K, 1, 2)), cd=rep(c), cy=np.zeros((K, 1)),
         Sigma_P=rep(Sigma_P), x1_mean=np.array(task.conditions[0].mean), x1_cov=np.diag([0.1, 0.1, 1e-4, 1e-4]),
+        measurement_noise=task.noise.variance,
     )
 
 

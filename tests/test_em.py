@@ -6,7 +6,7 @@ import pytest
 from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.costs import QuadraticCost
 from emgps_casadi.em import EMSettings, EMTrajectoryOptimizer, ecm_gains, mstep_solver, predicted_cost_to_go
-from emgps_casadi.em.closed_form import action_moments, state_action_mstep
+from emgps_casadi.em.closed_form import action_moments, state_action_expected_loglik, state_action_mstep
 from emgps_casadi.em.information import clip_unit_interval, information_sigma_block
 from emgps_casadi.em.observations import factor_weight, make_observations, sample_lgssm
 from emgps_casadi.inference import (
@@ -31,6 +31,13 @@ def random_controller(rng, K=K, nx=NX, nu=NU, variance=0.5):
 
 def small_cost(nx=NX, nu=NU):
     return QuadraticCost(np.diag([1.0, 0.5, 0.0][:nx]), 0.1 * np.eye(nu), np.ones(nx), np.zeros(nu))
+
+
+@pytest.fixture(scope="module")
+def exact_feedback(problem):
+    """The same problem with a controller that sees the true state (where the closed forms hold)."""
+    model, ctl, y = problem
+    return model.replace(measurement_noise=0.0), ctl, y
 
 
 @pytest.fixture(scope="module")
@@ -67,8 +74,8 @@ def test_monotone_with_inverse_wishart_prior(problem):
 
 
 @pytest.mark.parametrize("mode", ["data", "quadratic"])
-def test_ipopt_with_fixed_covariance_equals_weighted_least_squares(problem, mode):
-    model, ctl, y = problem
+def test_ipopt_with_fixed_covariance_equals_weighted_least_squares(exact_feedback, mode):
+    model, ctl, y = exact_feedback
     prob = make_observations(mode, model, small_cost(), y)
     sm = kalman_smoother(closed_loop(prob.model, ctl), prob.y, model.x1_mean, model.x1_cov)
     mom = expected_moments(sm, prob.y)
@@ -79,15 +86,36 @@ def test_ipopt_with_fixed_covariance_equals_weighted_least_squares(problem, mode
     np.testing.assert_allclose(theta, ref, rtol=0, atol=1e-8)
 
 
-def test_state_action_ipopt_equals_closed_form(problem):
-    model, ctl, y = problem
-    sm = kalman_smoother(closed_loop(model, ctl), y, model.x1_mean, model.x1_cov)
-    mom = expected_moments(sm, y)
-    solver = mstep_solver(K, NX, NU, NY, latent="state-action")
-    params = solver.params(action_moments=action_moments(model, ctl, mom))
+@pytest.mark.parametrize("mode", ["data", "quadratic"])
+def test_state_action_ipopt_equals_closed_form(exact_feedback, mode):
+    """With the actions latent too, the IPOPT M-step equals the closed-form M-step."""
+    model, ctl, y = exact_feedback
+    prob = make_observations(mode, model, small_cost(), y)
+    sm = kalman_smoother(closed_loop(prob.model, ctl), prob.y, model.x1_mean, model.x1_cov)
+    mom = expected_moments(sm, prob.y)
+    solver = mstep_solver(K, NX, NU, prob.model.ny, latent="state-action")
+    params = solver.params(prob.model, action_moments=action_moments(prob.model, ctl, mom))
     theta, stats = solver.solve(ctl.to_theta(), params, chol_floor=1e-6)
     assert stats["success"]
-    np.testing.assert_allclose(theta, state_action_mstep(model, ctl, mom).to_theta(), rtol=0, atol=1e-8)
+    np.testing.assert_allclose(theta, state_action_mstep(prob.model, ctl, mom).to_theta(), rtol=0, atol=1e-8)
+
+
+def test_state_action_kernel_with_measurement_noise(problem):
+    """With ϖ > 0 the u-latent kernel equals its NumPy twin, and the closed form refuses."""
+    model, ctl, y = problem
+    assert np.all(model.measurement_noise > 0)
+    sm = kalman_smoother(closed_loop(model, ctl), y, model.x1_mean, model.x1_cov)
+    mom = expected_moments(sm, y)
+    am = action_moments(model, ctl, mom)
+    solver = mstep_solver(K, NX, NU, NY, latent="state-action")
+    params = solver.params(model, action_moments=am)
+    assert solver.objective(ctl.to_theta(), params) == pytest.approx(state_action_expected_loglik(model, ctl, am), rel=1e-12)
+    theta, stats = solver.solve(ctl.to_theta(), params, chol_floor=1e-3)
+    assert stats["success"] and stats["objective"] > solver.objective(ctl.to_theta(), params)
+    with pytest.raises(ValueError, match="measurement_noise = 0"):
+        state_action_mstep(model, ctl, mom)
+    with pytest.raises(ValueError, match="measurement_noise = 0"):
+        ecm_gains(model, ctl, mom)
 
 
 def test_ipopt_hessian_equals_finite_differences_of_the_auxiliary(problem):
@@ -152,10 +180,10 @@ def test_clip_unit_interval():
 
 def test_predicted_cost_to_go_matches_monte_carlo():
     rng = np.random.default_rng(4)
-    model = rand_model(rng, K, NX, NU, NY, noise=0.05)
+    model = rand_model(rng, K, NX, NU, NY, noise=0.05, measurement_noise=0.2)
     ctl = random_controller(rng, variance=0.3)
     cost = small_cost()
-    V = predicted_cost_to_go(model, ctl, cost, measurement_noise=0.2)
+    V = predicted_cost_to_go(model, ctl, cost)
     n = 200_000
     x = model.x1_mean + rng.normal(size=(n, NX)) @ np.linalg.cholesky(model.x1_cov).T
     total = np.zeros(n)

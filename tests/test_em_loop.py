@@ -28,7 +28,7 @@ def env():
 
 
 def test_loop_records_and_lowers_the_predicted_cost(env):
-    opt = EMTrajectoryOptimizer(env.cost, quick_settings(), measurement_noise=0.3)
+    opt = EMTrajectoryOptimizer(env.cost, quick_settings())
     ctls, recs = opt.run(env, None, weak_controller(30), iterations=2, conditions=[0])
     assert [r.iteration for r in recs] == [0, 1, 2]
     assert all(len(r.em) == 1 for r in recs[:2]) and recs[2].em == []
@@ -40,7 +40,7 @@ def test_loop_records_and_lowers_the_predicted_cost(env):
 
 
 def test_loop_resumes_where_it_stopped(env, tmp_path):
-    opt = EMTrajectoryOptimizer(env.cost, quick_settings(), measurement_noise=0.3)
+    opt = EMTrajectoryOptimizer(env.cost, quick_settings())
     _, once = opt.run(env, None, weak_controller(30), iterations=2, conditions=[0])
     opt.run(env, None, weak_controller(30), iterations=1, conditions=[0], out_dir=tmp_path)
     saved = json.loads((tmp_path / "history.json").read_text())

@@ -25,8 +25,10 @@ def test_closed_loop_matches_augmented_noise_map():
     lg = closed_loop(model, ctrl)
     for k in range(K):
         BP = np.vstack([model.Bd[k], model.By[k]])
-        M = np.hstack([BP @ ctrl.chol[k].T, np.eye(nx + ny)])
-        base = np.block([[np.eye(nu), np.zeros((nu, nx + ny))], [np.zeros((nx + ny, nu)), model.Sigma_P[k]]])
+        # u = F(x + ε) + e + Uᵀη: the measurement noise ε reaches ζ through B^P F
+        M = np.hstack([BP @ ctrl.chol[k].T, BP @ ctrl.F[k] @ np.diag(np.sqrt(model.measurement_noise)), np.eye(nx + ny)])
+        base = np.eye(nu + nx + nx + ny)
+        base[nu + nx :, nu + nx :] = model.Sigma_P[k]
         Pi = M @ base @ M.T
         np.testing.assert_allclose(lg.Q[k], Pi[:nx, :nx], atol=1e-12)
         np.testing.assert_allclose(lg.S[k], Pi[:nx, nx:], atol=1e-12)

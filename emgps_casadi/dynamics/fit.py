@@ -206,10 +206,10 @@ def _posterior_model(tuples, extra_cov, prior_mean, prior_cov, s: DynamicsSettin
     return A, c, floor_eigenvalues(Sigma, s.min_variance)
 
 
-def _to_model(A, c, Sigma, x1_mean, x1_cov, nx: int) -> TVLGModel:
+def _to_model(A, c, Sigma, x1_mean, x1_cov, nx: int, measurement_noise) -> TVLGModel:
     return TVLGModel(
         Ad=A[:, :nx, :nx], Bd=A[:, :nx, nx:], Ay=A[:, nx:, :nx], By=A[:, nx:, nx:], cd=c[:, :nx], cy=c[:, nx:],
-        Sigma_P=Sigma, x1_mean=x1_mean, x1_cov=x1_cov,
+        Sigma_P=Sigma, x1_mean=x1_mean, x1_cov=x1_cov, measurement_noise=measurement_noise,
     )
 
 
@@ -337,7 +337,10 @@ def fit_dynamics(
             states, tuples, extra = latent_tuples(A[:, :nx, :nx], A[:, :nx, nx:], c[:, :nx], Q, m1, P1)
             A, c, Sigma = _posterior_model(tuples, extra, prior_mean, prior_cov, s, nx, nu)
     x1_mean, x1_cov = _x1_moments(states, obs, s)
-    model = _to_model(A, c, Sigma, x1_mean, x1_cov, nx)
+    # A model of the true states (noise-aware methods) is driven by a controller that sees
+    # x̃ = x + ε; the naive model's state *is* x̃, so its controller sees it exactly.
+    varpi = np.diag(s.noise_cov(nx)) if s.method != "naive" else np.zeros(nx)
+    model = _to_model(A, c, Sigma, x1_mean, x1_cov, nx, varpi)
     if not return_report:
         return model
     report = FitReport(

@@ -15,13 +15,17 @@ import numpy as np
 
 from ..controllers import LinearGaussianController
 from ..inference import Moments, TVLGModel, closed_loop_gamma, closed_loop_noise
+from ..inference.lgssm import effective_action_cov
 
 
 def ecm_gains(model: TVLGModel, controller: LinearGaussianController, moments: Moments) -> LinearGaussianController:
     """Return the controller with ``(F_k, e_k)`` maximising ``𝓛`` at the controller's fixed ``Σ_k``.
 
     ``G_k = (B^Pᵀ Π_k⁻¹ B^P)⁻¹ B^Pᵀ Π_k⁻¹ (Ψ_k - Ā_k S_k) S_k⁻¹`` with ``G_k = [F_k, e_k]`` (SPEC §5).
+    Exact for state feedback only: with measurement noise ``Π_k`` depends on ``F_k`` too.
     """
+    if np.any(model.measurement_noise > 0):
+        raise ValueError("the closed-form ECM gains need measurement_noise = 0; use the IPOPT M-step")
     Pi = closed_loop_noise(model, controller)
     BP, Abar = model.BP, model.Abar
     nx = model.nx
@@ -52,10 +56,12 @@ def action_moments(model: TVLGModel, controller: LinearGaussianController, momen
     Given ``(x_k, ζ_k)``, ``u_k ~ N(G z̄ + K_u (ζ - Γ z̄), Σ - K_u B^P Σ)`` with
     ``K_u = Σ B^Pᵀ Π⁻¹``; with ``M = [G - K_u Γ, K_u]`` acting on ``[z̄; ζ]``,
     ``E[u z̄ᵀ] = M [S; Ψ]`` and ``E[uuᵀ] = N(Σ - K_u B^P Σ) + M [[S, Ψᵀ], [Ψ, Φ]] Mᵀ``.
+    ``Σ`` is the effective action noise ``Σ_k + F_k diag(ϖ) F_kᵀ`` of a controller acting on
+    measured states (the model's ``measurement_noise``).
     """
     Gamma = closed_loop_gamma(model, controller)
     Pi = closed_loop_noise(model, controller)
-    Sig = controller.cov
+    Sig = effective_action_cov(model, controller)
     G = np.concatenate([controller.F, controller.e[:, :, None]], axis=2)
     K, nu = model.K, model.nu
     Euu = np.empty((K, nu, nu))
@@ -74,8 +80,12 @@ def action_moments(model: TVLGModel, controller: LinearGaussianController, momen
 def state_action_mstep(model: TVLGModel, controller: LinearGaussianController, moments: Moments) -> LinearGaussianController:
     """Return the closed-form M-step of the u-latent auxiliary function.
 
-    ``G_k = E[u z̄ᵀ] S_k⁻¹`` and ``Σ_k = (E[uuᵀ] - G_k E[z̄ uᵀ]) / N``.
+    ``G_k = E[u z̄ᵀ] S_k⁻¹`` and ``Σ_k = (E[uuᵀ] - G_k E[z̄ uᵀ]) / N``. Closed form only for exact
+    state feedback: with measurement noise the action noise ``Σ + F diag(ϖ) Fᵀ`` couples
+    ``F`` and ``Σ`` (use the IPOPT M-step).
     """
+    if np.any(model.measurement_noise > 0):
+        raise ValueError("the closed-form state-action M-step needs measurement_noise = 0; use the IPOPT M-step")
     am = action_moments(model, controller, moments)
     nx = model.nx
     G = np.linalg.solve(np.swapaxes(am.S, 1, 2), np.swapaxes(am.Euz, 1, 2)).swapaxes(1, 2)
@@ -84,14 +94,14 @@ def state_action_mstep(model: TVLGModel, controller: LinearGaussianController, m
     return LinearGaussianController.from_covariance(G[:, :, :nx], G[:, :, nx], Sig)
 
 
-def state_action_expected_loglik(controller: LinearGaussianController, am: ActionMoments) -> float:
-    """Return the θ-dependent part of the u-latent auxiliary ``Σ_k E log N(u_k; G_k z̄_k, Σ_k)``."""
+def state_action_expected_loglik(model: TVLGModel, controller: LinearGaussianController, am: ActionMoments) -> float:
+    """Return the u-latent auxiliary ``Σ_k E log N(u_k; G_k z̄_k, Σ^eff_k)`` (its θ-dependent part)."""
     G = np.concatenate([controller.F, controller.e[:, :, None]], axis=2)
+    Sig = effective_action_cov(model, controller)
     total = 0.0
     nu = controller.nu
     for k in range(controller.K):
         W = am.Euu[k] - G[k] @ am.Euz[k].T - am.Euz[k] @ G[k].T + G[k] @ am.S[k] @ G[k].T
-        U = controller.chol[k]
-        logdet = 2.0 * np.sum(np.log(np.diag(U)))
-        total += -0.5 * (am.N * (nu * np.log(2 * np.pi) + logdet) + np.trace(np.linalg.solve(controller.cov[k], W)))
+        logdet = np.linalg.slogdet(Sig[k])[1]
+        total += -0.5 * (am.N * (nu * np.log(2 * np.pi) + logdet) + np.trace(np.linalg.solve(Sig[k], W)))
     return float(total)

@@ -79,24 +79,26 @@ def _state_action_q_sx(theta_k, par, nx: int, nu: int):
     o = nu * nu + nu * n1
     S = ca.reshape(par[o : o + n1 * n1], n1, n1)
     N = par[o + n1 * n1]
+    varpi = par[o + n1 * n1 + 1 : o + n1 * n1 + 1 + nx]
     G = _gain_sx(theta_k, nx, nu)
     U = _chol_sx(theta_k, nx, nu)
+    F = G[:, :nx]
+    # the action noise of a controller acting on measured states: Σ + F diag(ϖ) Fᵀ
+    Sig = U.T @ U + F @ ca.diag(varpi) @ F.T
     W = Euu - G @ Euz.T - Euz @ G.T + G @ S @ G.T
-    Uinv = ca.solve(U, ca.SX.eye(nu))
-    logdet = 2.0 * ca.sum1(ca.log(ca.diag(U)))
-    tr = ca.trace(Uinv.T @ W @ Uinv)  # tr(Σ⁻¹ W), Σ⁻¹ = U⁻¹U⁻ᵀ
+    L = ca.chol(Sig)  # upper factor, Sig = LᵀL, exact in SX for these small sizes
+    Linv = ca.solve(L, ca.SX.eye(nu))
+    logdet = 2.0 * ca.sum1(ca.log(ca.diag(L)))
+    tr = ca.trace(Linv.T @ W @ Linv)  # tr(Σ⁻¹ W)
     return -0.5 * (N * (nu * LOG_2PI + logdet) + tr)
 
 
-def pack_action_moments(am: ActionMoments) -> np.ndarray:
-    """Return the u-latent kernel's parameter columns [nu² + nu(nx+1) + (nx+1)² + 1, K]."""
-    K = am.Euu.shape[0]
-    cols = [
-        np.stack([a.reshape(-1, order="F") for a in am.Euu]),
-        np.stack([a.reshape(-1, order="F") for a in am.Euz]),
-        np.stack([a.reshape(-1, order="F") for a in am.S]),
-        np.full((K, 1), float(am.N)),
-    ]
+def pack_action_moments(am: ActionMoments, measurement_noise) -> np.ndarray:
+    """Return the u-latent kernel's parameter columns [nu² + nu(nx+1) + (nx+1)² + 1 + nx, K]."""
+    K, nx = am.S.shape[0], am.S.shape[1] - 1
+    vec = lambda a: np.stack([m.reshape(-1, order="F") for m in a])  # noqa: E731
+    cols = [vec(am.Euu), vec(am.Euz), vec(am.S), np.full((K, 1), float(am.N)),
+            np.broadcast_to(np.asarray(measurement_noise, dtype=float), (K, nx))]
     return np.concatenate(cols, axis=1).T
 
 
@@ -117,7 +119,7 @@ class MStepSolver:
             q = sym.q_step(th, par[:n_model], par[n_model:])
         elif latent == "state-action":
             n1 = nx + 1
-            par = ca.SX.sym("params_k", nu * nu + nu * n1 + n1 * n1 + 1)
+            par = ca.SX.sym("params_k", nu * nu + nu * n1 + n1 * n1 + 1 + nx)
             q = _state_action_q_sx(th, par, nx, nu)
         else:
             raise ValueError(f"latent: unknown value {latent!r} (choose from state, state-action)")
@@ -157,12 +159,12 @@ class MStepSolver:
         """Positions of the ``vech U_k`` entries in ``θ``, time-major (``σ = col_k vech U_k``)."""
         return self._chol
 
-    def params(self, model: TVLGModel | None = None, moments: Moments | None = None, action_moments=None) -> np.ndarray:
+    def params(self, model: TVLGModel, moments: Moments | None = None, action_moments=None) -> np.ndarray:
         """Return the flat parameter vector of the NLP for this kernel."""
         if self.latent == "state":
             cols = np.vstack([pack_model(model), pack_moments(moments)])
         else:
-            cols = pack_action_moments(action_moments)
+            cols = pack_action_moments(action_moments, model.measurement_noise)
         return cols.reshape(-1, order="F")
 
     def solve(self, theta0: np.ndarray, params: np.ndarray, chol_floor: float, fix_covariance: bool = False,

@@ -71,7 +71,7 @@ def quadratic_pseudo_model(model: TVLGModel, cost: QuadraticCost, temperature: f
     Sigma_P[:, nx:, nx:] = np.eye(ny) / (2.0 * temperature)
     pseudo = TVLGModel(
         Ad=model.Ad, Bd=model.Bd, Ay=Ay, By=By, cd=model.cd, cy=np.zeros((K, ny)), Sigma_P=Sigma_P,
-        x1_mean=model.x1_mean, x1_cov=model.x1_cov,
+        x1_mean=model.x1_mean, x1_cov=model.x1_cov, measurement_noise=model.measurement_noise,
     )
     targets = np.concatenate([Lx @ cost.x_target, Lu @ cost.u_target])
     return pseudo, np.broadcast_to(targets, (K, ny)).copy()

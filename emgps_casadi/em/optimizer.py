@@ -87,21 +87,23 @@ class EMTrajectoryOptimizer:
     settings : EMSettings, optional
     cost_channel : "linear" | "exp"
         The transform of the cost the model's output row carries (what the dynamics fit used).
-    measurement_noise : float
-        ϖ of the measured states the controller acts on; only the predicted cost-to-go uses it.
+
+    The model's ``measurement_noise`` (the variance of the noise on the states the controller
+    acts on) enters the closed loop as action noise ``F diag(ϖ) Fᵀ`` unless
+    ``settings.noise_aware`` is off.
     """
 
-    def __init__(self, cost: QuadraticCost, settings: EMSettings | None = None, cost_channel: str = "linear",
-                 measurement_noise: float = 0.0):
+    def __init__(self, cost: QuadraticCost, settings: EMSettings | None = None, cost_channel: str = "linear"):
         self.cost = cost
         self.settings = EMSettings() if settings is None else settings
         self.cost_channel = cost_channel
-        self.measurement_noise = float(measurement_noise)
 
     # -- one fixed model ---------------------------------------------------------------------
     def problem(self, model, y=None) -> ObservationProblem:
         """Return the observation problem of the configured mode on ``model`` (SPEC §6)."""
         s = self.settings
+        if not s.noise_aware:
+            model = model.replace(measurement_noise=0.0)
         return make_observations(s.mode, model, self.cost, y, self.cost_channel, s.temperature)
 
     def fit(self, model, controller0: LinearGaussianController, y=None, m1=None, P1=None, iterations: int = 10,
@@ -157,7 +159,7 @@ class EMTrajectoryOptimizer:
         if s.latent == "state":
             params = solver.params(pm, moments)
         else:
-            params = solver.params(action_moments=action_moments(pm, controller, moments))
+            params = solver.params(pm, action_moments=action_moments(pm, controller, moments))
         L0 = float(np.sum(sm.loglik)) + solver.log_prior(theta_i)
         t_e = time.perf_counter() - t0
 
@@ -187,14 +189,14 @@ class EMTrajectoryOptimizer:
 
         new = LinearGaussianController.from_theta(theta_new, K, nx, nu)
         L1 = L(theta_new)
-        pred_model = model if model is not None else pm
+        pred_model = pm if model is None else model.replace(measurement_noise=pm.measurement_noise)
         record = EMIteration(
             iteration=0,
             loglik=L0,
             loglik_new=L1,
             aux_before=aux0,
             aux_after=float(stats["objective"]),
-            predicted_cost=predicted_cost_to_go(pred_model, new, self.cost, m1, P1, self.measurement_noise),
+            predicted_cost=predicted_cost_to_go(pred_model, new, self.cost, m1, P1),
             trace_sum_before=float(tr_i.sum()),
             trace_sum=float(np.sum(new.chol**2)),
             covariance_update=s.covariance_update,

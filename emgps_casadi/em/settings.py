@@ -38,6 +38,11 @@ class EMSettings:
     latent: str = "state"
     """Auxiliary function of the M-step, see :data:`LATENTS`."""
 
+    noise_aware: bool = True
+    """Whether the closed loop accounts for the controller acting on measured states
+    (``u = F x̃ + e``: extra action noise ``F diag(ϖ) Fᵀ`` with the model's ϖ). Off, EM plans as
+    if it saw the true state, and favours gains that amplify the measurement noise."""
+
     temperature: float = 1.0
     """``λ - 1`` of the quadratic mode: the pseudo-observations carry ``exp(-(λ-1) Y_k)``."""
 
@@ -81,6 +86,8 @@ class EMSettings:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be a positive number, got {v!r}")
+        if not isinstance(self.noise_aware, bool):
+            raise ValueError(f"noise_aware: expected True or False, got {self.noise_aware!r}")
         if not (np.isfinite(self.iw_prior_dof) and self.iw_prior_dof >= 0):
             raise ValueError(f"iw_prior_dof: must be a non-negative number, got {self.iw_prior_dof!r}")
         for name, low in (("inner_iterations", 1), ("rollouts_per_condition", 1), ("evaluation_rollouts", 1),

@@ -14,6 +14,7 @@ returns the :class:`LGSSM` of SPEC §3, with ``u`` marginalised out.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -189,6 +190,10 @@ class TVLGModel:
     x1_mean : array [nx]
     x1_cov : array [nx, nx]
         Initial-state covariance (symmetric PSD; may be singular, e.g. ``diag(0.1, 0.1, 0, 0)``).
+    measurement_noise : float or array [nx], optional
+        Variances ϖ of the noise on the states a controller acts on (``u = F x̃ + e``,
+        ``x̃ = x + N(0, diag ϖ)``, SPEC §1). The closed loop then carries the action noise
+        ``Σ_k + F_k diag(ϖ) F_kᵀ`` (:func:`closed_loop_noise`). Default 0: exact state feedback.
     """
 
     Ad: np.ndarray
@@ -200,6 +205,7 @@ class TVLGModel:
     Sigma_P: np.ndarray
     x1_mean: np.ndarray
     x1_cov: np.ndarray
+    measurement_noise: np.ndarray | float = 0.0
 
     def __post_init__(self):
         Ad = np.asarray(self.Ad, dtype=float)
@@ -226,7 +232,17 @@ class TVLGModel:
         }
         arrays["Sigma_P"] = _check_psd("TVLGModel", "Sigma_P", arrays["Sigma_P"])
         arrays["x1_cov"] = _check_psd("TVLGModel", "x1_cov", arrays["x1_cov"][None])[0]
+        w = np.asarray(self.measurement_noise, dtype=float)
+        if w.ndim > 1 or w.size not in (1, nx) or not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError(
+                f"TVLGModel.measurement_noise must be a non-negative variance or one per state ({nx}), got {self.measurement_noise!r}"
+            )
+        arrays["measurement_noise"] = np.broadcast_to(w.reshape(-1), (nx,)).copy()
         _freeze(self, **arrays)
+
+    def replace(self, **changes) -> "TVLGModel":
+        """Return a validated copy with some fields replaced."""
+        return dataclasses.replace(self, **changes)
 
     @property
     def K(self) -> int:
@@ -278,8 +294,20 @@ def _check_controller(model: TVLGModel, controller) -> None:
         )
 
 
+def effective_action_cov(model: TVLGModel, controller) -> np.ndarray:
+    """Return the action noise ``Σ_k + F_k diag(ϖ) F_kᵀ`` of a controller acting on measured states, [K, nu, nu].
+
+    ``u = F(x + ε) + e + Uᵀη`` with fresh ``ε ~ N(0, diag ϖ)`` each step is ``F x + e`` plus
+    independent noise of that covariance; with ``ϖ = 0`` it is ``Σ_k``.
+    """
+    F = controller.F
+    return controller.cov + np.einsum("kui,i,kvi->kuv", F, model.measurement_noise, F)
+
+
 def closed_loop_noise(model: TVLGModel, controller) -> np.ndarray:
-    """Return the closed-loop joint noise covariance ``Π_k = Σ^P_k + B^P Σ_k B^Pᵀ`` (SPEC §3).
+    """Return the closed-loop joint noise covariance ``Π_k = Σ^P_k + B^P Σ^eff_k B^Pᵀ`` (SPEC §3).
+
+    ``Σ^eff_k`` is :func:`effective_action_cov` (``Σ_k`` when the model's measurement noise is 0).
 
     Returns
     -------
@@ -287,7 +315,7 @@ def closed_loop_noise(model: TVLGModel, controller) -> np.ndarray:
     """
     _check_controller(model, controller)
     BP = model.BP
-    Pi = model.Sigma_P + np.einsum("kiu,kuv,kjv->kij", BP, controller.cov, BP)
+    Pi = model.Sigma_P + np.einsum("kiu,kuv,kjv->kij", BP, effective_action_cov(model, controller), BP)
     return 0.5 * (Pi + np.swapaxes(Pi, 1, 2))
 
 

@@ -69,12 +69,13 @@ class ModelLayout(NamedTuple):
     cd: slice
     cy: slice
     Sigma_P: slice
+    measurement_noise: slice
     size: int
 
 
 def model_layout(nx: int, nu: int, ny: int) -> ModelLayout:
-    """Return the row slices of ``vec Ad, vec Bd, vec Ay, vec By, cd, cy, vec Σ^P`` in a model column."""
-    sizes = [nx * nx, nx * nu, ny * nx, ny * nu, nx, ny, (nx + ny) ** 2]
+    """Return the row slices of ``vec Ad, vec Bd, vec Ay, vec By, cd, cy, vec Σ^P, ϖ`` in a model column."""
+    sizes = [nx * nx, nx * nu, ny * nx, ny * nu, nx, ny, (nx + ny) ** 2, nx]
     edges = np.concatenate([[0], np.cumsum(sizes)]).tolist()
     sl = [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
     return ModelLayout(nx, nu, ny, *sl, size=edges[-1])
@@ -132,7 +133,8 @@ def _vec(a: np.ndarray) -> np.ndarray:
 
 def pack_model(model: TVLGModel) -> np.ndarray:
     """Return the model's per-step parameter columns, shape [n_model, K] (see :func:`model_layout`)."""
-    cols = [_vec(model.Ad), _vec(model.Bd), _vec(model.Ay), _vec(model.By), model.cd, model.cy, _vec(model.Sigma_P)]
+    cols = [_vec(model.Ad), _vec(model.Bd), _vec(model.Ay), _vec(model.By), model.cd, model.cy, _vec(model.Sigma_P),
+            np.broadcast_to(model.measurement_noise, (model.K, model.nx))]
     return np.ascontiguousarray(np.concatenate(cols, axis=1).T)
 
 
@@ -244,7 +246,7 @@ def _controller_sx(theta_k, nx: int, nu: int):
 
 
 def _closed_loop_sx(theta_k, model_k, nx: int, nu: int, ny: int):
-    """Return ``Γ_k = Ā + B^P [F, e]`` [nx+ny, nx+1] and ``Π_k = Σ^P + B^P Σ B^Pᵀ`` (SPEC §3, §5)."""
+    """Return ``Γ_k = Ā + B^P [F, e]`` [nx+ny, nx+1] and ``Π_k = Σ^P + B^P (Σ + F diag(ϖ) Fᵀ) B^Pᵀ`` (SPEC §3, §5)."""
     ml = model_layout(nx, nu, ny)
     Ad = ca.reshape(model_k[ml.Ad], nx, nx)
     Bd = ca.reshape(model_k[ml.Bd], nx, nu)
@@ -253,6 +255,8 @@ def _closed_loop_sx(theta_k, model_k, nx: int, nu: int, ny: int):
     cd, cy = model_k[ml.cd], model_k[ml.cy]
     SigmaP = _sym(ca.reshape(model_k[ml.Sigma_P], nx + ny, nx + ny))
     F, e, Sigma = _controller_sx(theta_k, nx, nu)
+    # a controller acting on measured states adds the action noise F diag(ϖ) Fᵀ
+    Sigma = Sigma + F @ ca.diag(model_k[ml.measurement_noise]) @ F.T
     BP = ca.vertcat(Bd, By)
     Abar = ca.vertcat(ca.horzcat(Ad, cd), ca.horzcat(Ay, cy))
     Gamma = Abar + BP @ ca.horzcat(F, e)
