@@ -1,6 +1,7 @@
 """The real EM loop on a system: sample, refit the dynamics, run EM, evaluate (SPEC §5–7, §10).
 
-Each iteration, for every condition: ``S`` rollouts under the current controller, a refit of
+Each iteration, for every condition: ``S`` rollouts under the current controller (its covariance
+raised to the dynamics settings' ``exploration_variance``), a refit of
 the dynamics with the true states latent (SPEC §2.5), ``inner_iterations`` EM iterations on
 that model, and an evaluation of the controller on fresh rollouts of the true system (true
 cost-to-go, final distance). With ``out_dir`` every iteration is written atomically and an
@@ -18,7 +19,7 @@ from typing import Sequence
 import numpy as np
 
 from ..controllers import LinearGaussianController
-from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values
+from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values, with_exploration
 from ..rollouts import Trajectories, sample_rollouts
 
 
@@ -154,7 +155,10 @@ def run_em_loop(
         for j, c in enumerate(conditions):
             ctl = controllers[j]
             ev = evaluate_controller(env, ctl, c, s.evaluation_rollouts, int(seeds[i, j, 0]))
-            traj = sample_rollouts(env, ctl, [c], s.rollouts_per_condition, seed=int(seeds[i, j, 1]))
+            # the fit's rollouts explore at least at the exploration variance (SPEC §2.5: it helps the
+            # identification more than more rollouts); the evaluation above uses the controller as is
+            explorer = with_exploration(ctl, dyn.exploration_variance) if dyn.exploration_variance else ctl
+            traj = sample_rollouts(env, explorer, [c], s.rollouts_per_condition, seed=int(seeds[i, j, 1]))
             t0 = time.perf_counter()
             model = fitters[j].fit(traj).model_
             t_fit = time.perf_counter() - t0
