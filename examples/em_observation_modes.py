@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     ap.add_argument("--inner-iterations", type=int, default=1)
     ap.add_argument("--temperature", type=float, default=EMSettings.temperature, help="λ - 1 of the quadratic mode")
     ap.add_argument("--latent", default=EMSettings.latent, choices=("state", "state-action"))
-    ap.add_argument("--no-noise-aware", action="store_true", help="plan as if the controller saw the true state")
+    ap.add_argument("--noise-aware", action="store_true", help="model the controller acting on measured states")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="2 iterations, 1 condition, 20 evaluation rollouts")
     args = ap.parse_args(argv)
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
         settings = EMSettings(
             mode=mode, covariance_update=args.covariance_update, rollouts_per_condition=args.rollouts,
             evaluation_rollouts=args.eval_rollouts, inner_iterations=args.inner_iterations, seed=args.seed,
-            temperature=args.temperature, latent=args.latent, noise_aware=not args.no_noise_aware,
+            temperature=args.temperature, latent=args.latent, noise_aware=args.noise_aware,
         )
         opt = EMTrajectoryOptimizer(env.cost, settings)
         t0 = time.perf_counter()
@@ -108,7 +108,7 @@ def main(argv=None) -> int:
         f"Task `{task.name}`, ϖ = {task.noise.variance}, K = {task.horizon}, S = {args.rollouts} rollouts per "
         f"condition and iteration, {args.iterations} iterations, covariance update `{args.covariance_update}`, "
         f"{args.inner_iterations} EM iteration(s) per fitted model, temperature λ-1 = {args.temperature}, "
-        f"latent `{args.latent}`, noise-aware closed loop {'off' if args.no_noise_aware else 'on'}, true cost-to-go = mean over "
+        f"latent `{args.latent}`, noise-aware closed loop {'on' if args.noise_aware else 'off'}, true cost-to-go = mean over "
         f"{args.eval_rollouts} fresh rollouts (± standard error), seed {args.seed}.\n\n"
         f"Mean true cost-to-go over the conditions, first → last iteration:\n\n{summary}\n\n" + "\n".join(tables)
     )

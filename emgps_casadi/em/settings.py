@@ -38,10 +38,12 @@ class EMSettings:
     latent: str = "state"
     """Auxiliary function of the M-step, see :data:`LATENTS`."""
 
-    noise_aware: bool = True
+    noise_aware: bool = False
     """Whether the closed loop accounts for the controller acting on measured states
-    (``u = F x̃ + e``: extra action noise ``F diag(ϖ) Fᵀ`` with the model's ϖ). Off, EM plans as
-    if it saw the true state, and favours gains that amplify the measurement noise."""
+    (``u = F x̃ + e``: extra action noise ``F diag(ϖ) Fᵀ`` with the model's ϖ). Off (default), EM
+    plans as if it saw the true state. On is the exact model, but in our study it shrank ``Σ``
+    faster, the information update was never accepted, and 9 iterations lowered the true
+    cost-to-go less (-55 % against -63 %, ``docs/em_observation_modes.md``)."""
 
     temperature: float = 1.0
     """``λ - 1`` of the quadratic mode: the pseudo-observations carry ``exp(-(λ-1) Y_k)``."""
