@@ -24,7 +24,6 @@ import scipy.optimize
 from emgps_casadi.config import Task
 from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.em import EMSettings, EMTrajectoryOptimizer, mstep_solver
-from emgps_casadi.em.observations import make_observations
 from emgps_casadi.envs import exact_linear_dynamics
 from emgps_casadi.inference import TVLGModel, closed_loop, expected_loglik, expected_moments, kalman_smoother
 
@@ -64,7 +63,8 @@ def main(argv=None):
     cost = task.make_cost()
     e0 = np.tile([1.5, 5.5], (K, 1))
     ctl = LinearGaussianController.constant(K, nx, nu, variance=0.5).with_params(e=e0)
-    prob = make_observations(args.mode, model, cost)
+    opt = EMTrajectoryOptimizer(cost, EMSettings(mode=args.mode, covariance_update="information", ipopt_tol=args.tol))
+    prob = opt.problem(model)  # the observation problem of the default settings
     pm, Y = prob.model, prob.y
     m1, P1 = model.x1_mean, model.x1_cov
     print(f"point mass, K={K}, nx={nx}, nu={nu}, ny={pm.ny} ({args.mode} mode), θ has {ctl.to_theta().size} entries")
@@ -84,7 +84,6 @@ def main(argv=None):
     print(f"E-step (closed loop, smoother, moments):  {t_e * 1e3:8.2f} ms")
     print(f"M-step, IPOPT exact Hessian:              {t_m * 1e3:8.2f} ms  ({st['iterations']} iterations, {st['status']})")
 
-    opt = EMTrajectoryOptimizer(cost, EMSettings(mode=args.mode, covariance_update="information", ipopt_tol=args.tol))
     opt.iterate(prob, ctl, m1, P1)  # builds the likelihood-Hessian graph once
     t_c = []
     for _ in range(args.repeat):
