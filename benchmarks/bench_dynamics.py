@@ -24,20 +24,16 @@ import time
 import casadi as ca
 import numpy as np
 
-from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.dynamics import DynamicsSettings, GMMPrior, fit_dynamics, identify
 from emgps_casadi.dynamics.identify import em_fit, naive_fit
 from emgps_casadi.dynamics.likelihood import ipopt_fit
-from emgps_casadi.envs import PointMass, exact_linear_dynamics
+from emgps_casadi.envs import PointMass, exact_linear_dynamics, proportional_controller
 from emgps_casadi.rollouts import sample_rollouts
 
 
 def rollouts(noise: float, M: int, exploration: float, gain: float, seed: int):
     env = PointMass(noise=noise)
-    F = np.zeros((2, 4))
-    F[0, 0] = F[1, 1] = -gain
-    e = gain * np.array([5.0, 20.0])
-    ctl = LinearGaussianController.constant(env.horizon, 4, 2, e=e, variance=exploration, F=F)
+    ctl = proportional_controller(env.task, gain=gain, variance=exploration)
     return env, sample_rollouts(env, ctl, [0], M, seed=seed)
 
 

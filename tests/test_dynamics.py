@@ -34,7 +34,7 @@ from emgps_casadi.dynamics import (
     with_exploration,
 )
 from emgps_casadi.dynamics.likelihood import pack_data
-from emgps_casadi.envs import PointMass, exact_linear_dynamics
+from emgps_casadi.envs import PointMass, exact_linear_dynamics, proportional_controller
 from emgps_casadi.inference import kalman_smoother
 from emgps_casadi.inference.lgssm import LGSSM, TVLGModel
 from emgps_casadi.rollouts import Trajectories, sample_rollouts
@@ -314,10 +314,7 @@ def test_small_m_prior_backed_fit_beats_plain_least_squares():
 def point_mass_data(noise, M, exploration, seed, gain=4.0):
     """Rollouts under proportional feedback on the noisy position, ``u = -gain (p̃ - p*) + η``."""
     env = PointMass(noise=noise)
-    F = np.zeros((2, 4))
-    F[0, 0] = F[1, 1] = -gain
-    e = gain * np.array([5.0, 20.0])
-    ctl = LinearGaussianController.constant(env.horizon, 4, 2, e=e, variance=exploration, F=F)
+    ctl = proportional_controller(env.task, gain=gain, variance=exploration)
     return env, sample_rollouts(env, ctl, [0], M, seed=seed)
 
 

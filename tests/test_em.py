@@ -10,7 +10,6 @@ from emgps_casadi.em.closed_form import action_moments, state_action_expected_lo
 from emgps_casadi.em.information import clip_unit_interval, information_sigma_block
 from emgps_casadi.em.observations import factor_weight, make_observations, sample_lgssm
 from emgps_casadi.inference import (
-    TVLGModel,
     closed_loop,
     expected_loglik,
     expected_moments,

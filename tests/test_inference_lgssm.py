@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.inference import LGSSM, TVLGModel, closed_loop, kalman_smoother
 from random_problems import rand_pd, rand_model, rand_controller
 

@@ -8,10 +8,8 @@ dense posterior.
 import numpy as np
 import pytest
 
-from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.inference import (
     LGSSM,
-    TVLGModel,
     closed_loop,
     expected_loglik,
     expected_moments,

@@ -11,7 +11,6 @@ import pytest
 from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.inference import (
     LGSSM,
-    TVLGModel,
     closed_loop,
     expected_loglik,
     expected_moments,

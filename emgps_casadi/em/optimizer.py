@@ -10,11 +10,9 @@ the system and refits the dynamics every iteration.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -151,7 +149,6 @@ class EMTrajectoryOptimizer:
         K, nx, nu, ny = pm.K, pm.nx, pm.nu, pm.ny
         solver = mstep_solver(K, nx, nu, ny, s.latent, s.iw_prior_dof, s.iw_prior_scale, s.ipopt_tol, s.ipopt_max_iter)
         theta_i = controller.to_theta()
-        sig_idx = solver.sigma_index
 
         t0 = time.perf_counter()
         sm = kalman_smoother(closed_loop(pm, controller), Y, m1, P1)

@@ -204,3 +204,18 @@ class PointMass(gym.Env):
         truncated = self._k >= self.horizon
         info = {"state": self._state.copy(), "cost": -reward, "step": self._k}
         return self._observe(self._state), reward, False, truncated, info
+
+
+def proportional_controller(task: Task | None = None, gain: float = 4.0, variance: float = 0.5):
+    """Return ``u = -gain (p̃ - p*) + η``, ``η ~ N(0, variance·I)``: proportional feedback on the position.
+
+    A simple data-collecting controller (SPEC §2.5's identification checks); it acts on
+    whatever state it is given, the measured one in a rollout.
+    """
+    from ..controllers import LinearGaussianController
+
+    task = Task() if task is None else task
+    F = np.zeros((2, 4))
+    F[0, 0] = F[1, 1] = -gain
+    e = gain * np.asarray(task.cost.x_target[:2], dtype=float)
+    return LinearGaussianController.constant(task.horizon, 4, 2, e=e, variance=variance, F=F)
