@@ -1,4 +1,4 @@
-"""The ``emgps`` command line: ``emgps rollout`` (more subcommands follow the pipeline)."""
+"""The ``emgps`` command line: ``emgps rollout`` and ``emgps em``."""
 
 from __future__ import annotations
 
@@ -59,6 +59,40 @@ def cmd_rollout(args) -> int:
     return 0
 
 
+def cmd_em(args) -> int:
+    from .config import load_task
+    from .dynamics import DynamicsSettings
+    from .em import EMSettings, EMTrajectoryOptimizer
+    from .envs import PointMass, drift_controller, exact_linear_dynamics
+    from .evaluation.plots import plot_em_history
+    from .trajopt import finite_horizon_lqr
+
+    task = load_task(args.task)
+    env = PointMass(task)
+    if args.start == "drift":
+        controller0 = drift_controller(task, variance=args.variance)
+    else:
+        A, B, c = exact_linear_dynamics(task)
+        controller0 = finite_horizon_lqr(A, B, c, env.cost, task.horizon, variance=args.variance)
+    settings = EMSettings(
+        mode=args.mode, covariance_update=args.covariance_update, rollouts_per_condition=args.rollouts,
+        evaluation_rollouts=args.eval_rollouts, seed=args.seed,
+    )
+    dynamics = DynamicsSettings.for_task(task, method=args.dynamics)
+    opt = EMTrajectoryOptimizer(env.cost, settings, cost_channel=dynamics.cost_channel)
+    out = Path(args.out)
+    conditions = None if args.condition is None else [args.condition]
+    _, records = opt.run(env, None, controller0, args.iterations, dynamics_settings=dynamics,
+                         conditions=conditions, out_dir=out, progress=not args.quiet)
+    fig = plot_em_history(records, title=f"{task.name}: EM, mode {args.mode}")
+    fig.savefig(out / "em_history.png", dpi=110)
+    first = np.mean([r.true_cost for r in records if r.iteration == 0])
+    last = np.mean([r.true_cost for r in records if r.iteration == args.iterations])
+    print(f"true cost-to-go {first:.0f} -> {last:.0f} after {args.iterations} EM iterations ({args.mode} mode)")
+    print(f"results in {out}/ (history.json, controllers.npz, rollouts_*.npz, em_history.png)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="emgps", description="EM-based Guided Policy Search on the noisy point mass (emgps-casadi)."
@@ -85,6 +119,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--out", default="results/rollout", help="output folder (default results/rollout)")
     p.set_defaults(func=cmd_rollout)
+
+    from .dynamics.settings import METHODS
+    from .em.settings import COVARIANCE_UPDATES, OBSERVATION_MODES
+
+    p = sub.add_parser(
+        "em",
+        help="run the EM loop (sample, refit, EM, evaluate) on a task",
+        description="Run EM trajectory optimisation on the true, noisily measured system: every "
+        "iteration samples rollouts, refits the dynamics with the true states latent, takes an EM "
+        "step and measures the controller on fresh rollouts. Writes DIR/history.json, "
+        "DIR/controllers.npz, the rollouts and DIR/em_history.png; an interrupted run resumes.",
+    )
+    p.add_argument("task", help="task file, e.g. models/pointmass.toml")
+    p.add_argument("--mode", choices=OBSERVATION_MODES, default="quadratic", help="observation mode (default quadratic)")
+    p.add_argument("--covariance-update", choices=COVARIANCE_UPDATES, default="information",
+                   help="covariance update after the M-step (default information)")
+    p.add_argument("--dynamics", choices=METHODS, default="latent-ipopt", help="identification method (default latent-ipopt)")
+    p.add_argument("--start", choices=("drift", "lqr"), default="drift",
+                   help="initial controller: drift (no feedback, reaches the target at the end) or exact-model lqr")
+    p.add_argument("--variance", type=float, default=0.5, help="initial controller covariance (default 0.5)")
+    p.add_argument("--iterations", type=int, default=9, help="EM iterations (default 9, as the paper)")
+    p.add_argument("--rollouts", type=int, default=10, help="rollouts per condition and iteration (default 10)")
+    p.add_argument("--eval-rollouts", type=int, default=100, help="fresh rollouts per evaluation (default 100)")
+    p.add_argument("--condition", type=int, default=None, help="only this condition (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--out", default="results/em", help="output folder (default results/em)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_em)
     return parser
 
 

@@ -23,21 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from emgps_casadi.config import load_task
-from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.em import OBSERVATION_MODES, EMSettings, EMTrajectoryOptimizer
-from emgps_casadi.envs import PointMass
+from emgps_casadi.envs import PointMass, drift_controller
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def weak_controller(task) -> LinearGaussianController:
-    """Zero gains; a feed-forward whose open-loop drift ends near the target; Σ = 0.5·I."""
-    K, dt = task.horizon, task.physics.dt
-    damp = 1.0 - task.physics.damping * dt
-    start = np.mean([c.mean for c in task.conditions], axis=0)[:2]
-    velocity = (np.asarray(task.cost.x_target[:2]) - start) / (K * dt)
-    e = velocity / damp - np.asarray(task.physics.gravity) * dt  # v' = (u + g dt)(1 - c dt)
-    return LinearGaussianController.constant(K, 4, 2, e=e, variance=0.5)
 
 
 def markdown_table(mode: str, records: list[dict], conditions: list[int]) -> str:
@@ -81,7 +70,7 @@ def main(argv=None) -> int:
         args.iterations, args.eval_rollouts, conditions = 2, 20, [0]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    ctl0 = weak_controller(task)
+    ctl0 = drift_controller(task, variance=0.5)
     results, tables = {}, []
     for mode in args.modes:
         settings = EMSettings(

@@ -39,7 +39,22 @@ def test_bad_task_is_a_clean_error(tmp_path, capsys):
     assert "noise.variance" in err and "Traceback" not in err
 
 
-@pytest.mark.parametrize("args", [["--help"], ["rollout", "--help"]])
+def test_em_runs_and_resumes(tmp_path, capsys):
+    out = tmp_path / "em"
+    args = ["em", str(ROOT / "models/pointmass.toml"), "--iterations", "1", "--eval-rollouts", "10",
+            "--condition", "0", "--rollouts", "8", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    hist = json.loads((out / "history.json").read_text())
+    assert hist["completed_iterations"] == 1 and [r["iteration"] for r in hist["records"]] == [0, 1]
+    assert (out / "em_history.png").stat().st_size > 10_000
+    assert "true cost-to-go" in capsys.readouterr().out
+    # run again with one more iteration: it resumes after the completed one
+    assert main(args[:3] + ["2"] + args[4:]) == 0
+    hist = json.loads((out / "history.json").read_text())
+    assert [r["iteration"] for r in hist["records"]] == [0, 1, 2]
+
+
+@pytest.mark.parametrize("args", [["--help"], ["rollout", "--help"], ["em", "--help"]])
 def test_help(args):
     res = subprocess.run([sys.executable, "-m", "emgps_casadi.cli", *args], capture_output=True, text=True)
     assert res.returncode == 0 and "usage: emgps" in res.stdout

@@ -2,9 +2,9 @@
 
 import gymnasium as gym
 
-from .pointmass import PointMass, exact_linear_dynamics, proportional_controller
+from .pointmass import PointMass, drift_controller, exact_linear_dynamics, proportional_controller
 
 if "emgps/PointMass-v0" not in gym.registry:
     gym.register(id="emgps/PointMass-v0", entry_point="emgps_casadi.envs.pointmass:PointMass")
 
-__all__ = ["PointMass", "exact_linear_dynamics", "proportional_controller"]
+__all__ = ["PointMass", "drift_controller", "exact_linear_dynamics", "proportional_controller"]

@@ -219,3 +219,18 @@ def proportional_controller(task: Task | None = None, gain: float = 4.0, varianc
     F[0, 0] = F[1, 1] = -gain
     e = gain * np.asarray(task.cost.x_target[:2], dtype=float)
     return LinearGaussianController.constant(task.horizon, 4, 2, e=e, variance=variance, F=F)
+
+
+def drift_controller(task: Task | None = None, variance: float = 0.5):
+    """Return a deliberately weak start: no feedback, a constant feed-forward whose open-loop drift
+    from the mean training start reaches the target only at the last step, ``Σ = variance·I``.
+    """
+    from ..controllers import LinearGaussianController
+
+    task = Task() if task is None else task
+    K, dt = task.horizon, task.physics.dt
+    damp = 1.0 - task.physics.damping * dt
+    start = np.mean([c.mean for c in task.conditions], axis=0)[:2]
+    velocity = (np.asarray(task.cost.x_target[:2]) - start) / (K * dt)
+    e = velocity / damp - np.asarray(task.physics.gravity) * dt  # v' = (u + g dt)(1 - c dt)
+    return LinearGaussianController.constant(K, 4, 2, e=e, variance=variance)
