@@ -24,7 +24,9 @@ import time
 import casadi as ca
 import numpy as np
 
+from emgps_casadi.config import Task
 from emgps_casadi.controllers import LinearGaussianController
+from emgps_casadi.envs import exact_linear_dynamics
 from emgps_casadi.inference import TVLGModel, closed_loop, kalman_smoother
 from emgps_casadi.inference.symbolic import SymbolicInference
 
@@ -33,12 +35,7 @@ FUNCTIONS = ("loglik", "loglik_grad", "loglik_hess_cov", "smoother", "expected_h
 
 def point_mass_model(K: int, rng: np.random.Generator, dt: float = 0.05, damping: float = 0.1) -> TVLGModel:
     """Return a velocity-actuated point mass (SPEC §1) with a linear cost channel and small noise."""
-    a = 1.0 - damping * dt
-    g = np.array([0.0, -10.0])
-    Ad = np.zeros((4, 4))
-    Ad[:2, :2] = np.eye(2)
-    Bd = np.vstack([dt * a * np.eye(2), a * np.eye(2)])
-    cd = np.concatenate([dt * a * dt * g, a * dt * g])
+    Ad, Bd, cd = exact_linear_dynamics(Task().replace(physics__dt=dt, physics__damping=damping))
     Ay = np.array([[-0.1, -0.1, 0.0, 0.0]])
     By = np.zeros((1, 2))
     Sigma_P = np.diag([1e-3, 1e-3, 1e-2, 1e-2, 1e-1])
