@@ -173,9 +173,15 @@ class EMTrajectoryOptimizer:
             theta_m, stats["objective"] = theta_i.copy(), aux0
         t_m = time.perf_counter() - t0
 
+        seen: dict[bytes, float] = {}
+
         def L(theta):
-            c = LinearGaussianController.from_theta(theta, K, nx, nu)
-            return _loglik(problem, c, m1, P1) + solver.log_prior(theta)
+            # memoised: the accepted candidate's likelihood is also the record's loglik_new
+            key = theta.tobytes()
+            if key not in seen:
+                c = LinearGaussianController.from_theta(theta, K, nx, nu)
+                seen[key] = _loglik(problem, c, m1, P1) + solver.log_prior(theta)
+            return seen[key]
 
         t0 = time.perf_counter()
         accepted = step = eig = None
