@@ -66,7 +66,13 @@ class NoiseConfig:
 
 @dataclass(frozen=True)
 class CostConfig:
-    """Quadratic cost ``Y = (x-x*)ᵀQx(x-x*) + (u-u*)ᵀQu(u-u*)`` and ``y = exp(-βY)``."""
+    """Quadratic cost ``Y = (x-x*)ᵀQx(x-x*) + (u-u*)ᵀQu(u-u*)``.
+
+    The task's observation is the paper's ``y = exp(-Y)`` (eq. 4). The cost channel the
+    learner models, with its scale β, is a setting of the dynamics fit
+    (``DynamicsSettings.cost_channel``, ``cost_scale``; SPEC §1, §6): that is the one β. A task
+    file's ``cost.beta`` may only say ``1`` (the paper's transform), see :data:`LEGACY_BETA`.
+    """
 
     x_target: tuple[float, ...] = (5.0, 20.0, 0.0, 0.0)
     u_target: tuple[float, ...] = (0.0, 0.0)
@@ -74,8 +80,6 @@ class CostConfig:
     """State weight (symmetric PSD). Default: positions only (SPEC §1 [fill])."""
     Qu: tuple[tuple[float, ...], ...] = ((5e-5, 0.0), (0.0, 5e-5))
     """Action weight (symmetric PD)."""
-    beta: float = 1.0
-    """Scale of the observed-cost transform y = exp(-βY)."""
 
 
 @dataclass(frozen=True)
@@ -84,6 +88,13 @@ class Condition:
 
     mean: tuple[float, ...]
     cov: tuple[tuple[float, ...], ...]
+
+    def moments(self) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(m_1 [nx], P_1 [nx, nx])``, the mean and covariance of ``x_1`` (SPEC §1, §3).
+
+        ``cov`` is always the full matrix here: :func:`load_task` expands a diagonal.
+        """
+        return np.array(self.mean, dtype=float), np.array(self.cov, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -107,13 +118,17 @@ class Task:
     def make_cost(self) -> QuadraticCost:
         """Return the task's :class:`QuadraticCost`."""
         c = self.cost
-        return QuadraticCost(np.array(c.Qx), np.array(c.Qu), np.array(c.x_target), np.array(c.u_target), c.beta)
+        return QuadraticCost(np.array(c.Qx), np.array(c.Qu), np.array(c.x_target), np.array(c.u_target))
+
+    def initial_moments(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(m_1, P_1)`` of condition ``c`` (:meth:`Condition.moments`)."""
+        return self.conditions[c].moments()
 
     def condition_mean(self, c: int) -> np.ndarray:
-        return np.array(self.conditions[c].mean, dtype=float)
+        return self.initial_moments(c)[0]
 
     def condition_cov(self, c: int) -> np.ndarray:
-        return np.array(self.conditions[c].cov, dtype=float)
+        return self.initial_moments(c)[1]
 
     def replace(self, **changes) -> "Task":
         """Return a validated copy with top-level fields or ``section__field`` keys replaced.
@@ -228,7 +243,23 @@ def _noise(d: dict) -> NoiseConfig:
     return NoiseConfig(variance=var, mode=mode)
 
 
+LEGACY_BETA = 1.0
+"""The only value a task file's ``cost.beta`` may take: the paper's ``exp(-Y)``.
+
+The scale β of the cost channel is ``DynamicsSettings.cost_scale``; any other ``cost.beta``
+would be a second β that nothing reads, so it is refused instead of ignored.
+"""
+
+
 def _cost(d: dict, nx: int, nu: int) -> CostConfig:
+    d = dict(d) if isinstance(d, dict) else d
+    if isinstance(d, dict) and "beta" in d:
+        beta = _number("cost.beta", d.pop("beta"))
+        if beta != LEGACY_BETA:
+            raise ConfigError(
+                f"cost.beta: the task's observation is exp(-Y) (paper eq. 4), got {beta}; the cost channel's "
+                "scale β is DynamicsSettings.cost_scale"
+            )
     _check_keys("cost", d, CostConfig)
     c = CostConfig()
     out = dict(
@@ -236,12 +267,9 @@ def _cost(d: dict, nx: int, nu: int) -> CostConfig:
         u_target=_vector("cost.u_target", d.get("u_target", c.u_target), nu),
         Qx=_matrix("cost.Qx", d.get("Qx", c.Qx), nx),
         Qu=_matrix("cost.Qu", d.get("Qu", c.Qu), nu),
-        beta=_number("cost.beta", d.get("beta", c.beta)),
     )
     _psd("cost.Qx", out["Qx"], strict=False)
     _psd("cost.Qu", out["Qu"], strict=True)
-    if out["beta"] <= 0:
-        raise ConfigError(f"cost.beta: must be positive, got {out['beta']}")
     return CostConfig(**out)
 
 

@@ -10,7 +10,13 @@ The flat parameter vector used by the symbolic graphs and the M-step is
 - ``vec F_k`` stacks the *columns* of ``F_k`` (``F_k.reshape(-1, order="F")``),
 - ``vech U_k`` lists the upper-triangular entries row by row (``U_k[np.triu_indices(nu)]``).
 
-:func:`theta_step_layout` gives the slices, so numeric and symbolic code share one layout.
+:func:`theta_step_layout` gives the slices, so numeric and symbolic code share one layout; the
+conversions ``θ ↔ (F, e, U)`` are :meth:`LinearGaussianController.to_theta` /
+:meth:`~LinearGaussianController.from_theta` (NumPy) and :func:`theta_step_sx` (casadi), and
+the positions of ``σ = col_k vech U_k`` in ``θ`` are :meth:`ControllerThetaLayout.sigma_index`.
+
+The point-mass starting controllers (:func:`proportional_controller`, :func:`drift_controller`)
+live here too, next to the class they build.
 """
 
 from __future__ import annotations
@@ -20,9 +26,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .config import Task
 
-class ThetaLayout(NamedTuple):
-    """Index layout of one step's parameters ``θ_k`` inside the flat vector (SPEC §3)."""
+
+class ControllerThetaLayout(NamedTuple):
+    """Index layout of one step's controller parameters ``θ_k`` inside the flat vector (SPEC §3)."""
 
     nx: int
     nu: int
@@ -35,13 +43,25 @@ class ThetaLayout(NamedTuple):
     diag_positions: np.ndarray
     """Positions (within ``θ_k``) of the Cholesky diagonal entries, for bounds and floors."""
 
+    def positions(self, K: int, within) -> np.ndarray:
+        """Return the positions in ``θ = col(θ_1..θ_K)`` of the entries ``within`` each ``θ_k``, time-major."""
+        return (np.arange(K)[:, None] * self.size + np.arange(self.size)[within][None, :]).reshape(-1)
 
-def theta_step_layout(nx: int, nu: int) -> ThetaLayout:
+    def sigma_index(self, K: int) -> np.ndarray:
+        """Return the positions of ``σ = col_k vech U_k`` in ``θ`` [K·nu(nu+1)/2] (SPEC §7)."""
+        return self.positions(K, self.chol)
+
+    def chol_diag_index(self, K: int) -> np.ndarray:
+        """Return the positions of the Cholesky diagonals ``diag U_k`` (all k) in ``θ`` [K·nu]."""
+        return self.positions(K, self.diag_positions)
+
+
+def theta_step_layout(nx: int, nu: int) -> ControllerThetaLayout:
     """Return the slices of ``vec F_k``, ``e_k`` and ``vech U_k`` inside one step's ``θ_k``."""
     n_f, n_c = nu * nx, nu * (nu + 1) // 2
     rows, cols = np.triu_indices(nu)
     diag = n_f + nu + np.flatnonzero(rows == cols)
-    return ThetaLayout(
+    return ControllerThetaLayout(
         nx=nx,
         nu=nu,
         F=slice(0, n_f),
@@ -52,6 +72,18 @@ def theta_step_layout(nx: int, nu: int) -> ThetaLayout:
         triu_cols=cols,
         diag_positions=diag,
     )
+
+
+def theta_step_sx(theta_k, nx: int, nu: int):
+    """Return ``(F_k, e_k, U_k)`` as casadi SX from one step's ``θ_k`` (the symbolic :meth:`~LinearGaussianController.from_theta`)."""
+    import casadi as ca  # only the symbolic graphs need casadi; keep this module NumPy-only to import
+
+    lay = theta_step_layout(nx, nu)
+    F = ca.reshape(theta_k[lay.F], nu, nx)  # vec F is column-major, as casadi's reshape
+    U = ca.SX.zeros(nu, nu)
+    for i, (r, c) in enumerate(zip(lay.triu_rows, lay.triu_cols)):
+        U[int(r), int(c)] = theta_k[lay.chol.start + i]
+    return F, theta_k[lay.e], U
 
 
 def _as_float_array(name: str, value, ndim: int) -> np.ndarray:
@@ -138,7 +170,7 @@ class LinearGaussianController:
 
     # -- flat parameters (SPEC §3) -------------------------------------------------------------
     @property
-    def layout(self) -> ThetaLayout:
+    def layout(self) -> ControllerThetaLayout:
         """Return the per-step layout of ``θ_k``."""
         return theta_step_layout(self.nx, self.nu)
 
@@ -195,3 +227,30 @@ class LinearGaussianController:
         return LinearGaussianController(
             F=self.F if F is None else F, e=self.e if e is None else e, chol=self.chol if chol is None else chol
         )
+
+
+# -- starting controllers for the point mass (SPEC §1) -----------------------------------------
+def proportional_controller(task: Task | None = None, gain: float = 4.0, variance: float = 0.5):
+    """Return ``u = -gain (p̃ - p*) + η``, ``η ~ N(0, variance·I)``: proportional feedback on the position.
+
+    A simple data-collecting controller (SPEC §2.5's identification checks); it acts on
+    whatever state it is given, the measured one in a rollout.
+    """
+    task = Task() if task is None else task
+    F = np.zeros((task.nu, task.nx))
+    F[0, 0] = F[1, 1] = -gain
+    e = gain * np.asarray(task.cost.x_target[:2], dtype=float)
+    return LinearGaussianController.constant(task.horizon, task.nx, task.nu, e=e, variance=variance, F=F)
+
+
+def drift_controller(task: Task | None = None, variance: float = 0.5):
+    """Return a deliberately weak start: no feedback, a constant feed-forward whose open-loop drift
+    from the mean training start reaches the target only at the last step, ``Σ = variance·I``.
+    """
+    task = Task() if task is None else task
+    K, dt = task.horizon, task.physics.dt
+    damp = 1.0 - task.physics.damping * dt
+    start = np.mean([c.mean for c in task.conditions], axis=0)[:2]
+    velocity = (np.asarray(task.cost.x_target[:2]) - start) / (K * dt)
+    e = velocity / damp - np.asarray(task.physics.gravity) * dt  # v' = (u + g dt)(1 - c dt)
+    return LinearGaussianController.constant(K, task.nx, task.nu, e=e, variance=variance)

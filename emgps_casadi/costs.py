@@ -1,10 +1,26 @@
-"""Quadratic tracking cost and the observed cost channel (SPEC §1, paper eq. 4)."""
+"""Quadratic tracking cost and the names of the cost channel (SPEC §1, §6).
+
+The cost channel is what the dynamics fit models as its output row: ``"linear"``,
+``y = -β·Y``, or ``"exp"``, the paper's ``y = exp(-β·Y)`` (eq. 4). The channel and its scale
+β are settings of the dynamics fit (``DynamicsSettings.cost_channel``, ``cost_scale``), the
+one place β lives; :data:`COST_CHANNELS` is the vocabulary every layer checks against.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+COST_CHANNELS = ("linear", "exp")
+"""Transforms ``y = h(Y)`` of the cost channel: ``-β·Y`` or ``exp(-β·Y)`` (SPEC §1)."""
+
+
+def check_cost_channel(channel: str) -> str:
+    """Return ``channel`` if it names a cost channel; raise ``ValueError`` naming the choices otherwise."""
+    if channel not in COST_CHANNELS:
+        raise ValueError(f"cost_channel: unknown value {channel!r} (choose from {', '.join(COST_CHANNELS)})")
+    return channel
 
 
 def check_psd(name: str, M: np.ndarray, strict: bool) -> np.ndarray:
@@ -26,7 +42,7 @@ def check_psd(name: str, M: np.ndarray, strict: bool) -> np.ndarray:
 
 @dataclass(frozen=True)
 class QuadraticCost:
-    """``Y_k = (x-x*)ᵀ Qx (x-x*) + (u-u*)ᵀ Qu (u-u*)`` and ``y_k = exp(-β Y_k)``.
+    """``Y_k = (x-x*)ᵀ Qx (x-x*) + (u-u*)ᵀ Qu (u-u*)``.
 
     Parameters
     ----------
@@ -34,15 +50,12 @@ class QuadraticCost:
     Qu : array [nu, nu], symmetric positive definite.
     x_target : array [nx]
     u_target : array [nu]
-    beta : float
-        Scale of the observed-cost transform ``y = exp(-β Y)`` (SPEC §1 [fill]); the paper uses 1.
     """
 
     Qx: np.ndarray
     Qu: np.ndarray
     x_target: np.ndarray
     u_target: np.ndarray
-    beta: float = 1.0
 
     def __post_init__(self):
         Qx = check_psd("Qx", self.Qx, strict=False)
@@ -53,12 +66,9 @@ class QuadraticCost:
             raise ValueError(f"x_target must have shape ({Qx.shape[0]},) to match Qx, got {xt.shape}")
         if ut.shape != (Qu.shape[0],):
             raise ValueError(f"u_target must have shape ({Qu.shape[0]},) to match Qu, got {ut.shape}")
-        if not (np.isfinite(self.beta) and self.beta > 0):
-            raise ValueError(f"beta must be a positive number, got {self.beta}")
         for name, arr in (("Qx", Qx), ("Qu", Qu), ("x_target", xt), ("u_target", ut)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
-        object.__setattr__(self, "beta", float(self.beta))
 
     @property
     def nx(self) -> int:
@@ -82,10 +92,6 @@ class QuadraticCost:
         """Return the quadratic cost ``Y_k`` (broadcast over leading dimensions)."""
         return self.state_cost(x) + self.action_cost(u)
 
-    def y(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Return the observed cost ``y_k = exp(-β Y_k)`` (paper eq. 4 with scale β)."""
-        return np.exp(-self.beta * self.Y(x, u))
-
     def derivatives(self, x: np.ndarray, u: np.ndarray):
         """Return ``(Y_x, Y_u, Y_xx, Y_uu, Y_ux)`` of ``Y`` at one point ``(x, u)``."""
         x = np.asarray(x, dtype=float)
@@ -96,17 +102,4 @@ class QuadraticCost:
             2.0 * self.Qx,
             2.0 * self.Qu,
             np.zeros((self.nu, self.nx)),
-        )
-
-    def y_derivatives(self, x: np.ndarray, u: np.ndarray):
-        """Return ``(y_x, y_u, y_xx, y_uu, y_ux)`` of ``y = exp(-β Y)`` at one point."""
-        Yx, Yu, Yxx, Yuu, Yux = self.derivatives(x, u)
-        y = float(self.y(x, u))
-        b = self.beta
-        return (
-            -b * y * Yx,
-            -b * y * Yu,
-            y * (b * b * np.outer(Yx, Yx) - b * Yxx),
-            y * (b * b * np.outer(Yu, Yu) - b * Yuu),
-            y * (b * b * np.outer(Yu, Yx) - b * Yux),
         )

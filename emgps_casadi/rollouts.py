@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
 from .costs import QuadraticCost
+from .files import save_npz
 
 Policy = Callable[[int, np.ndarray, np.random.Generator], np.ndarray]
 """Any callable ``policy(k, observation, rng) -> action``; a controller or a network policy."""
@@ -24,7 +24,9 @@ class Trajectories:
     observations : [N, K+1, nx]   measured states ``x̃_k`` the learner sees
     actions : [N, K, nu]   applied actions ``u_1 .. u_K``
     costs : [N, K]   quadratic costs ``Y_k(x_k, u_k)`` on the true states
-    observed_costs : [N, K]   cost channel ``y_k = exp(-β Y_k)``
+    observed_costs : [N, K]   the paper's observation ``exp(-Y_k)`` (eq. 4), kept for reference;
+        the dynamics fit models ``cost_channel_values(costs, …)`` of its settings instead, where
+        the one scale β is ``DynamicsSettings.cost_scale`` (SPEC §1, §6)
     condition : [N]   index of the initial-state condition of each rollout
     """
 
@@ -82,10 +84,7 @@ class Trajectories:
 
     def save(self, path) -> None:
         """Write the arrays to an ``.npz`` file (atomically: temp file, then rename)."""
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, **{f.name: getattr(self, f.name) for f in fields(self)})
-        tmp.replace(path)
+        save_npz(path, **{f.name: getattr(self, f.name) for f in fields(self)})
 
     @classmethod
     def load(cls, path) -> "Trajectories":
@@ -154,6 +153,6 @@ def sample_rollouts(
         observations=np.asarray(obs_all),
         actions=actions,
         costs=Y,
-        observed_costs=np.exp(-cost.beta * Y),
+        observed_costs=np.exp(-Y),
         condition=np.asarray(cond_idx, dtype=int),
     )

@@ -55,3 +55,26 @@ def test_errors_name_the_key(tmp_path, text, match):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError, match="no such task file"):
         load_task(tmp_path / "nope.toml")
+
+
+def test_initial_moments_of_a_condition(tmp_path):
+    path = tmp_path / "task.toml"
+    path.write_text("[[conditions]]\nmean = [1, 2, 3, 4]\ncov = [0.5, 0.25, 0, 0]\n")
+    task = load_task(path)
+    m1, P1 = task.initial_moments(0)
+    np.testing.assert_array_equal(m1, [1.0, 2.0, 3.0, 4.0])
+    np.testing.assert_array_equal(P1, np.diag([0.5, 0.25, 0.0, 0.0]))  # a diagonal in the file, a matrix here
+    np.testing.assert_array_equal(task.condition_mean(0), m1)
+    np.testing.assert_array_equal(task.condition_cov(0), P1)
+
+
+@pytest.mark.parametrize("beta, ok", [(1.0, True), (1, True), (0.01, False)])
+def test_cost_beta_is_only_the_papers_transform(tmp_path, beta, ok):
+    """The one β is the dynamics fit's cost_scale; a task's cost.beta other than 1 is refused, not ignored."""
+    path = tmp_path / "task.toml"
+    path.write_text(f"[cost]\nbeta = {beta}\n")
+    if ok:
+        assert load_task(path) == Task() and "beta" not in to_dict(Task())["cost"]
+    else:
+        with pytest.raises(ConfigError, match=r"^cost.beta: .*DynamicsSettings.cost_scale"):
+            load_task(path)

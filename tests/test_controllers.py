@@ -1,9 +1,17 @@
-"""LinearGaussianController: validation, sampling moments, flat parameters."""
+"""LinearGaussianController: validation, sampling moments, flat parameters; the starting controllers."""
 
 import numpy as np
 import pytest
 
-from emgps_casadi.controllers import LinearGaussianController, theta_step_layout
+from emgps_casadi.config import Task
+from emgps_casadi.controllers import (
+    LinearGaussianController,
+    drift_controller,
+    proportional_controller,
+    theta_step_layout,
+    theta_step_sx,
+)
+from emgps_casadi.envs import exact_linear_dynamics
 
 
 def random_controller(rng, K=3, nx=4, nu=2):
@@ -76,3 +84,57 @@ def test_arrays_are_read_only():
     ctl = LinearGaussianController.constant(2, 4, 2, variance=0.5)
     with pytest.raises(ValueError):
         ctl.F[0, 0, 0] = 1.0
+
+
+def test_sigma_and_chol_diag_positions_pick_the_factor_entries():
+    ctl = random_controller(np.random.default_rng(4), K=3, nx=4, nu=2)
+    theta, lay = ctl.to_theta(), ctl.layout
+    expected = np.concatenate([[c[0, 0], c[0, 1], c[1, 1]] for c in ctl.chol])
+    np.testing.assert_array_equal(theta[lay.sigma_index(3)], expected)
+    np.testing.assert_array_equal(theta[lay.chol_diag_index(3)], np.diagonal(ctl.chol, axis1=1, axis2=2).ravel())
+
+
+def test_theta_step_sx_matches_from_theta():
+    import casadi as ca
+
+    K, nx, nu = 2, 3, 3
+    ctl = random_controller(np.random.default_rng(5), K=K, nx=nx, nu=nu)
+    lay = theta_step_layout(nx, nu)
+    th = ca.SX.sym("theta_k", lay.size)
+    unpack = ca.Function("unpack", [th], list(theta_step_sx(th, nx, nu)))
+    for k, step in enumerate(ctl.to_theta().reshape(K, lay.size)):
+        F, e, U = (np.array(v) for v in unpack(step))
+        np.testing.assert_array_equal(F, ctl.F[k])
+        np.testing.assert_array_equal(e.ravel(), ctl.e[k])
+        np.testing.assert_array_equal(U, ctl.chol[k])
+
+
+def test_proportional_controller_pulls_the_position_to_the_target():
+    task = Task()
+    ctl = proportional_controller(task, gain=3.0, variance=0.2)
+    x = np.array([1.0, 2.0, 7.0, -4.0])
+    target = np.array(task.cost.x_target[:2])
+    for k in (0, task.horizon - 1):
+        np.testing.assert_allclose(ctl.mean(k, x), -3.0 * (x[:2] - target))  # velocities are ignored
+    np.testing.assert_allclose(ctl.cov, 0.2 * np.tile(np.eye(2), (task.horizon, 1, 1)))
+
+
+def test_drift_controller_reaches_the_target_at_the_last_step():
+    """Open loop on the exact point mass (SPEC §1) from the mean start: the target at step K, not before."""
+    task = Task()
+    A, B, c = exact_linear_dynamics(task)
+    ctl = drift_controller(task)
+    x = np.mean([cond.mean for cond in task.conditions], axis=0)
+    path = []
+    for k in range(task.horizon):
+        x = A @ x + B @ ctl.mean(k, x) + c
+        path.append(x[:2])
+    np.testing.assert_allclose(path[-1], task.cost.x_target[:2], atol=1e-9)
+    assert np.linalg.norm(path[task.horizon // 2] - np.array(task.cost.x_target[:2])) > 5.0
+    assert not np.any(ctl.F)
+
+
+def test_envs_reexports_the_starting_controllers():
+    import emgps_casadi.envs as envs
+
+    assert envs.proportional_controller is proportional_controller and envs.drift_controller is drift_controller

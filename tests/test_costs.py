@@ -1,13 +1,13 @@
-"""QuadraticCost values and derivatives against direct formulas and finite differences."""
+"""QuadraticCost values and derivatives against direct formulas and finite differences; the cost-channel names."""
 
 import numpy as np
 import pytest
 
-from emgps_casadi.costs import QuadraticCost
+from emgps_casadi.costs import COST_CHANNELS, QuadraticCost, check_cost_channel
 
 
-def make_cost(beta=1.0):
-    return QuadraticCost(np.diag([1.0, 1.0, 0.0, 0.0]), 5e-5 * np.eye(2), [5.0, 20.0, 0.0, 0.0], [0.0, 0.0], beta)
+def make_cost():
+    return QuadraticCost(np.diag([1.0, 1.0, 0.0, 0.0]), 5e-5 * np.eye(2), [5.0, 20.0, 0.0, 0.0], [0.0, 0.0])
 
 
 def test_values():
@@ -15,18 +15,15 @@ def test_values():
     x, u = np.array([0.0, 5.0, 1.0, 1.0]), np.array([10.0, 20.0])
     Y = 25 + 225 + 5e-5 * (100 + 400)
     assert cost.Y(x, u) == pytest.approx(Y)
-    assert make_cost(0.01).y(x, u) == pytest.approx(np.exp(-0.01 * Y))
     X = np.stack([x, x]), np.stack([u, u])
     np.testing.assert_allclose(cost.Y(*X), [Y, Y])
 
 
-@pytest.mark.parametrize("which", ["Y", "y"])
-def test_derivatives_against_finite_differences(which):
-    cost = make_cost(beta=0.05)
+def test_derivatives_against_finite_differences():
+    cost = make_cost()
     rng = np.random.default_rng(0)
     x, u = np.array([4.0, 18.0, 0.3, -0.2]) + 0.1 * rng.normal(size=4), rng.normal(size=2)
-    f = cost.Y if which == "Y" else cost.y
-    d = cost.derivatives(x, u) if which == "Y" else cost.y_derivatives(x, u)
+    f, d = cost.Y, cost.derivatives(x, u)
     z = np.concatenate([x, u])
     h = 1e-5
 
@@ -54,5 +51,11 @@ def test_derivatives_against_finite_differences(which):
 def test_validation(Qx, Qu, match):
     with pytest.raises(ValueError, match=match):
         QuadraticCost(Qx, Qu, np.zeros(4), np.zeros(2))
-    with pytest.raises(ValueError, match="beta"):
-        QuadraticCost(np.eye(4), np.eye(2), np.zeros(4), np.zeros(2), beta=-1.0)
+
+
+def test_cost_channel_names():
+    assert COST_CHANNELS == ("linear", "exp")
+    for name in COST_CHANNELS:
+        assert check_cost_channel(name) == name
+    with pytest.raises(ValueError, match=r"cost_channel: unknown value 'log' \(choose from linear, exp\)"):
+        check_cost_channel("log")

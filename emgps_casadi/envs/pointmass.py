@@ -21,6 +21,7 @@ import numpy as np
 import pymunk
 
 from ..config import Task
+from ..numerics import sample_gaussian
 
 BODY_RADIUS = 0.5
 WALL_BOX = ((-20.0, 0.0), (20.0, 40.0))
@@ -172,10 +173,7 @@ class PointMass(gym.Env):
             if x.shape != (4,) or not np.all(np.isfinite(x)):
                 raise ValueError(f"x0 must be 4 finite numbers [px, py, vx, vy], got {options['x0']!r}")
         else:
-            mean, cov = self.task.condition_mean(condition), self.task.condition_cov(condition)
-            # cov may be singular (zero velocity spread): sample through its eigen-decomposition.
-            w, V = np.linalg.eigh(cov)
-            x = mean + V @ (np.sqrt(np.clip(w, 0.0, None)) * self.np_random.standard_normal(4))
+            x = sample_gaussian(*self.conditions[condition].moments(), self.np_random)
         noise = self.task.noise
         if noise.mode == "initial" and noise.variance > 0:
             x = x + np.sqrt(noise.variance) * self.np_random.standard_normal(4)
@@ -205,32 +203,3 @@ class PointMass(gym.Env):
         info = {"state": self._state.copy(), "cost": -reward, "step": self._k}
         return self._observe(self._state), reward, False, truncated, info
 
-
-def proportional_controller(task: Task | None = None, gain: float = 4.0, variance: float = 0.5):
-    """Return ``u = -gain (p̃ - p*) + η``, ``η ~ N(0, variance·I)``: proportional feedback on the position.
-
-    A simple data-collecting controller (SPEC §2.5's identification checks); it acts on
-    whatever state it is given, the measured one in a rollout.
-    """
-    from ..controllers import LinearGaussianController
-
-    task = Task() if task is None else task
-    F = np.zeros((2, 4))
-    F[0, 0] = F[1, 1] = -gain
-    e = gain * np.asarray(task.cost.x_target[:2], dtype=float)
-    return LinearGaussianController.constant(task.horizon, 4, 2, e=e, variance=variance, F=F)
-
-
-def drift_controller(task: Task | None = None, variance: float = 0.5):
-    """Return a deliberately weak start: no feedback, a constant feed-forward whose open-loop drift
-    from the mean training start reaches the target only at the last step, ``Σ = variance·I``.
-    """
-    from ..controllers import LinearGaussianController
-
-    task = Task() if task is None else task
-    K, dt = task.horizon, task.physics.dt
-    damp = 1.0 - task.physics.damping * dt
-    start = np.mean([c.mean for c in task.conditions], axis=0)[:2]
-    velocity = (np.asarray(task.cost.x_target[:2]) - start) / (K * dt)
-    e = velocity / damp - np.asarray(task.physics.gravity) * dt  # v' = (u + g dt)(1 - c dt)
-    return LinearGaussianController.constant(K, 4, 2, e=e, variance=variance)

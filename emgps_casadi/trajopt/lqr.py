@@ -6,6 +6,7 @@ import numpy as np
 
 from ..controllers import LinearGaussianController
 from ..costs import QuadraticCost
+from ..numerics import symmetrise
 
 
 def _time_varying(name: str, M, K: int, ndim: int) -> np.ndarray:
@@ -45,10 +46,10 @@ def finite_horizon_lqr(A, B, c, cost: QuadraticCost, K: int, variance: float = 1
         Hux = Bk.T @ P @ Ak
         hx = -Qx @ cost.x_target + Ak.T @ Pc_p
         hu = -Qu @ cost.u_target + Bk.T @ Pc_p
-        L = np.linalg.cholesky(0.5 * (Huu + Huu.T))
+        L = np.linalg.cholesky(symmetrise(Huu))
         F[k] = -np.linalg.solve(L.T, np.linalg.solve(L, Hux))
         e[k] = -np.linalg.solve(L.T, np.linalg.solve(L, hu))
         P = Hxx + Hux.T @ F[k]
-        P = 0.5 * (P + P.T)
+        P = symmetrise(P)
         p = hx + Hux.T @ e[k]
     return LinearGaussianController.constant(K, nx, nu, variance=variance).with_params(F=F, e=e)

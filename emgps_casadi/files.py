@@ -1,0 +1,43 @@
+"""Atomic file writing: a crash or a concurrent reader never sees a half-written file.
+
+Everything is written to a temporary name beside the target and renamed onto it
+(``os.replace`` is atomic on POSIX and Windows within one file system).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+
+@contextmanager
+def atomic_path(path):
+    """Yield a temporary path beside ``path`` to write to; it replaces ``path`` when the block succeeds.
+
+    The temporary name carries the process id, so concurrent writers of one target do not
+    clobber each other's temporary file. On an exception the temporary file is removed and
+    ``path`` is left as it was.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_json(path, data, indent: int = 2) -> None:
+    """Write ``data`` as JSON to ``path`` atomically (a trailing newline included)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=indent) + "\n")
+
+
+def save_npz(path, **arrays) -> None:
+    """Write ``arrays`` to the ``.npz`` file ``path`` atomically (``np.savez``)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:  # a file object: savez appends no ".npz"
+        np.savez(f, **arrays)
