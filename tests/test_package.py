@@ -1,7 +1,9 @@
-"""The public API: what ``import emgps_casadi`` provides."""
+"""The public API: what ``import emgps_casadi`` provides, and the names the inference split keeps."""
 
 import subprocess
 import sys
+
+import pytest
 
 import emgps_casadi
 
@@ -25,3 +27,14 @@ def test_top_level_exports():
 
     assert emgps_casadi.PointMass is PointMass and emgps_casadi.load_task is load_task
     assert set(emgps_casadi.__all__) <= set(dir(emgps_casadi))
+
+
+@pytest.mark.parametrize("module", ["emgps_casadi.inference", "emgps_casadi.inference.symbolic"])
+def test_inference_names_survive_the_split(module):
+    import importlib
+
+    mod = importlib.import_module(module)
+    names = ["SymbolicInference", "symbolic_inference", "symbolic_lgssm_loglik", "pack_model", "pack_moments",
+             "pack_lgssm", "pack_sequences", "pack_data"]
+    assert all(hasattr(mod, n) for n in names)
+    assert mod.pack_data is mod.pack_sequences  # the former name, kept for callers

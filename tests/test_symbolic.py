@@ -5,6 +5,8 @@ gradients and Hessians agree with central differences; the SX and MX constructio
 the Fisher identity ``∇𝓛(θ, θ^i)|_{θ^i} = ∇L_θ(Y)|_{θ^i}`` holds.
 """
 
+from fractions import Fraction
+
 import numpy as np
 import pytest
 
@@ -16,11 +18,13 @@ from emgps_casadi.inference import (
     expected_moments,
     kalman_filter,
     kalman_smoother,
-    pack_data,
     pack_lgssm,
+    pack_sequences,
     symbolic_inference,
     symbolic_lgssm_loglik,
 )
+from emgps_casadi.inference import function_cache
+from emgps_casadi.inference.kernels import kf_step_sx
 from emgps_casadi.inference.symbolic import SymbolicInference
 from random_problems import rand_pd, rand_model, rand_controller
 
@@ -206,18 +210,33 @@ def test_theta_layout_is_the_controllers():
     assert ref != pytest.approx(kalman_filter(closed_loop(model, ctrl), y, model.x1_mean, model.x1_cov).loglik)
 
 
-def test_factory_caches_and_disk_cache_roundtrip(tmp_path):
+def test_factory_caches_per_shape():
     assert symbolic_inference(4, 2, 1, 1) is symbolic_inference(4, 2, 1, 1)
     assert symbolic_inference(4, 2, 1, 1) is not symbolic_inference(4, 2, 1, 1, construction="sx")
+
+
+def test_disk_cache_loads_instead_of_rebuilding(tmp_path, monkeypatch):
+    """A second instance loads the saved Function (building is made to fail), and a new code hash rebuilds."""
     model, ctrl, y = problem(8, 4, 2, 1, 1)
     cold = SymbolicInference(4, 2, 1, 1, cache_dir=tmp_path)
     args = cold.inputs(ctrl, model, y)
     ref = as_np(cold.loglik_hess_cov(*args))
-    files = list(tmp_path.glob("emgps_loglik_hess_cov_*.casadi"))
-    assert len(files) == 1
+    assert cold.sources["loglik_hess_cov"] == "built"
+    (path,) = tmp_path.glob("emgps_loglik_hess_cov_*.casadi")
+    stamp = path.stat().st_mtime_ns
+
+    def no_build(self):
+        raise AssertionError("the graph was rebuilt")
+
+    monkeypatch.setattr(SymbolicInference, "_loglik_graph", no_build)
     warm = SymbolicInference(4, 2, 1, 1, cache_dir=tmp_path)
     np.testing.assert_array_equal(as_np(warm.loglik_hess_cov(*args)), ref)
-    assert "loglik_hess_cov" in warm.build_times
+    assert warm.sources["loglik_hess_cov"] == "loaded" and "loglik_hess_cov" in warm.build_times
+    assert path.stat().st_mtime_ns == stamp
+    # negative control: edited graph code (another fingerprint) must not load the old file
+    monkeypatch.setattr(function_cache, "code_fingerprint", lambda: "edited")
+    with pytest.raises(AssertionError, match="rebuilt"):
+        SymbolicInference(4, 2, 1, 1, cache_dir=tmp_path).loglik_hess_cov
 
 
 def test_inputs_validation():
@@ -247,5 +266,51 @@ def test_generic_lgssm_loglik_with_inputs(construction):
     Y, U = rng.standard_normal((N, K, ny)), rng.standard_normal((N, K, nu))
     m1, P1 = rng.standard_normal(nx), rand_pd(rng, nx)
     f = symbolic_lgssm_loglik(K, nx, ny, nu, N, construction)
-    val = float(f(pack_lgssm(lg), pack_data(Y), pack_data(U), m1, P1))
+    val = float(f(pack_lgssm(lg), pack_sequences(Y), pack_sequences(U), m1, P1))
     assert val == pytest.approx(np.sum(kalman_filter(lg, Y, m1, P1, u=U).loglik), abs=1e-10)
+
+
+# -- numerically safe measurement update ----------------------------------------------------------
+def _exact_posterior_cov(P, C, R):
+    """``P - P Cᵀ (C P Cᵀ + R)⁻¹ C P`` in exact rational arithmetic (ny = 2), rounded once at the end."""
+    P, C, R = ([[Fraction(float(v)) for v in row] for row in M] for M in (P, C, R))
+
+    def mul(X, Y):
+        return [[sum(X[i][k] * Y[k][j] for k in range(len(Y))) for j in range(len(Y[0]))] for i in range(len(X))]
+
+    CP = mul(C, P)
+    s = [[a + r for a, r in zip(row, rrow)] for row, rrow in zip(mul(CP, [list(c) for c in zip(*C)]), R)]
+    det = s[0][0] * s[1][1] - s[0][1] * s[1][0]
+    s_inv = [[s[1][1] / det, -s[0][1] / det], [-s[1][0] / det, s[0][0] / det]]
+    X = mul([list(c) for c in zip(*CP)], mul(s_inv, CP))
+    return np.array([[float(P[i][j] - X[i][j]) for j in range(len(P))] for i in range(len(P))])
+
+
+def test_measurement_update_is_accurate_when_the_measurement_is_precise():
+    """P_{k|k} of the SX kernel against exact arithmetic, prior variances 1e4..1e8, R 1e-8..1e-6 (SPEC §4).
+
+    The Joseph form ``(I - GC) P (I - GC)ᵀ + G R Gᵀ`` (as the NumPy twin) stays within 3e-13 of
+    the exact value here; the plain ``P - G C P`` (the negative control) loses 10 times that.
+    """
+    import casadi as ca
+
+    nx, ny = 3, 2
+    P, C, R = ca.SX.sym("P", nx, nx), ca.SX.sym("C", ny, nx), ca.SX.sym("R", ny, ny)
+    Z = ca.SX.zeros
+    Pf = kf_step_sx(Z(nx, 1), P, Z(ny, 1), Z(nx, nx), Z(nx, 1), C, Z(ny, 1), Z(nx, nx), R, Z(nx, ny))[1]
+    update = ca.Function("update", [P, C, R], [Pf])
+    rng = np.random.default_rng(0)
+    err, err_plain = [], []
+    for _ in range(100):
+        V = np.linalg.qr(rng.standard_normal((nx, nx)))[0]
+        Pn = V @ np.diag(10.0 ** rng.uniform(4, 8, nx)) @ V.T
+        Pn = 0.5 * (Pn + Pn.T)
+        Cn, Rn = rng.standard_normal((ny, nx)), np.diag(10.0 ** rng.uniform(-8, -6, ny))
+        exact = _exact_posterior_cov(Pn, Cn, Rn)
+        G = np.linalg.solve(Cn @ Pn @ Cn.T + Rn, Cn @ Pn).T
+        plain = Pn - G @ Cn @ Pn
+        scale = np.abs(exact).max()
+        err.append(np.abs(np.array(update(Pn, Cn, Rn)) - exact).max() / scale)
+        err_plain.append(np.abs(0.5 * (plain + plain.T) - exact).max() / scale)
+    assert max(err) < 3e-13
+    assert max(err_plain) > 3e-12

@@ -1,4 +1,9 @@
-"""E-step machinery: the closed loop, Kalman filter and RTS smoother, numeric and symbolic (SPEC §3–§5)."""
+"""E-step machinery: the closed loop, Kalman filter and RTS smoother, numeric and symbolic (SPEC §3–§5).
+
+Numeric (NumPy, the reference): :mod:`.lgssm` (containers, closed loop), :mod:`.kalman`
+(filter, smoother, EM statistics). Symbolic (casadi): :mod:`.packing`, :mod:`.kernels`,
+:mod:`.graphs`, :mod:`.function_cache`, :mod:`.lgssm_graph`, gathered in :mod:`.symbolic`.
+"""
 
 from .kalman import (
     FilterResult,
@@ -16,6 +21,7 @@ from .symbolic import (
     pack_lgssm,
     pack_model,
     pack_moments,
+    pack_sequences,
     symbolic_inference,
     symbolic_lgssm_loglik,
 )
@@ -38,6 +44,7 @@ __all__ = [
     "symbolic_lgssm_loglik",
     "pack_model",
     "pack_moments",
+    "pack_sequences",
     "pack_data",
     "pack_lgssm",
 ]

@@ -21,9 +21,9 @@ import numpy as np
 from scipy import linalg as sla
 from scipy.linalg import lapack as _lapack
 
+from ..numerics import LOG_2PI
+from ..numerics import symmetrise
 from .lgssm import LGSSM, TVLGModel, closed_loop_gamma, closed_loop_noise
-
-_LOG_2PI = float(np.log(2.0 * np.pi))
 
 
 class FilterResult(NamedTuple):
@@ -77,10 +77,6 @@ class Moments(NamedTuple):
     """[K, nz, nz]: ``Σ_n E[z̄_k z̄_kᵀ]``."""
     N: int
     """Number of sequences summed."""
-
-
-def _sym(M: np.ndarray) -> np.ndarray:
-    return 0.5 * (M + np.swapaxes(M, -1, -2))
 
 
 def _chol(M: np.ndarray) -> np.ndarray:
@@ -160,7 +156,7 @@ def _prepare(lgssm: LGSSM, y, m1, P1, u):
     scale = max(1.0, float(np.max(np.abs(P1))))
     if np.max(np.abs(P1 - P1.T)) > 1e-9 * scale:
         raise ValueError("P1 is not symmetric")
-    P1 = _sym(P1)
+    P1 = symmetrise(P1)
     if np.linalg.eigvalsh(P1)[0] < -1e-10 * scale:
         raise ValueError(f"P1 is not positive semi-definite (smallest eigenvalue {np.linalg.eigvalsh(P1)[0]:.3g})")
     return Y, U, M1, P1, batched
@@ -189,25 +185,25 @@ def _filter(lgssm: LGSSM, Y, U, M1, P1):
             yk = yk - U[:, k] @ lgssm.D[k].T
             xk_in = xk_in + U[:, k] @ lgssm.B[k].T
         eps = yk - m @ C.T
-        s = _sym(C @ P @ C.T + R)
+        s = symmetrise(C @ P @ C.T + R)
         Ls = _chol(s)  # s ⪰ R ≻ 0
         sol = _chol_solve(Ls, np.hstack([C @ P, eps.T]))
         G = sol[:, :nx].T
         m_f = m + eps @ G.T
         # Joseph form keeps P_{k|k} PSD under rounding (SPEC §4).
         IGC = I - G @ C
-        P_f = _sym(IGC @ P @ IGC.T + G @ R @ G.T)
+        P_f = symmetrise(IGC @ P @ IGC.T + G @ R @ G.T)
         logdet = 2.0 * np.sum(np.log(np.diag(Ls)))
         maha = np.sum(eps * sol[:, nx:].T, axis=1)
-        loglik += -0.5 * (ny * _LOG_2PI + logdet + maha)
+        loglik += -0.5 * (ny * LOG_2PI + logdet + maha)
         mf[:, k], Pf[k] = m_f, P_f
         # Decorrelated prediction (SPEC §4): E[w | v] = S R⁻¹ v.
         KS = _chol_solve(_chol(R), S.T).T
         Ah = A - KS @ C
-        Qh = _sym(lgssm.Q[k] - KS @ S.T)
+        Qh = symmetrise(lgssm.Q[k] - KS @ S.T)
         Ahat[k], Qhat[k] = Ah, Qh
         m = m_f @ Ah.T + xk_in + yk @ KS.T
-        P = _sym(Ah @ P_f @ Ah.T + Qh)
+        P = symmetrise(Ah @ P_f @ Ah.T + Qh)
     mp[:, K], Pp[K] = m, P
     mf[:, K], Pf[K] = m, P
     return mf, Pf, mp, Pp, Ahat, Qhat, loglik
@@ -228,7 +224,7 @@ def _smooth(mf, Pf, mp, Pp, Ahat, Qhat):
         ms[:, k] = mf[:, k] + (ms[:, k + 1] - mp[:, k + 1]) @ J.T
         # P_{k|k} - J P_{k+1|k} Jᵀ written as a Joseph form, so the result stays PSD.
         IJA = I - J @ Ah
-        Ps[k] = _sym(IJA @ Pf[k] @ IJA.T + J @ Qhat[k] @ J.T + J @ Ps[k + 1] @ J.T)
+        Ps[k] = symmetrise(IJA @ Pf[k] @ IJA.T + J @ Qhat[k] @ J.T + J @ Ps[k + 1] @ J.T)
         cross[k] = Ps[k + 1] @ J.T
     return ms, Ps, cross
 
@@ -349,7 +345,7 @@ def expected_moments(result: SmootherResult, y, u=None) -> Moments:
     Psi[:, :nx, :nx] += cross.sum(axis=0)
     S[:, :nx, :nx] += covs[:, :K].sum(axis=0)
     assert Phi.shape == (K, nx + ny, nx + ny) and S.shape == (K, nz, nz)
-    return Moments(Phi=_sym(Phi), Psi=Psi, S=_sym(S), N=int(N))
+    return Moments(Phi=symmetrise(Phi), Psi=Psi, S=symmetrise(S), N=int(N))
 
 
 def expected_loglik(model: TVLGModel, controller, moments: Moments, per_step: bool = False):
@@ -393,5 +389,5 @@ def expected_loglik(model: TVLGModel, controller, moments: Moments, per_step: bo
             raise ValueError(f"closed-loop noise covariance Π[{k}] is not positive definite") from None
         logdet = 2.0 * np.sum(np.log(np.diag(Lp)))
         tr = np.trace(_chol_solve(Lp, W[k]))
-        terms[k] = -0.5 * (moments.N * ((nx + ny) * _LOG_2PI + logdet) + tr)
+        terms[k] = -0.5 * (moments.N * ((nx + ny) * LOG_2PI + logdet) + tr)
     return terms if per_step else float(terms.sum())

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..numerics import symmetrise
+
 _SYM_RTOL = 1e-9
 """Relative asymmetry tolerated in covariances (rounding from products such as ``B Σ Bᵀ``)."""
 
@@ -43,7 +45,7 @@ def _check_psd(owner: str, name: str, mats: np.ndarray, strict: bool = False) ->
         scale = max(1.0, float(np.max(np.abs(M))))
         if np.max(np.abs(M - M.T)) > _SYM_RTOL * scale:
             raise ValueError(f"{owner}.{name}[{k}] is not symmetric (max |M - Mᵀ| = {np.max(np.abs(M - M.T)):.3g})")
-        M = 0.5 * (M + M.T)
+        M = symmetrise(M)
         eig = np.linalg.eigvalsh(M)
         top = max(1.0, float(np.max(np.abs(eig))))
         if eig[0] < -_PSD_RTOL * top:
@@ -316,7 +318,7 @@ def closed_loop_noise(model: TVLGModel, controller) -> np.ndarray:
     _check_controller(model, controller)
     BP = model.BP
     Pi = model.Sigma_P + np.einsum("kiu,kuv,kjv->kij", BP, effective_action_cov(model, controller), BP)
-    return 0.5 * (Pi + np.swapaxes(Pi, 1, 2))
+    return symmetrise(Pi)
 
 
 def closed_loop_gamma(model: TVLGModel, controller) -> np.ndarray:
