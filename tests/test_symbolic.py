@@ -23,7 +23,7 @@ from emgps_casadi.inference import (
     symbolic_inference,
     symbolic_lgssm_loglik,
 )
-from emgps_casadi.inference import function_cache
+from emgps_casadi.inference import graphs
 from emgps_casadi.inference.kernels import kf_step_sx
 from emgps_casadi.inference.symbolic import SymbolicInference
 from random_problems import rand_pd, rand_model, rand_controller
@@ -234,7 +234,7 @@ def test_disk_cache_loads_instead_of_rebuilding(tmp_path, monkeypatch):
     assert warm.sources["loglik_hess_cov"] == "loaded" and "loglik_hess_cov" in warm.build_times
     assert path.stat().st_mtime_ns == stamp
     # negative control: edited graph code (another fingerprint) must not load the old file
-    monkeypatch.setattr(function_cache, "code_fingerprint", lambda: "edited")
+    monkeypatch.setattr(graphs, "code_fingerprint", lambda *files: "edited")
     with pytest.raises(AssertionError, match="rebuilt"):
         SymbolicInference(4, 2, 1, 1, cache_dir=tmp_path).loglik_hess_cov
 

@@ -1,8 +1,8 @@
 """Disk cache of casadi Functions (``casadi.Function.save/load``), keyed so stale files are never loaded.
 
-A file's name carries the graph's name, its shape key and :func:`code_fingerprint`, a hash of
-the code that defines the graphs and of casadi's version: any edit of that code, or another
-casadi, gives new names, and the old files are simply not found.
+A file's name carries the graph's name and a key: its shape and :func:`code_fingerprint`, a
+hash of the code that defines the graph and of casadi's version. Any edit of that code, or
+another casadi, gives new names, and the old files are simply not found.
 """
 
 from __future__ import annotations
@@ -22,21 +22,18 @@ log = logging.getLogger(__name__)
 
 
 @lru_cache(maxsize=None)
-def code_fingerprint() -> str:
-    """Return a short hash of the graph-defining modules and casadi's version."""
-    from .. import controllers, numerics  # the θ layout and the shared constants
-    from . import graphs, kernels, packing
-
+def code_fingerprint(*files) -> str:
+    """Return a short hash of the given source files (the graph-defining code) and casadi's version."""
     h = hashlib.sha1()
-    for module in (graphs, kernels, packing, controllers, numerics):
-        h.update(Path(module.__file__).read_bytes())
+    for file in files:
+        h.update(Path(file).read_bytes())
     h.update(ca.__version__.encode())
     return h.hexdigest()[:10]
 
 
 def cache_path(cache_dir, name: str, key: str) -> Path:
-    """Return the file that holds Function ``name`` of shape ``key`` in ``cache_dir``."""
-    return Path(cache_dir) / f"emgps_{name}_{key}_{code_fingerprint()}.casadi"
+    """Return the file that holds Function ``name`` under ``key`` (shape and code fingerprint) in ``cache_dir``."""
+    return Path(cache_dir) / f"emgps_{name}_{key}.casadi"
 
 
 def load_or_build(cache_dir, name: str, key: str, build: Callable[[], ca.Function]) -> tuple[ca.Function, str, float]:

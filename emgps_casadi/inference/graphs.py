@@ -37,13 +37,18 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from .. import controllers, numerics
 from ..controllers import theta_step_layout
 from ..numerics import symmetrise
-from .function_cache import load_or_build
+from . import kernels, packing
+from .function_cache import code_fingerprint, load_or_build
 from .kalman import Moments
 from .kernels import check_construction, closed_loop_sx, kf_step_sx, q_step_sx, rts_step_sx, scan_filter
 from .lgssm import TVLGModel
 from .packing import model_layout, moments_layout, pack_model, pack_moments, pack_sequences, unpack_covs, unpack_states
+
+GRAPH_CODE = (__file__, kernels.__file__, packing.__file__, controllers.__file__, numerics.__file__)
+"""The source files that define the graphs (and the θ layout); their hash keys the disk cache."""
 
 
 def _reverse_blocks(X, width: int):
@@ -109,7 +114,8 @@ class SymbolicInference:
 
     # -- caching ----------------------------------------------------------------------------
     def _key(self) -> str:
-        return f"K{self.K}_nx{self.nx}_nu{self.nu}_ny{self.ny}_N{self.N}_{self.construction}"
+        shape = f"K{self.K}_nx{self.nx}_nu{self.nu}_ny{self.ny}_N{self.N}_{self.construction}"
+        return f"{shape}_{code_fingerprint(*GRAPH_CODE)}"
 
     def _function(self, name: str, build) -> ca.Function:
         f, self.sources[name], self.build_times[name] = load_or_build(self.cache_dir, name, self._key(), build)
