@@ -7,6 +7,7 @@ finite differences, and the known truth of simulated systems and of the point ma
 
 from __future__ import annotations
 
+import importlib
 import json
 
 import numpy as np
@@ -17,25 +18,28 @@ from emgps_casadi.dynamics import (
     DynamicsFitter,
     DynamicsSettings,
     GMMPrior,
+    bcls_fit,
     condition_gaussian,
     cost_channel_values,
     dynamics_tuples,
     em_fit,
     fit_dynamics,
-    identification_loglik_function,
     identify,
     ipopt_fit,
     joint_from_conditional,
     naive_fit,
     niw_posterior,
-    pack_theta,
     smooth_states,
-    unpack_theta,
     with_exploration,
 )
-from emgps_casadi.dynamics.likelihood import pack_data
+from emgps_casadi.dynamics.likelihood import (
+    identification_loglik_function,
+    pack_identification_data,
+    pack_theta,
+    unpack_theta,
+)
 from emgps_casadi.envs import PointMass, exact_linear_dynamics, proportional_controller
-from emgps_casadi.inference import kalman_smoother
+from emgps_casadi.inference import kalman_smoother, pack_lgssm, symbolic_lgssm_loglik
 from emgps_casadi.inference.lgssm import LGSSM, TVLGModel
 from emgps_casadi.rollouts import Trajectories, sample_rollouts
 
@@ -209,7 +213,7 @@ def test_symbolic_identification_loglik_equals_kalman_smoother(nx, nu, K, N):
     for got, want in zip(unpack_theta(theta, nx, nu), (A, B, c, Q, m1, P1)):
         np.testing.assert_allclose(got, want, atol=1e-12)
     f = identification_loglik_function(nx, nu, K, N, R)
-    Y, U = pack_data(obs, act)
+    Y, U = pack_identification_data(obs, act)
     ll_sym = float(f(theta, Y, U))
     # Numeric reference: the inference package's smoother on the padded identification LGSSM,
     # built here by hand (C = I, known R, a dummy last transition with zero input).
@@ -222,6 +226,12 @@ def test_symbolic_identification_loglik_equals_kalman_smoother(nx, nu, K, N):
     u_pad = np.concatenate([act, np.zeros((N, 1, nu))], axis=1)
     ll_num = kalman_smoother(lgssm, obs, m1, P1, u=u_pad).loglik.sum()
     np.testing.assert_allclose(ll_sym, ll_num, rtol=1e-11)
+    # The generic symbolic LGSSM graph of the inference package on the same LGSSM: the
+    # specialised graph is that likelihood, restructured for a cheap exact Hessian.
+    generic = symbolic_lgssm_loglik(K + 1, nx, nx, nu, N)
+    Ug = pack_identification_data(obs, u_pad)[1]
+    ll_gen = float(generic(pack_lgssm(lgssm), Y, Ug, m1, P1))
+    np.testing.assert_allclose(ll_sym, ll_gen, rtol=1e-11)
     np.testing.assert_allclose(smooth_states(A, B, c, Q, m1, P1, R, obs, act).loglik.sum(), ll_num, rtol=1e-12)
     # Exact gradient against central differences.
     import casadi as ca
@@ -256,15 +266,39 @@ def test_em_monotone_and_agrees_with_ipopt():
     print(f"\nEM {em.n_iter} iterations, {em.wall_time:.2f} s; IPOPT {ip.n_iter} iterations, {ip.wall_time:.2f} s")
 
 
-def test_bcls_removes_the_noise_bias():
+def test_bcls_is_consistent_and_naive_is_not():
+    """BCLS error shrinks like 1/√M with no bias left at the standard-error level; naive plateaus.
+
+    Per-entry RMS error of ``[A B]`` over 24 datasets at ϖ = 0.3 (measured: 0.026, 0.013,
+    0.0060, 0.0036 at M = 50, 200, 800, 3200, a log-log slope of -0.48), against the naive
+    fit's error of about 0.24 at every M.
+    """
     truth = ti_truth()
-    tr = simulate_ltv(400, 0.3, seed=5, truth=truth, exploration=2.0)
-    A = truth[0][0]
+    T = np.c_[truth[0][0], truth[1][0]]
     R = 0.3 * np.eye(NX)
-    naive = naive_fit(tr.observations, tr.actions, R, with_loglik=False)
-    bcls = identify(tr.observations, tr.actions, DynamicsSettings(0.3, method="bcls"))
-    assert np.abs(naive.A - A).max() > 0.1
-    assert np.abs(bcls.A - A).max() < 0.6 * np.abs(naive.A - A).max()
+    sizes, seeds = (50, 200, 800, 3200), 24
+    rms, naive_err, z_bias = [], [], None
+    for M in sizes:
+        est, nv = [], []
+        for seed in range(seeds):
+            tr = simulate_ltv(M, 0.3, seed=1000 * M + seed, truth=truth, exploration=2.0)
+            b = bcls_fit(tr.observations, tr.actions, R, with_loglik=False)
+            n = naive_fit(tr.observations, tr.actions, R, with_loglik=False)
+            est.append(np.c_[b.A, b.B])
+            nv.append(np.abs(np.c_[n.A, n.B] - T).max())
+        est = np.array(est)
+        rms.append(np.sqrt(np.mean((est - T) ** 2, axis=0)).mean())
+        naive_err.append(np.mean(nv))
+        # Bias of the mean estimate in units of its standard error.
+        z_bias = np.abs(est.mean(axis=0) - T) / (est.std(axis=0) / np.sqrt(seeds))
+    slope = np.polyfit(np.log(sizes), np.log(rms), 1)[0]
+    naive_slope = np.polyfit(np.log(sizes), np.log(naive_err), 1)[0]
+    print(f"\nBCLS rms by M {dict(zip(sizes, np.round(rms, 4).tolist()))}, slope {slope:.2f}; "
+          f"naive {dict(zip(sizes, np.round(naive_err, 3).tolist()))}, slope {naive_slope:.2f}; max z of bias {z_bias.max():.2f}")
+    assert -0.65 < slope < -0.35, slope  # consistency at the parametric rate (1/√M: -0.5)
+    assert z_bias.max() < 4.0, z_bias  # at M = 3200 no bias is visible above the noise
+    assert rms[-1] < 0.05 * naive_err[-1], (rms, naive_err)
+    assert abs(naive_slope) < 0.15, naive_slope  # negative control: an inconsistent fit does not improve
 
 
 # -- convergence on a known time-varying system -------------------------------------------------
@@ -288,24 +322,36 @@ def test_time_varying_fit_converges_like_one_over_sqrt_m():
     assert e_naive["A"] > 2 * mean[800]["A"]  # the naive fit stays biased however large M is
 
 
-def test_small_m_prior_backed_fit_beats_plain_least_squares():
+def test_small_m_prior_backed_fit_beats_the_best_per_step_ridge():
+    """With M = 3 < D rollouts the prior pools the time steps; per-step regression cannot.
+
+    The competitor is per-step ridge regression with its penalty chosen *on the truth* from a
+    grid (an oracle no real fit has), so regularisation alone cannot explain the gap; what the
+    prior-backed fit adds is the pooling. Measured over 8 datasets: mean absolute error of
+    ``A_k`` 0.068 against 0.317 for the oracle ridge.
+    """
     truth = ltv_truth()
     M = 3  # below the tuple dimension 2·nx + nu + 1 = 6
     settings = DynamicsSettings(measurement_noise=0.05)
-    e_fit, e_ls = [], []
-    for seed in range(3):
+    penalties = np.logspace(-3, 2, 21)
+    e_fit, e_ridge = [], []
+    for seed in range(5):
         tr = simulate_ltv(M, 0.05, seed=10 + seed)
         model = fit_dynamics(tr, GMMPrior(min_samples_per_cluster=10), settings)
         assert_valid_model(model)
-        # Plain per-step least squares on the measured tuples (minimum-norm: underdetermined).
-        ls = []
-        for k in range(KS):
-            Z = np.hstack([tr.observations[:, k], tr.actions[:, k], np.ones((M, 1))])
-            coef, *_ = np.linalg.lstsq(Z, tr.observations[:, k + 1], rcond=None)
-            ls.append(coef[:NX].T)
+        errors = []
+        for lam in penalties:
+            Ak = []
+            for k in range(KS):
+                Z = np.hstack([tr.observations[:, k], tr.actions[:, k], np.ones((M, 1))])
+                P = lam * np.diag([1.0] * (NX + NU) + [0.0])  # the intercept is not penalised
+                coef = np.linalg.solve(Z.T @ Z + P + 1e-12 * np.eye(NX + NU + 1), Z.T @ tr.observations[:, k + 1])
+                Ak.append(coef[:NX].T)
+            errors.append(np.abs(np.array(Ak) - truth[0]).mean())
         e_fit.append(np.abs(model.Ad - truth[0]).mean())
-        e_ls.append(np.abs(np.array(ls) - truth[0]).mean())
-    assert np.mean(e_fit) < 0.5 * np.mean(e_ls), (e_fit, e_ls)
+        e_ridge.append(min(errors))
+    print(f"\nM = 3: prior-backed fit {np.mean(e_fit):.3f}, oracle per-step ridge {np.mean(e_ridge):.3f}")
+    assert np.mean(e_fit) < 0.5 * np.mean(e_ridge), (e_fit, e_ridge)
 
 
 # -- the point mass at the task's noise (SPEC §1, §2.5) -----------------------------------------
@@ -335,9 +381,12 @@ def test_point_mass_noise_aware_vs_naive(noise, M, exploration):
     for seed in range(3):
         env, tr = point_mass_data(noise, M, exploration, seed)
         A0, B0, _ = exact_linear_dynamics(env.task)
-        aware = fit_dynamics(tr, None, DynamicsSettings.for_task(env.task))
+        aware, report = fit_dynamics(tr, None, DynamicsSettings.for_task(env.task), return_report=True)
         naive = fit_dynamics(tr, None, DynamicsSettings.for_task(env.task, method="naive"))
         assert_valid_model(aware)
+        # The latent path ran (ϖ > 0), converged by IPOPT's criterion, and took no fallback.
+        assert (report.method_requested, report.method_used) == ("latent-ipopt", "latent-ipopt"), report
+        assert report.converged and 0 < report.n_iter < 100 and report.events == (), report
         rows.append(coefficients(aware, A0, B0) + coefficients(naive, A0, B0))
     rows = np.array(rows)
     print(f"\nϖ={noise} M={M} s={exploration}: per dataset (A00, A11, max rel. err of B) noise-aware | naive")
@@ -359,13 +408,14 @@ def test_constant_dimensions_and_tiny_samples():
     u = np.concatenate([tr.actions, np.full(tr.actions.shape, 0.7)], axis=2)
     const_u = Trajectories(tr.states, tr.observations, u, tr.costs, tr.observed_costs, tr.condition)
     for prior in (None, GMMPrior(min_samples_per_cluster=10)):
-        assert_valid_model(fit_dynamics(const_u, prior, DynamicsSettings(0.05)))
+        for method in ("latent-ipopt", "latent-em"):  # the latent paths, at ϖ > 0
+            model, report = fit_dynamics(const_u, prior, DynamicsSettings(0.05, method=method), return_report=True)
+            assert_valid_model(model)
+            assert report.method_used == method, report
     obs = tr.states.copy()
     obs[..., 1] = 3.0
     const_x = Trajectories(obs, obs, tr.actions, tr.costs, tr.observed_costs, tr.condition)
-    for method in ("latent-ipopt", "naive"):
-        model = fit_dynamics(const_x, GMMPrior(min_samples_per_cluster=10), DynamicsSettings(0.0, method=method))
-        assert_valid_model(model)
+    assert_valid_model(fit_dynamics(const_x, GMMPrior(min_samples_per_cluster=10), DynamicsSettings(0.0, method="naive")))
     for M in (1, 2):
         small = simulate_ltv(M, 0.05, seed=7)
         for method in ("latent-ipopt", "naive", "bcls"):
@@ -397,7 +447,7 @@ def test_settings_validation_and_round_trip():
         fit_dynamics(simulate_ltv(3, 0.05, seed=0))
     s = DynamicsSettings((0.1, 0.2), method="latent-em", prior_strength=3.0)
     assert DynamicsSettings.from_dict(json.loads(json.dumps(s.to_dict()))) == s
-    np.testing.assert_allclose(s.noise_cov(2), np.diag([0.1, 0.2]))
+    np.testing.assert_allclose(s.measurement_noise_cov(2), np.diag([0.1, 0.2]))
     env = PointMass(noise=0.03)
     assert DynamicsSettings.for_task(env.task).measurement_noise == 0.03
     assert DynamicsSettings.for_task(PointMass(noise_mode="initial").task).measurement_noise == 0.0
@@ -429,8 +479,113 @@ def test_dynamics_fitter_buffers_and_warm_starts():
     for seed in range(3):
         fitter.fit(simulate_ltv(20, 0.05, seed=20 + seed, truth=ti_truth()))
         assert_valid_model(fitter.model_)
-        iters.append(fitter.report_.identified.n_iter)
-        pooled.append(fitter.report_.n_pooled)
+        iters.append(fitter.fit_report_.identified.n_iter)
+        pooled.append(fitter.report_["n_pooled"])
+        assert fitter.report_["iterations"] == iters[-1]
     assert pooled == [20, 40, 40]
-    assert fitter.report_.prior == "gmm" and fitter.report_.cost_channel == "linear"
+    assert fitter.report_["prior"] == "gmm" and fitter.report_["cost_channel"] == "linear"
     assert max(iters[1:]) < iters[0], iters  # warm start from the previous identification
+
+
+# -- fit reports: every fallback is recorded, nothing is relabelled --------------------------------
+
+
+def duplicated_action_data(seed=6):
+    """Rollouts whose second action dimension copies the first: singular normal equations."""
+    tr = simulate_ltv(6, 0.05, seed=seed)
+    u = np.concatenate([tr.actions, tr.actions], axis=2)
+    return Trajectories(tr.states, tr.observations, u, tr.costs, tr.observed_costs, tr.condition)
+
+
+@pytest.mark.parametrize("method", ["latent-ipopt", "latent-em", "bcls"])
+def test_noise_free_request_runs_and_says_naive(method):
+    tr = simulate_ltv(20, 0.0, seed=30)
+    model, report = fit_dynamics(tr, None, DynamicsSettings(0.0, method=method), return_report=True)
+    reference = fit_dynamics(tr, None, DynamicsSettings(0.0, method="naive"))
+    assert (report.method_requested, report.method_used) == (method, "naive")
+    assert any("measurement_noise = 0" in e and "naive" in e for e in report.events), report.events
+    np.testing.assert_array_equal(model.Ad, reference.Ad)  # it is the naive fit
+
+
+def test_ipopt_iteration_cap_is_a_reported_setting():
+    tr = simulate_ltv(30, 0.3, seed=31, truth=ti_truth(), exploration=2.0)
+    R = 0.3 * np.eye(NX)
+    start = naive_fit(tr.observations, tr.actions, R)
+    capped = identify(tr.observations, tr.actions, DynamicsSettings(0.3, ipopt_max_iterations=1))
+    assert not capped.converged and capped.n_iter == 1 and capped.iteration_cap == 1
+    assert any("Maximum_Iterations_Exceeded" in e and "cap 1" in e for e in capped.events), capped.events
+    # The label says what the numbers are: IPOPT's iterate only if it beat its start.
+    assert (capped.method == "latent-ipopt") == (capped.loglik >= start.loglik)
+    full = identify(tr.observations, tr.actions, DynamicsSettings(0.3))
+    assert full.converged and full.iteration_cap == 500 and full.events == ()
+    assert full.loglik > capped.loglik
+
+
+def test_failed_ipopt_keeps_the_start_under_its_own_name(monkeypatch):
+    identify_module = importlib.import_module("emgps_casadi.dynamics.identification")
+
+    class Diverged:
+        """A solver whose run ends far below its start (as a failed restoration phase can)."""
+
+        def __call__(self, x0, p, lbx):
+            return {"x": x0 + 5.0 * (lbx == -np.inf)}
+
+        def stats(self):
+            return {"return_status": "Restoration_Failed", "success": False, "iter_count": 7}
+
+    monkeypatch.setattr(identify_module, "_solver", lambda *args: Diverged())
+    tr = simulate_ltv(20, 0.3, seed=32, truth=ti_truth(), exploration=2.0)
+    model, report = fit_dynamics(tr, None, DynamicsSettings(0.3), return_report=True)
+    start = naive_fit(tr.observations, tr.actions, 0.3 * np.eye(NX))
+    ident = report.identified
+    assert (report.method_requested, report.method_used) == ("latent-ipopt", "naive")
+    assert not report.converged and report.n_iter == 7
+    assert any("Restoration_Failed" in e for e in report.events), report.events
+    assert any("kept the start, a naive fit" in e for e in report.events), report.events
+    np.testing.assert_allclose(ident.A, start.A, atol=1e-12)
+    np.testing.assert_allclose(ident.loglik, start.loglik, rtol=1e-12)
+
+
+def test_singular_normal_equations_fall_back_to_minimum_norm_and_say_so():
+    tr = duplicated_action_data()
+    model, report = fit_dynamics(tr, None, DynamicsSettings(0.05, method="naive", regularization=0.0),
+                                 return_report=True)
+    assert_valid_model(model)
+    assert any(e.startswith("naive: the normal equations are singular") for e in report.events), report.events
+    assert any(e.startswith("per-step posterior conditioning") and "singular" in e for e in report.events)
+    # Independent reference: the minimum-norm least-squares solution on the same regressors.
+    N, K, nu = tr.actions.shape
+    Z = np.concatenate([tr.observations[:, :-1].reshape(N * K, -1), tr.actions.reshape(N * K, -1),
+                        np.ones((N * K, 1))], axis=1)
+    coef, *_ = np.linalg.lstsq(Z, tr.observations[:, 1:].reshape(N * K, -1), rcond=None)
+    ident = report.identified
+    np.testing.assert_allclose(np.c_[ident.A, ident.B, ident.c], coef.T, atol=1e-8)
+    clean = fit_dynamics(simulate_ltv(6, 0.05, seed=6), None, DynamicsSettings(0.05, method="naive"),
+                         return_report=True)[1]
+    assert clean.events == ()  # negative control: well-posed data records nothing
+
+
+def test_em_converged_means_its_own_criterion():
+    tr = simulate_ltv(20, 0.05, seed=33, truth=ti_truth())
+    R = 0.05 * np.eye(NX)
+    init = naive_fit(tr.observations, tr.actions, R)
+    capped = em_fit(tr.observations, tr.actions, R, init, max_iterations=3)
+    assert not capped.converged and capped.n_iter == 3 and capped.iteration_cap == 3
+    assert any("iteration cap max_iterations = 3" in e for e in capped.events), capped.events
+    done = em_fit(tr.observations, tr.actions, R, init, tolerance=1e-3)
+    gain = done.history[-1] - done.history[-2]
+    assert done.converged and 0 <= gain < 1e-3 and done.events == (), (gain, done.events)
+
+
+def test_gmm_non_convergence_is_recorded_and_the_report_is_json():
+    settings = DynamicsSettings(0.05, gmm_max_iter=1, gmm_min_samples_per_cluster=10)
+    fitter = DynamicsFitter(settings).fit(simulate_ltv(20, 0.05, seed=34))
+    assert not fitter.prior_.converged_
+    assert any(e.startswith("GMM prior: stopped at max_iter = 1") for e in fitter.fit_report_.events)
+    record = json.loads(json.dumps(fitter.report_))
+    assert record == fitter.fit_report_.to_dict()
+    assert record["method_requested"] == record["method_used"] == "latent-ipopt"
+    assert record["converged"] is True and record["iteration_cap"] == 500
+    assert record["events"] == list(fitter.fit_report_.events) and record["n_rollouts"] == 20
+    relaxed = DynamicsFitter(settings.replace(gmm_max_iter=500)).fit(simulate_ltv(20, 0.05, seed=34))
+    assert relaxed.prior_.converged_ and not any("GMM" in e for e in relaxed.report_["events"])

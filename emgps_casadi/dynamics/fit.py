@@ -4,7 +4,7 @@
 of the E-step. Two layers (SPEC §2.5):
 
 1. a **pooled, time-invariant identification** of the state dynamics over all given rollouts
-   and time steps (:mod:`.identify`), noise-aware by default: the true states are latent and
+   and time steps (:mod:`.identification`), noise-aware by default: the true states are latent and
    the measurements carry the known covariance ``ϖ I``;
 2. **per-step variation around it** by the normal-inverse-Wishart posterior of SPEC §2.2 on
    the tuples ``t_k = [x_k, u_k, x_{k+1}, y_k]``. For the noise-aware methods the tuples are
@@ -31,7 +31,8 @@ import numpy as np
 
 from ..inference.lgssm import TVLGModel
 from ..rollouts import Trajectories
-from .identify import IdentifiedModel, LatentStates, identify, smooth_states
+from .identification import identify
+from .latent import IdentifiedModel, LatentStates, initial_sample_moments, merge_events, smooth_states
 from .posterior import (
     condition_gaussian,
     empirical_moments,
@@ -45,11 +46,22 @@ from .settings import DynamicsSettings
 
 
 class FitReport(NamedTuple):
-    """What a call of :func:`fit_dynamics` did."""
+    """What a call of :func:`fit_dynamics` did; :meth:`to_dict` is its JSON form for a run's history."""
 
     identified: IdentifiedModel
     """The pooled time-invariant state model (with iteration counts and log-likelihood)."""
-    method: str
+    method_requested: str
+    """``settings.method``."""
+    method_used: str
+    """The identification method that produced the model (``identified.method``): differs from
+    ``method_requested`` at ``ϖ = 0`` (the naive fit is then the ML fit) or after a fallback."""
+    converged: bool
+    """Whether the identification met its own convergence criterion (``identified.converged``)."""
+    n_iter: int
+    """Identification iterations (EM or IPOPT; 0 for the closed forms)."""
+    events: tuple
+    """Every fallback and shortfall of this fit, one sentence each: from the identification,
+    the per-step conditioning and the GMM prior. Empty when everything went to plan."""
     cost_channel: str
     """Which transform of the cost the output row models (``"linear"``: ``-β·Y``; ``"exp"``)."""
     cost_scale: float
@@ -62,6 +74,26 @@ class FitReport(NamedTuple):
     """``"gmm"`` or ``"pooled"``: where the NIW prior's ``[x; u]`` marginal and cost row came from."""
     wall_time: float
     """Seconds for the whole fit."""
+
+    def to_dict(self) -> dict:
+        """Return the report as plain JSON data (the identified model's arrays left out)."""
+        ident = self.identified
+        return {
+            "method_requested": self.method_requested,
+            "method_used": self.method_used,
+            "converged": bool(self.converged),
+            "iterations": int(self.n_iter),
+            "iteration_cap": int(ident.iteration_cap),
+            "events": list(self.events),
+            "identification_loglik": float(ident.loglik) if np.isfinite(ident.loglik) else None,
+            "identification_seconds": float(ident.wall_time),
+            "cost_channel": self.cost_channel,
+            "cost_scale": float(self.cost_scale),
+            "n_rollouts": int(self.n_rollouts),
+            "n_pooled": int(self.n_pooled),
+            "prior": self.prior,
+            "seconds": float(self.wall_time),
+        }
 
 
 # -- data --------------------------------------------------------------------------------------
@@ -152,7 +184,16 @@ def _pooled_moments(tuples, extra_cov):
     return mean, symmetrize(cov)
 
 
-def _niw_prior(tuples, extra_cov, ident: IdentifiedModel, gmm_moments, s: DynamicsSettings, nx: int, nu: int):
+def _condition(mean, cov, nz: int, s: DynamicsSettings, events: list, stage: str):
+    """Return :func:`condition_gaussian`'s output; its fallbacks go into ``events`` under ``stage``."""
+    found: list[str] = []
+    out = condition_gaussian(mean, cov, nz, s.regularization, found)
+    events.extend(f"{stage} {e}" for e in found)
+    return out
+
+
+def _niw_prior(tuples, extra_cov, ident: IdentifiedModel, gmm_moments, s: DynamicsSettings, nx: int, nu: int,
+               events: list):
     """Return the per-step NIW prior ``(ω0 [K, D], Λ0 [K, D, D])`` around the pooled model."""
     K, D = tuples.shape[1], tuples.shape[2]
     nz = nx + nu
@@ -160,12 +201,12 @@ def _niw_prior(tuples, extra_cov, ident: IdentifiedModel, gmm_moments, s: Dynami
         mean_z, cov_zz = gmm_moments.mean[:, :nz], gmm_moments.cov[:, :nz, :nz]
         # The GMM's own conditional supplies the cost row: it follows the cost's curvature
         # along the trajectory, which one pooled linear regression cannot.
-        Ag, cg, Sg = condition_gaussian(gmm_moments.mean, gmm_moments.cov, nz, s.regularization)
+        Ag, cg, Sg = _condition(gmm_moments.mean, gmm_moments.cov, nz, s, events, "GMM prior")
         Ay, cy, Syy, Sxy = Ag[:, nx:], cg[:, nx:], Sg[:, nx:, nx:], Sg[:, :nx, nx:]
     else:
         pm, pc = _pooled_moments(tuples, extra_cov)
         mean_z, cov_zz = np.broadcast_to(pm[:nz], (K, nz)), np.broadcast_to(pc[:nz, :nz], (K, nz, nz))
-        Ap, cp, Sp = condition_gaussian(pm, pc, nz, s.regularization)
+        Ap, cp, Sp = _condition(pm, pc, nz, s, events, "pooled prior")
         Ay, cy, Syy, Sxy = (np.broadcast_to(a, (K,) + a.shape) for a in (Ap[nx:], cp[nx:], Sp[nx:, nx:], Sp[:nx, nx:]))
     Ax = np.broadcast_to(np.concatenate([ident.A, ident.B], axis=1), (K, nx, nz))
     A0 = np.concatenate([Ax, Ay], axis=1)
@@ -194,7 +235,7 @@ def _naive_prior(tuples, gmm_moments, s: DynamicsSettings, nz: int):
 # -- the per-step posterior --------------------------------------------------------------------
 
 
-def _posterior_model(tuples, extra_cov, prior_mean, prior_cov, s: DynamicsSettings, nx: int, nu: int):
+def _posterior_model(tuples, extra_cov, prior_mean, prior_cov, s: DynamicsSettings, nx: int, nu: int, events: list):
     """Return ``(A [K, nx+1, nz], c [K, nx+1], Σ^P [K, nx+1, nx+1])`` of SPEC §2.2–2.3."""
     M = tuples.shape[0]
     nz = nx + nu
@@ -202,7 +243,7 @@ def _posterior_model(tuples, extra_cov, prior_mean, prior_cov, s: DynamicsSettin
     k0 = n0 = s.prior_strength
     mean, cov = niw_posterior(mean_hat, cov_hat, M, prior_mean, prior_cov, k0, n0)
     at = mean_hat if s.conditioning_mean == "empirical" else mean
-    A, c, Sigma = condition_gaussian(at, cov, nz, s.regularization)
+    A, c, Sigma = _condition(at, cov, nz, s, events, "per-step posterior")
     return A, c, floor_eigenvalues(Sigma, s.min_variance)
 
 
@@ -211,18 +252,6 @@ def _to_model(A, c, Sigma, x1_mean, x1_cov, nx: int, measurement_noise) -> TVLGM
         Ad=A[:, :nx, :nx], Bd=A[:, :nx, nx:], Ay=A[:, nx:, :nx], By=A[:, nx:, nx:], cd=c[:, :nx], cy=c[:, nx:],
         Sigma_P=Sigma, x1_mean=x1_mean, x1_cov=x1_cov, measurement_noise=measurement_noise,
     )
-
-
-def _x1_moments(states: LatentStates | None, observations, s: DynamicsSettings):
-    if states is None:
-        x1 = observations[:, 0]
-        extra = 0.0
-    else:
-        x1 = states.means[:, 0]
-        extra = states.covs[0]
-    mean = x1.mean(axis=0)
-    d = x1 - mean
-    return mean, floor_eigenvalues(d.T @ d / x1.shape[0] + extra, s.min_variance)
 
 
 # -- the fit -----------------------------------------------------------------------------------
@@ -302,10 +331,11 @@ def fit_dynamics(
     pooled_act = np.concatenate([h.actions for h in history] + [act])
 
     ident = identify(pooled_obs, pooled_act, s, init)
+    events = list(ident.events)
     y = cost_channel_values(trajectories.costs, s.cost_channel, s.cost_scale)
     noise_aware = s.method != "naive" and not s.noise_free
     nz = nx + nu
-    R = None if s.noise_free else s.noise_cov(nx)
+    R = None if s.noise_free else s.measurement_noise_cov(nx)
 
     def latent_tuples(A, B, c, Q, m1, P1):
         st = smooth_states(A, B, c, Q, m1, P1, R, obs, act)
@@ -320,13 +350,16 @@ def fit_dynamics(
     if prior is not None:
         if update_prior or not prior.is_fitted:
             prior.fit(tuples)
+            if not prior.converged_:
+                events.append(f"GMM prior: stopped at max_iter = {prior.max_iter} VB iterations before "
+                              f"tol = {prior.tol:g}; used the unconverged mixture")
         gmm_moments = prior.per_step(tuples)
 
     if noise_aware:
-        prior_mean, prior_cov = _niw_prior(tuples, extra, ident, gmm_moments, s, nx, nu)
+        prior_mean, prior_cov = _niw_prior(tuples, extra, ident, gmm_moments, s, nx, nu, events)
     else:
         prior_mean, prior_cov = _naive_prior(tuples, gmm_moments, s, nz)
-    A, c, Sigma = _posterior_model(tuples, extra, prior_mean, prior_cov, s, nx, nu)
+    A, c, Sigma = _posterior_model(tuples, extra, prior_mean, prior_cov, s, nx, nu, events)
 
     if noise_aware:
         # MAP-EM refinement of the per-step model with the prior held fixed (SPEC §2.5: a
@@ -335,17 +368,21 @@ def fit_dynamics(
         for _ in range(s.tv_iterations):
             Q = floor_eigenvalues(Sigma[:, :nx, :nx], s.min_variance)
             states, tuples, extra = latent_tuples(A[:, :nx, :nx], A[:, :nx, nx:], c[:, :nx], Q, m1, P1)
-            A, c, Sigma = _posterior_model(tuples, extra, prior_mean, prior_cov, s, nx, nu)
-    x1_mean, x1_cov = _x1_moments(states, obs, s)
+            A, c, Sigma = _posterior_model(tuples, extra, prior_mean, prior_cov, s, nx, nu, events)
+    if states is None:
+        x1_mean, x1_cov = initial_sample_moments(obs[:, 0], 0.0, s.min_variance)
+    else:
+        x1_mean, x1_cov = initial_sample_moments(states.means[:, 0], states.covs[0], s.min_variance)
     # A model of the true states (noise-aware methods) is driven by a controller that sees
     # x̃ = x + ε; the naive model's state *is* x̃, so its controller sees it exactly.
-    varpi = np.diag(s.noise_cov(nx)) if s.method != "naive" else np.zeros(nx)
-    model = _to_model(A, c, Sigma, x1_mean, x1_cov, nx, varpi)
+    measurement_noise = np.diag(s.measurement_noise_cov(nx)) if s.method != "naive" else np.zeros(nx)
+    model = _to_model(A, c, Sigma, x1_mean, x1_cov, nx, measurement_noise)
     if not return_report:
         return model
     report = FitReport(
-        identified=ident, method=s.method, cost_channel=s.cost_channel, cost_scale=s.cost_scale, n_rollouts=N,
-        n_pooled=pooled_obs.shape[0], prior="gmm" if prior is not None else "pooled",
+        identified=ident, method_requested=s.method, method_used=ident.method, converged=ident.converged,
+        n_iter=ident.n_iter, events=merge_events(events), cost_channel=s.cost_channel, cost_scale=s.cost_scale,
+        n_rollouts=N, n_pooled=pooled_obs.shape[0], prior="gmm" if prior is not None else "pooled",
         wall_time=time.perf_counter() - t0,
     )
     return model, report
@@ -366,8 +403,13 @@ class DynamicsFitter:
         The VB-GMM prior (``settings.use_gmm``), refitted each iteration on its own buffer.
     model_ : TVLGModel
         The latest fitted model.
-    report_ : FitReport
-        The latest fit's report; ``report_.identified`` warm-starts the next identification.
+    report_ : dict
+        The latest fit's report as JSON data (:meth:`FitReport.to_dict`): method requested and
+        used, convergence, iterations and their cap, and every fallback (``"events"``); one per
+        iteration for a run's history.
+    fit_report_ : FitReport
+        The same report with the identified model; ``fit_report_.identified`` warm-starts the
+        next identification.
 
     Examples
     --------
@@ -380,15 +422,16 @@ class DynamicsFitter:
         self.buffer_: deque = deque(maxlen=settings.buffer_length)
         self.prior_ = GMMPrior.from_settings(settings) if settings.use_gmm else None
         self.model_: TVLGModel | None = None
-        self.report_: FitReport | None = None
+        self.fit_report_: FitReport | None = None
+        self.report_: dict | None = None
 
     def fit(self, trajectories: Trajectories) -> "DynamicsFitter":
         """Add an iteration's rollouts and refit; returns ``self``."""
         history = list(self.buffer_)[-(self.settings.buffer_length - 1) :] if self.settings.buffer_length > 1 else []
-        init = self.report_.identified if self.report_ is not None else None
+        init = self.fit_report_.identified if self.fit_report_ is not None else None
         model, report = fit_dynamics(
             trajectories, self.prior_, self.settings, history=history, init=init, return_report=True
         )
         self.buffer_.append(trajectories)
-        self.model_, self.report_ = model, report
+        self.model_, self.fit_report_, self.report_ = model, report, report.to_dict()
         return self

@@ -1,38 +1,40 @@
-"""The identification Kalman likelihood as a CasADi graph, maximised by IPOPT (SPEC §2.5).
+"""The identification Kalman likelihood as a CasADi graph (SPEC §2.5); a pure graph builder.
 
 ``log p(x̃_1 .. x̃_{K+1} | A, B, c, Q, m1, P1)`` for ``N`` rollouts with known inputs and the
-known measurement covariance ``R``; it is the likelihood that
+known measurement covariance ``R = diag(measurement_noise)``; it is the likelihood that
 :func:`emgps_casadi.inference.kalman_smoother` computes numerically on the identification
-LGSSM (the tests check that they agree), written for exact first and second derivatives.
+LGSSM of :mod:`.latent`, and the generic graph :func:`emgps_casadi.inference.symbolic_lgssm_loglik`
+symbolically (the tests check all three agree), written for exact first and second derivatives.
+:func:`emgps_casadi.dynamics.identification.ipopt_fit` maximises it.
 
 The parameters are ``θ = (vec A, vec B, c, vech L_Q, m1, vech L_P1)`` with ``Q = L_Q L_Qᵀ`` and
 ``P1 = L_P1 L_P1ᵀ`` lower-triangular Cholesky factors (``vec`` column-major, ``vech`` the
 lower triangle row by row). Their diagonals are bounded below, which makes the factors
 unique and the covariances positive definite.
 
-Graph structure: the covariance recursion does not depend on the data, so it runs once in
-small SX step functions; the means of all rollouts move together as ``[nx, N]`` MX
+Why not the generic LGSSM graph itself: it carries every rollout's mean through its SX step
+function, so the exact Hessian IPOPT needs costs ten times more (point mass, ``N = 50``,
+``K = 30``: 0.52 s against 0.048 s per Hessian, 21 s against 2.2 s per solve, same
+iterates). Here the covariance recursion, which does not depend on the data, runs once in
+small SX step functions, and the means of all rollouts move together as ``[nx, N]`` MX
 matrices. The graph is built once per shape ``(nx, nu, K, N)`` and noise level, and cached.
 """
 
 from __future__ import annotations
 
-import logging
-import time
 from functools import lru_cache
 from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
 
-from .identify import IdentifiedModel, model_loglik
+from ..inference import pack_data
 from .posterior import floor_eigenvalues
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
-log = logging.getLogger(__name__)
 
 
-class ThetaLayout(NamedTuple):
+class IdentificationLayout(NamedTuple):
     """Slices of the identification parameters inside ``θ``."""
 
     A: slice
@@ -50,7 +52,7 @@ class ThetaLayout(NamedTuple):
     """Positions in ``θ`` of the diagonal of ``L_P1``."""
 
 
-def theta_layout(nx: int, nu: int) -> ThetaLayout:
+def identification_layout(nx: int, nu: int) -> IdentificationLayout:
     """Return the layout of the identification parameters ``θ``."""
     nt = nx * (nx + 1) // 2
     sizes = [("A", nx * nx), ("B", nx * nu), ("c", nx), ("LQ", nt), ("m1", nx), ("LP", nt)]
@@ -60,7 +62,7 @@ def theta_layout(nx: int, nu: int) -> ThetaLayout:
         pos += n
     rows, cols = np.tril_indices(nx)
     on_diag = np.flatnonzero(rows == cols)
-    return ThetaLayout(
+    return IdentificationLayout(
         **out, size=pos, tril=(rows, cols), diag_LQ=out["LQ"].start + on_diag, diag_LP=out["LP"].start + on_diag
     )
 
@@ -68,7 +70,7 @@ def theta_layout(nx: int, nu: int) -> ThetaLayout:
 def pack_theta(A, B, c, Q, x1_mean, x1_cov, min_variance: float = 1e-6) -> np.ndarray:
     """Return ``θ`` for a model (covariances floored at ``min_variance`` before factorising)."""
     nx, nu = np.shape(B)
-    lay = theta_layout(nx, nu)
+    lay = identification_layout(nx, nu)
     LQ = np.linalg.cholesky(floor_eigenvalues(Q, min_variance))
     LP = np.linalg.cholesky(floor_eigenvalues(x1_cov, min_variance))
     theta = np.empty(lay.size)
@@ -84,7 +86,7 @@ def pack_theta(A, B, c, Q, x1_mean, x1_cov, min_variance: float = 1e-6) -> np.nd
 def unpack_theta(theta, nx: int, nu: int):
     """Return ``(A, B, c, Q, x1_mean, x1_cov)`` from ``θ`` (inverse of :func:`pack_theta`)."""
     theta = np.asarray(theta, dtype=float).reshape(-1)
-    lay = theta_layout(nx, nu)
+    lay = identification_layout(nx, nu)
     LQ = np.zeros((nx, nx))
     LQ[lay.tril] = theta[lay.LQ]
     LP = np.zeros((nx, nx))
@@ -110,17 +112,17 @@ def _upper_inverse(U: ca.SX) -> ca.SX:
 
 
 @lru_cache(maxsize=8)
-def _kernels(nx: int, nu: int, noise: tuple):
+def _kernels(nx: int, nu: int, measurement_noise: tuple):
     """Return the SX kernels ``unpack: θ -> (A, B, c, Q, m1, P1)`` and one covariance step.
 
     ``cov_step(P, A, Q) -> (G, S⁻¹, log det S, P_next)`` with ``S = P + R`` (``C = I``),
     ``G = P S⁻¹ = I - R S⁻¹``, ``P_{k|k} = P - P S⁻¹ P = R - R S⁻¹ R`` and
-    ``P_next = A P_{k|k} Aᵀ + Q``. The covariances do not depend on the data. ``R = diag(noise)``
+    ``P_next = A P_{k|k} Aᵀ + Q``. The covariances do not depend on the data. ``R = diag(measurement_noise)``
     is a constant of the kernel, and ``S`` is inverted through its Cholesky factor: both
     keep the kernel, and so the exact Hessian, small. Per-step kernels called ``K + 1``
     times build much faster than one flat SX function of the whole pass.
     """
-    lay = theta_layout(nx, nu)
+    lay = identification_layout(nx, nu)
     th = ca.SX.sym("theta", lay.size)
 
     def tril(v):
@@ -136,7 +138,7 @@ def _kernels(nx: int, nu: int, noise: tuple):
         "unpack", [th], [A, B, th[lay.c.start : lay.c.stop], LQ @ LQ.T, th[lay.m1.start : lay.m1.stop], LP @ LP.T],
         ["theta"], ["A", "B", "c", "Q", "m1", "P1"],
     )
-    r = np.asarray(noise, dtype=float)
+    r = np.asarray(measurement_noise, dtype=float)
     R = ca.SX(ca.DM(ca.Sparsity.diag(nx), r.tolist()))  # structurally diagonal: fewer operations
     P = ca.SX.sym("P", nx, nx)
     As = ca.SX.sym("A", nx, nx)
@@ -157,7 +159,8 @@ def _kernels(nx: int, nu: int, noise: tuple):
     return unpack, cov_step
 
 
-def _noise_key(R, nx: int) -> tuple:
+def measurement_noise_key(R, nx: int) -> tuple:
+    """Return ``diag(R)`` as a hashable tuple: the graphs are cached per measurement noise."""
     R = np.asarray(R, dtype=float)
     if R.shape != (nx, nx) or np.any(R != np.diag(np.diag(R))) or np.any(np.diag(R) <= 0):
         raise ValueError("the measurement covariance R must be diagonal with a positive diagonal (ϖ I)")
@@ -165,9 +168,9 @@ def _noise_key(R, nx: int) -> tuple:
 
 
 @lru_cache(maxsize=16)
-def _loglik_function(nx: int, nu: int, K: int, N: int, noise: tuple) -> ca.Function:
-    unpack, cov_step = _kernels(nx, nu, noise)
-    lay = theta_layout(nx, nu)
+def _loglik_function(nx: int, nu: int, K: int, N: int, measurement_noise: tuple) -> ca.Function:
+    unpack, cov_step = _kernels(nx, nu, measurement_noise)
+    lay = identification_layout(nx, nu)
     theta = ca.MX.sym("theta", lay.size)
     Y = ca.MX.sym("Y", nx, (K + 1) * N)
     U = ca.MX.sym("U", nu, K * N)
@@ -200,91 +203,24 @@ def identification_loglik_function(nx: int, nu: int, K: int, N: int, R) -> ca.Fu
     -------
     casadi.Function
         Inputs ``theta [size]``, ``Y [nx, (K+1)·N]`` (column ``k·N + n`` is ``x̃_{k+1}`` of
-        rollout ``n``; see :func:`pack_data`) and ``U [nu, K·N]``; output the summed
+        rollout ``n``; see :func:`pack_identification_data`) and ``U [nu, K·N]``; output the summed
         log-likelihood ``-½ Σ_k [N (nx log 2π + log det S_k) + Σ_n ε_knᵀ S_k⁻¹ ε_kn]``. Built
         once per ``(nx, nu, K, N, R)`` and cached.
     """
-    return _loglik_function(int(nx), int(nu), int(K), int(N), _noise_key(R, nx))
+    return _loglik_function(int(nx), int(nu), int(K), int(N), measurement_noise_key(R, nx))
 
 
-def pack_data(observations, actions):
-    """Return ``(Y [nx, (K+1)·N], U [nu, K·N])``, the data layout of the CasADi graph."""
-    observations = np.asarray(observations, dtype=float)
-    actions = np.asarray(actions, dtype=float)
-    Y = np.transpose(observations, (2, 1, 0)).reshape(observations.shape[2], -1)
-    U = np.transpose(actions, (2, 1, 0)).reshape(actions.shape[2], -1)
-    return Y, U
+def pack_identification_data(observations, actions):
+    """Return ``(Y [nx, (K+1)·N], U [nu, K·N])``: the time-major columns the graph takes.
 
-
-@lru_cache(maxsize=8)
-def _solver(nx: int, nu: int, K: int, N: int, noise: tuple, max_iterations: int, tolerance: float):
-    """Return IPOPT on ``-loglik / (N (K+1))`` with an exact Hessian, built once per shape."""
-    f = _loglik_function(nx, nu, K, N, noise)
-    lay = theta_layout(nx, nu)
-    theta = ca.MX.sym("theta", lay.size)
-    Y = ca.MX.sym("Y", nx, (K + 1) * N)
-    U = ca.MX.sym("U", nu, K * N)
-    p = ca.vertcat(ca.vec(Y), ca.vec(U))
-    # Per-measurement scaling, so IPOPT's tolerance means the same for every data size.
-    obj = -f(theta, Y, U) / (N * (K + 1))
-    opts = {
-        "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-        "ipopt.max_iter": int(max_iterations), "ipopt.tol": float(tolerance),
-        "ipopt.hessian_approximation": "exact",
-    }
-    return ca.nlpsol("identify", "ipopt", {"x": theta, "p": p, "f": obj}, opts)
-
-
-def ipopt_fit(observations, actions, R, init: IdentifiedModel, max_iterations=3000, tolerance=1e-8,
-              min_variance=1e-6, regularization=1e-6) -> IdentifiedModel:
-    """Return the latent-state maximum-likelihood model found by IPOPT (SPEC §2.5).
-
-    Maximises the Kalman likelihood of :func:`identification_loglik_function` over ``θ`` with
-    IPOPT and its exact Hessian, starting from ``init``; the Cholesky diagonals are bounded by
-    ``√min_variance``. The returned log-likelihood is recomputed with the numeric smoother.
-
-    Parameters
-    ----------
-    observations : array [N, K+1, nx]
-    actions : array [N, K, nu]
-    R : array [nx, nx]
-        Known measurement covariance.
-    init : IdentifiedModel
-    max_iterations : int
-        IPOPT's ``max_iter`` (capped at 500: it needs tens).
-    tolerance : float
-        IPOPT's ``tol`` on the per-measurement objective.
-    regularization : float
-        Unused (the likelihood needs none); accepted for a uniform signature.
+    The layout of every sequence graph of the package (:func:`emgps_casadi.inference.pack_data`).
     """
-    t0 = time.perf_counter()
-    observations = np.asarray(observations, dtype=float)
-    actions = np.asarray(actions, dtype=float)
-    N, K, nu = actions.shape
-    nx = observations.shape[2]
-    lay = theta_layout(nx, nu)
-    solver = _solver(nx, nu, K, N, _noise_key(R, nx), min(int(max_iterations), 500), float(tolerance))
-    Y, U = pack_data(observations, actions)
-    p = np.concatenate([Y.reshape(-1, order="F"), U.reshape(-1, order="F")])
-    x0 = pack_theta(init.A, init.B, init.c, init.Q, init.x1_mean, init.x1_cov, min_variance)
+    return pack_data(observations), pack_data(actions)
+
+
+def theta_lower_bounds(nx: int, nu: int, min_variance: float) -> np.ndarray:
+    """Return the lower bounds of ``θ``: ``√min_variance`` on the Cholesky diagonals, else ``-∞``."""
+    lay = identification_layout(nx, nu)
     lbx = np.full(lay.size, -np.inf)
-    floor = np.sqrt(min_variance)
-    lbx[lay.diag_LQ] = floor
-    lbx[lay.diag_LP] = floor
-    x0 = np.maximum(x0, lbx + 1e-3 * floor)  # strictly inside the bounds
-    sol = solver(x0=x0, p=p, lbx=lbx)
-    stats = solver.stats()
-    A, B, c, Q, m1, P1 = unpack_theta(np.asarray(sol["x"]).reshape(-1), nx, nu)
-    model = IdentifiedModel(
-        A=A, B=B, c=c, Q=floor_eigenvalues(Q, min_variance), x1_mean=m1, x1_cov=floor_eigenvalues(P1, min_variance),
-        method="latent-ipopt", n_iter=int(stats["iter_count"]), loglik=np.nan, history=np.zeros(0),
-        converged=bool(stats["success"]), wall_time=0.0,
-    )
-    ll0 = model_loglik(init, R, observations, actions)  # init may come from other data
-    ll = model_loglik(model, R, observations, actions)
-    if not ll >= ll0:
-        # A failed solve must not lose ground: fall back to the starting point.
-        log.warning("IPOPT identification ended below its start (%s); keeping the start", stats["return_status"])
-        model = init._replace(method="latent-ipopt", n_iter=model.n_iter, converged=False)
-        ll = ll0
-    return model._replace(loglik=ll, history=np.array([ll0, ll]), wall_time=time.perf_counter() - t0)
+    lbx[lay.diag_LQ] = lbx[lay.diag_LP] = np.sqrt(min_variance)
+    return lbx

@@ -95,7 +95,7 @@ def niw_posterior(mean_hat, cov_hat, n, prior_mean, prior_cov, k0: float, n0: fl
     return mean, symmetrize(cov)
 
 
-def condition_gaussian(mean, cov, nz: int, regularization: float = 0.0):
+def condition_gaussian(mean, cov, nz: int, regularization: float = 0.0, events: list | None = None):
     """Return the linear-Gaussian conditional of ``ζ`` given ``z`` for ``[z; ζ] ~ N(mean, cov)``.
 
     ``A = Λ_ζz Λ_zz⁻¹``, ``c = ω_ζ - A ω_z``, ``Σ = Λ_ζζ - Λ_ζz Λ_zz⁻¹ Λ_zζ`` (SPEC §2.3), with
@@ -108,6 +108,9 @@ def condition_gaussian(mean, cov, nz: int, regularization: float = 0.0):
     nz : int
         Dimension of the conditioning block ``z`` (the leading entries).
     regularization : float
+    events : list, optional
+        Receives one sentence naming the batch entries (time steps) whose ``Λ_zz`` was
+        singular and fell back to the pseudo-inverse, so a fit report can show it.
 
     Returns
     -------
@@ -122,6 +125,7 @@ def condition_gaussian(mean, cov, nz: int, regularization: float = 0.0):
     covs = cov.reshape((-1, D, D))
     means = mean.reshape((-1, D))
     A = np.empty((covs.shape[0], D - nz, nz))
+    singular = []
     for i, L in enumerate(covs):
         Lzz = L[:nz, :nz] + regularization * np.eye(nz)
         try:
@@ -129,6 +133,11 @@ def condition_gaussian(mean, cov, nz: int, regularization: float = 0.0):
         except np.linalg.LinAlgError:
             # A singular [x, u] block without regularisation: the minimum-norm regression.
             A[i] = (sla.pinvh(Lzz) @ L[:nz, nz:]).T
+            singular.append(i)
+    if singular and events is not None:
+        where = "" if batch == () else f" at entries {singular} of {covs.shape[0]}"
+        events.append(f"conditioning: the [x, u] covariance is singular{where}; "
+                      "used the pseudo-inverse (minimum-norm regression)")
     Lzz = covs[:, :nz, :nz] + regularization * np.eye(nz)
     Sigma = covs[:, nz:, nz:] - A @ Lzz @ np.swapaxes(A, 1, 2)
     c = means[:, nz:] - np.einsum("bij,bj->bi", A, means[:, :nz])

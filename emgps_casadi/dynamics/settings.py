@@ -111,13 +111,19 @@ class DynamicsSettings:
     the fitted offset passes through the data) or ``"posterior"`` (the NIW posterior mean)."""
 
     max_iterations: int = 3000
-    """Iteration cap of the identification (EM iterations, or IPOPT's ``max_iter``)."""
+    """Cap on the EM iterations of ``"latent-em"`` (it needs 1.5k–2.6k from a cold start,
+    SPEC §2.5). Reaching it is recorded in the fit report."""
 
     tolerance: float = 2e-4
     """EM stops when the log-likelihood gains less than this many nats in one iteration."""
 
     ipopt_tolerance: float = 1e-8
     """IPOPT's ``tol`` for the latent-state maximum likelihood."""
+
+    ipopt_max_iterations: int = 500
+    """IPOPT's ``max_iter`` for ``"latent-ipopt"``. It converges in tens of iterations (33 on
+    the point mass at ``ϖ = 0.3``, 50 rollouts); the cap only bounds the cost of a failing
+    solve (about 0.07 s per iteration there). Reaching it is recorded in the fit report."""
 
     random_state: int | None = 0
     """Seed of the GMM's initialisation."""
@@ -157,7 +163,7 @@ class DynamicsSettings:
         if self.gmm_min_weight >= 1:
             raise ValueError(f"gmm_min_weight: must be below 1, got {self.gmm_min_weight}")
         ints = {
-            "buffer_length": 1, "max_iterations": 1, "gmm_max_clusters": 1, "gmm_min_samples_per_cluster": 1,
+            "buffer_length": 1, "max_iterations": 1, "ipopt_max_iterations": 1, "gmm_max_clusters": 1, "gmm_min_samples_per_cluster": 1,
             "gmm_max_iter": 1, "tv_iterations": 0,
         }
         for name, low in ints.items():
@@ -168,7 +174,7 @@ class DynamicsSettings:
             raise ValueError(f"use_gmm: expected True or False, got {self.use_gmm!r}")
 
     # -- helpers ---------------------------------------------------------------------------
-    def noise_cov(self, nx: int) -> np.ndarray:
+    def measurement_noise_cov(self, nx: int) -> np.ndarray:
         """Return the measurement covariance ``ϖ I`` (or ``diag(ϖ)``), shape [nx, nx]."""
         w = np.atleast_1d(np.asarray(self.measurement_noise, dtype=float))
         if w.size not in (1, nx):
@@ -213,8 +219,8 @@ class DynamicsSettings:
     def for_task(cls, task, **overrides) -> "DynamicsSettings":
         """Return settings whose ``measurement_noise`` is the task's (0 under ``noise.mode = "initial"``)."""
         noise = task.noise
-        varpi = noise.variance if noise.mode == "measurement" else 0.0
-        return cls(measurement_noise=varpi).replace(**overrides)
+        measurement_noise = noise.variance if noise.mode == "measurement" else 0.0
+        return cls(measurement_noise=measurement_noise).replace(**overrides)
 
 
 def with_exploration(controller, variance: float):
