@@ -121,10 +121,10 @@ def test_policy_defaults_and_sampling():
 
 
 def test_policy_runs_in_sample_rollouts():
-    envs = pytest.importorskip("emgps_casadi.envs")
     from emgps_casadi import sample_rollouts
+    from emgps_casadi.envs import PointMass
 
-    env = envs.PointMass()
+    env = PointMass()
     pol = GaussianMLPPolicy(nx=4, nu=2, horizon=env.horizon)
     tr = sample_rollouts(env, pol, [0, 1], 2, seed=0)
     assert tr.actions.shape == (4, env.horizon, 2)

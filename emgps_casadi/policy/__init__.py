@@ -1,23 +1,21 @@
 """Policy learning (Problem II, SPEC §9): the neural-network global policy trained from the local controllers.
 
 - :class:`GaussianMLPPolicy` — ``N(μ^L(x̃), Σ^L_k)``, a torch MLP mean and per-step diagonal covariance;
-- :class:`PolicyLearner` and :class:`PolicySettings` — the precision-weighted fit (the mean term of the
-  paper's KL, §4.3);
+- :class:`PolicyLearner` — the precision-weighted fit (the mean term of the paper's KL, §4.3), with
+  its objective in :mod:`.loss`, its optimisers in :mod:`.optimisers`;
+- :class:`PolicySettings` and :data:`SCHEDULES` — its hyper-parameters and named training schedules
+  (:mod:`.settings`, :mod:`.schedules`);
 - :func:`targets_from_controllers` — the training pairs from rollouts of the local controllers;
 - :func:`policy_covariance` — ``Σ^L_k`` by eq. 22 (SPEC §9);
 - :func:`theorem1_bound` — both sides of paper Theorem 1.
 """
 
 from .covariance import COVARIANCE_RULES, policy_covariance, policy_variance_from_precisions
-from .learner import (
-    SCHEDULES,
-    FitRecord,
-    PolicyLearner,
-    PolicySettings,
-    TrainingSchedule,
-    precision_weighted_loss,
-)
+from .learner import FitRecord, PolicyLearner
+from .loss import precision_weighted_loss
 from .network import GaussianMLPPolicy
+from .schedules import SCHEDULES, TrainingSchedule
+from .settings import PolicySettings
 from .targets import PolicyTargets, targets_from_controllers
 from .theorem import Theorem1Bound, theorem1_bound
 

@@ -1,205 +1,27 @@
 """Supervised learning of the global policy from the local controllers: the guided step (SPEC §9, paper §4.3).
 
-Minimising the (corrected) KL ``D(Π(·|x) ‖ π^c(·|x))`` over the mean network leaves its mean term
-(paper §4.3 with the signs of its KL corrected, SPEC §9 [fill]), the precision-weighted regression
-
-``J(ζ) = 1/(2N) Σ_n w_n (μ^L(x_n) - μ_n)ᵀ Σ̂_n⁻¹ (μ^L(x_n) - μ_n) + (λ/2) ‖ζ‖²``
-
-with GPS's weight decay ``λ = 5e-3`` on every network parameter (cbfinn/gps
-``policy_opt``, with its ``1/(2B)`` scaling). The covariance term has the closed form of eq. 22 (SPEC §9)
-(:mod:`.covariance`). Pairs are accumulated over the EM iterations and the network is warm-started.
-
-Two optimisers, by schedule:
-
-- ``"paper"``: Adam, lr 1e-3, 4000 epochs × 50 minibatches × 25 per fit (200 000 steps), the
-  paper's budget (SPEC §9).
-- ``"default"`` (= ``"lbfgs"``): full-batch L-BFGS with a strong-Wolfe line search, stopped early
-  when an epoch improves ``J`` by less than a relative ``tolerance``. On the point-mass data it
-  reaches a lower ``J`` than the paper's schedule in a small fraction of its time
-  (``benchmarks/bench_policy.py``).
-- ``"adam-full-batch"``: Adam, lr 1e-2, full batch, early stopping (a first-order alternative).
+:class:`PolicyLearner` accumulates the local controllers' pairs over the EM iterations,
+warm-starts the network, fits its mean to the precision-weighted objective of :mod:`.loss`
+with an optimiser of :mod:`.optimisers` under a schedule of :mod:`.schedules`, and sets the
+covariance by the closed form of eq. 22 (:mod:`.covariance`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
-from .covariance import check_rule, policy_variance_from_precisions
-from .network import ACTIVATIONS, DTYPE, INITIALISATIONS, GaussianMLPPolicy
+from .covariance import policy_variance_from_precisions
+from .loss import precision_weighted_loss
+from .network import DTYPE, GaussianMLPPolicy
+from .optimisers import train_adam, train_lbfgs
+from .settings import PolicySettings
 
 log = logging.getLogger(__name__)
-
-OPTIMIZERS = ("adam", "lbfgs")
-
-SCHEDULES: dict[str, dict] = {
-    # The paper's budget (SPEC §9) with GPS's Adam settings; never stops early.
-    "paper": dict(
-        optimizer="adam", learning_rate=1e-3, epochs=4000, batches_per_epoch=50, batch_size=25, tolerance=0.0, patience=1
-    ),
-    # Full-batch L-BFGS, 20 iterations per epoch, stopped once an epoch gains < 0.1 % of J.
-    "lbfgs": dict(
-        optimizer="lbfgs", learning_rate=1.0, epochs=100, batches_per_epoch=20, batch_size=None, tolerance=1e-3, patience=1
-    ),
-    # A first-order alternative: full-batch Adam with a larger step, stopped after 20 epochs
-    # that together gain < 0.1 % of J.
-    "adam-full-batch": dict(
-        optimizer="adam", learning_rate=1e-2, epochs=500, batches_per_epoch=20, batch_size=None, tolerance=1e-3, patience=20
-    ),
-}
-"""Training schedules by name; every field of :class:`TrainingSchedule`."""
-SCHEDULES["default"] = SCHEDULES["lbfgs"]
-
-
-class TrainingSchedule(NamedTuple):
-    """A fully resolved training schedule (see :meth:`PolicySettings.resolved_schedule`)."""
-
-    optimizer: str
-    learning_rate: float
-    epochs: int
-    batches_per_epoch: int
-    batch_size: int | None
-    tolerance: float
-    patience: int
-
-
-@dataclass(frozen=True)
-class PolicySettings:
-    """Hyper-parameters of the global policy and of its training (SPEC §9).
-
-    Fields left ``None`` take the value of the named ``schedule`` (:data:`SCHEDULES`).
-    """
-
-    hidden_sizes: tuple[int, ...] = (42, 42)
-    """Widths of the hidden layers (GPS/paper: two layers of 42)."""
-    activation: str = "relu"
-    """Hidden activation (:data:`~emgps_casadi.policy.network.ACTIVATIONS`)."""
-    init: str = "torch"
-    """Weight initialisation: ``"torch"`` (default uniform) or ``"gps"`` (``N(0, 0.01²)``, zero biases)."""
-    schedule: str = "default"
-    """Name of the training schedule: ``"default"`` (full-batch L-BFGS, early stopping), ``"paper"``
-    (Adam, 4000 × 50 × 25), ``"lbfgs"`` (the same as ``"default"``), ``"adam-full-batch"``."""
-    optimizer: str | None = None
-    """``"adam"`` or ``"lbfgs"``."""
-    learning_rate: float | None = None
-    """Adam's step size (GPS: 1e-3); for L-BFGS the initial step of the line search (1)."""
-    weight_decay: float = 5e-3
-    """L2 penalty ``(λ/2)‖ζ‖²`` on all network parameters (GPS: 5e-3)."""
-    epochs: int | None = None
-    """Maximum number of epochs per fit."""
-    batches_per_epoch: int | None = None
-    """Optimiser steps per epoch: Adam minibatches, or L-BFGS iterations on the full batch."""
-    batch_size: int | None = None
-    """Adam minibatch size; ``None`` uses the full batch (always the case for L-BFGS)."""
-    tolerance: float | None = None
-    """Early stopping: stop when ``patience`` epochs improve ``J`` by less than ``tolerance·|J|``
-    in total; ``0`` never stops early."""
-    patience: int | None = None
-    """Epochs over which the improvement is measured for early stopping."""
-    covariance_rule: str = "paper"
-    """``Σ^L`` rule: ``"paper"`` (eq. 22, averaged diagonal precisions) or ``"gps"``."""
-    initial_variance: float = 0.1
-    """``Σ^L_k`` before any fit, and for steps that have never had data (GPS ``init_var``)."""
-    accumulate: bool = True
-    """Keep the pairs of earlier fits and train on all of them (SPEC §9); ``False`` uses each fit's data alone."""
-    seed: int = 1
-    """Seed of the weight initialisation and of the minibatch order (GPS: 1)."""
-    num_threads: int | None = None
-    """Torch intra-op threads during a fit (restored afterwards); ``None`` leaves torch's setting.
-    The networks are tiny, so one thread is usually fastest, and far faster on a busy machine."""
-
-    def __post_init__(self):
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"unknown schedule {self.schedule!r}; choose one of {sorted(SCHEDULES)}")
-        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
-        if not self.hidden_sizes or any(h < 1 for h in self.hidden_sizes):
-            raise ValueError(f"hidden_sizes must be a non-empty tuple of positive ints, got {self.hidden_sizes}")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
-        if self.init not in INITIALISATIONS:
-            raise ValueError(f"init must be one of {INITIALISATIONS}, got {self.init!r}")
-        if self.optimizer is not None and self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
-        if self.weight_decay < 0:
-            raise ValueError(f"weight_decay must be non-negative, got {self.weight_decay}")
-        if self.num_threads is not None and (int(self.num_threads) != self.num_threads or self.num_threads < 1):
-            raise ValueError(f"num_threads must be a positive integer or None, got {self.num_threads!r}")
-        if not self.initial_variance > 0:
-            raise ValueError(f"initial_variance must be positive, got {self.initial_variance}")
-        check_rule(self.covariance_rule)
-        self.resolved_schedule()  # validates the numbers
-
-    def resolved_schedule(self) -> TrainingSchedule:
-        """Return the schedule with every ``None`` field filled from the named preset."""
-        preset = SCHEDULES[self.schedule]
-        values = {f: preset[f] if getattr(self, f) is None else getattr(self, f) for f in TrainingSchedule._fields}
-        s = TrainingSchedule(**values)
-        if s.optimizer not in OPTIMIZERS:
-            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {s.optimizer!r}")
-        for name in ("epochs", "batches_per_epoch", "patience"):
-            if int(getattr(s, name)) != getattr(s, name) or getattr(s, name) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(s, name)!r}")
-        if s.batch_size is not None and (int(s.batch_size) != s.batch_size or s.batch_size < 1):
-            raise ValueError(f"batch_size must be a positive integer or None, got {s.batch_size!r}")
-        if not s.learning_rate > 0:
-            raise ValueError(f"learning_rate must be positive, got {s.learning_rate!r}")
-        if not s.tolerance >= 0:
-            raise ValueError(f"tolerance must be non-negative, got {s.tolerance!r}")
-        if s.optimizer == "lbfgs" and s.batch_size is not None:
-            raise ValueError(f"batch_size must be None for L-BFGS (it always uses the full batch), got {s.batch_size!r}")
-        return s
-
-    def to_dict(self) -> dict:
-        """Return the settings as a JSON-serialisable dict."""
-        d = dataclasses.asdict(self)
-        d["hidden_sizes"] = list(self.hidden_sizes)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PolicySettings":
-        """Build settings from :meth:`to_dict`'s output (unknown keys are an error)."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown PolicySettings fields {sorted(unknown)}")
-        return cls(**d)
-
-
-# -- the loss -------------------------------------------------------------------------------------
-def _weighted_sq(pred: torch.Tensor, target: torch.Tensor, precision: torch.Tensor) -> torch.Tensor:
-    """Return ``(pred - target)ᵀ P (pred - target)`` per row, shape [N]."""
-    d = pred - target
-    return (d * torch.bmm(precision, d.unsqueeze(-1)).squeeze(-1)).sum(-1)
-
-
-def precision_weighted_loss(
-    policy: GaussianMLPPolicy,
-    states: np.ndarray,
-    target_means: np.ndarray,
-    target_precisions: np.ndarray,
-    sample_weight: np.ndarray | None = None,
-) -> float:
-    """Return the data term ``1/(2N) Σ_n w_n (μ^L(x_n) - μ_n)ᵀ Σ̂_n⁻¹ (μ^L(x_n) - μ_n)``.
-
-    This is the mean term of the paper's KL (§4.3), without the weight decay.
-    """
-    X = torch.as_tensor(np.asarray(states, float), dtype=DTYPE)
-    M = torch.as_tensor(np.asarray(target_means, float), dtype=DTYPE)
-    P = torch.as_tensor(np.asarray(target_precisions, float), dtype=DTYPE)
-    with torch.no_grad():
-        q = _weighted_sq(policy.mean_tensor(X), M, P)
-    w = np.ones(len(q)) if sample_weight is None else np.asarray(sample_weight, float)
-    return float(0.5 * np.mean(w * q.numpy()))
-
-
-def _l2(policy: GaussianMLPPolicy) -> torch.Tensor:
-    return sum((p * p).sum() for p in policy.parameters())
 
 
 # -- input checks ---------------------------------------------------------------------------------
@@ -388,15 +210,15 @@ class PolicyLearner:
         try:
             t0 = time.perf_counter()
             if sched.optimizer == "adam":
-                history, stopped = self._train_adam(data, sched)
+                history, clock, stopped = train_adam(self.policy_, data, sched, s.weight_decay, self._generator)
             else:
-                history, stopped = self._train_lbfgs(data, sched)
+                history, clock, stopped = train_lbfgs(self.policy_, data, sched, s.weight_decay)
             self.fit_seconds_ = time.perf_counter() - t0
         finally:
             torch.set_num_threads(threads)
 
         self.loss_history_ = np.asarray(history)
-        self.time_history_ = np.asarray(self._clock) - self._clock[0]
+        self.time_history_ = np.asarray(clock) - clock[0]
         self.n_epochs_ = len(history) - 1
         self.n_samples_ = len(Xa)
         self.data_loss_ = precision_weighted_loss(self.policy_, Xa, Ma, Pa)
@@ -411,90 +233,6 @@ class PolicyLearner:
             self.n_samples_, self.n_epochs_, self.objective_, self.fit_seconds_,
         )
         return self
-
-    def _objective(self, data) -> torch.Tensor:
-        X, M, P = data
-        data_term = 0.5 * _weighted_sq(self.policy_.mean_tensor(X), M, P).mean()
-        return data_term + 0.5 * self.settings.weight_decay * _l2(self.policy_)
-
-    def _stop(self, history: list[float], sched: TrainingSchedule) -> bool:
-        """Return whether the last ``patience`` epochs improved ``J`` by less than ``tolerance·|J|``."""
-        if sched.tolerance <= 0 or len(history) <= sched.patience:
-            return False
-        return history[-1 - sched.patience] - history[-1] <= sched.tolerance * abs(history[-1])
-
-    def _train_adam(self, data, sched: TrainingSchedule) -> tuple[list[float], bool]:
-        X, M, P = data
-        N = len(X)
-        B = N if sched.batch_size is None else min(int(sched.batch_size), N)
-        # Adam's coupled weight decay adds λζ to the gradient: the gradient of (λ/2)‖ζ‖² in J.
-        params = list(self.policy_.parameters())
-        try:  # the fused kernel saves about a fifth of each (overhead-bound) minibatch step
-            opt = torch.optim.Adam(params, lr=sched.learning_rate, weight_decay=self.settings.weight_decay, fused=True)
-        except (RuntimeError, TypeError):
-            opt = torch.optim.Adam(params, lr=sched.learning_rate, weight_decay=self.settings.weight_decay)
-        net = self.policy_
-        history = [self._eval(data)]
-        self._clock = [time.perf_counter()]
-        # GPS reads shuffled data in sequential batches; reshuffle whenever a pass is used up.
-        order = torch.randperm(N, generator=self._generator)
-        pos = 0
-        n_steps = sched.batches_per_epoch
-        for _ in range(sched.epochs):
-            for _ in range(n_steps):
-                if B == N:
-                    xb, mb, pb = X, M, P
-                else:
-                    if pos + B > N:
-                        order = torch.randperm(N, generator=self._generator)
-                        pos = 0
-                    idx = order[pos : pos + B]
-                    pos += B
-                    xb, mb, pb = X[idx], M[idx], P[idx]
-                opt.zero_grad(set_to_none=True)
-                loss = 0.5 * _weighted_sq(net.mean_tensor(xb), mb, pb).mean()
-                loss.backward()
-                opt.step()
-            history.append(self._eval(data))
-            self._clock.append(time.perf_counter())
-            if not np.isfinite(history[-1]):
-                raise FloatingPointError("Adam produced a non-finite objective; lower learning_rate")
-            if self._stop(history, sched):
-                return history, True
-        return history, False
-
-    def _train_lbfgs(self, data, sched: TrainingSchedule) -> tuple[list[float], bool]:
-        opt = torch.optim.LBFGS(
-            self.policy_.parameters(),
-            lr=sched.learning_rate,
-            max_iter=sched.batches_per_epoch,
-            history_size=100,
-            line_search_fn="strong_wolfe",
-            tolerance_grad=1e-12,
-            tolerance_change=1e-15,
-        )
-
-        def closure():
-            opt.zero_grad(set_to_none=True)
-            loss = self._objective(data)
-            loss.backward()
-            return loss
-
-        history = [self._eval(data)]
-        self._clock = [time.perf_counter()]
-        for _ in range(sched.epochs):
-            opt.step(closure)
-            history.append(self._eval(data))
-            self._clock.append(time.perf_counter())
-            if not np.isfinite(history[-1]):
-                raise FloatingPointError("L-BFGS produced a non-finite objective")
-            if self._stop(history, sched):
-                return history, True
-        return history, False
-
-    def _eval(self, data) -> float:
-        with torch.no_grad():
-            return float(self._objective(data))
 
     # -- use -------------------------------------------------------------------------------------
     def predict(self, states: np.ndarray) -> np.ndarray:

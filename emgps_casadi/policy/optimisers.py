@@ -1,0 +1,95 @@
+"""The two optimisers of the global policy's fit: minibatch Adam and full-batch L-BFGS (SPEC §9).
+
+Each runs one fit of a :class:`~emgps_casadi.policy.network.GaussianMLPPolicy` on the full
+batch ``data = (X, M, P)`` under a :class:`~emgps_casadi.policy.schedules.TrainingSchedule`
+and returns ``(history, clock, stopped)``: ``J`` before the fit and after each epoch, the
+``time.perf_counter()`` of each entry, and whether early stopping ended it.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from .loss import objective, weighted_sq
+from .network import GaussianMLPPolicy
+from .schedules import TrainingSchedule, stop_early
+
+
+def _value(policy: GaussianMLPPolicy, data, weight_decay: float) -> float:
+    with torch.no_grad():
+        return float(objective(policy, data, weight_decay))
+
+
+def _epochs(step, policy, data, sched: TrainingSchedule, weight_decay: float, name: str):
+    """Run ``step()`` once per epoch, recording ``J`` and the clock; stop early by the schedule."""
+    history = [_value(policy, data, weight_decay)]
+    clock = [time.perf_counter()]
+    for _ in range(sched.epochs):
+        step()
+        history.append(_value(policy, data, weight_decay))
+        clock.append(time.perf_counter())
+        if not np.isfinite(history[-1]):
+            raise FloatingPointError(f"{name} produced a non-finite objective; lower learning_rate")
+        if stop_early(history, sched):
+            return history, clock, True
+    return history, clock, False
+
+
+def train_adam(policy: GaussianMLPPolicy, data, sched: TrainingSchedule, weight_decay: float,
+               generator: torch.Generator):
+    """Fit by Adam on minibatches of ``sched.batch_size`` (GPS's optimiser; the paper's schedule).
+
+    Adam's coupled weight decay adds ``λζ`` to the gradient: the gradient of ``(λ/2)‖ζ‖²`` in
+    ``J``. ``generator`` draws the minibatch order, so torch's global RNG is never touched.
+    """
+    X, M, P = data
+    N = len(X)
+    B = N if sched.batch_size is None else min(int(sched.batch_size), N)
+    params = list(policy.parameters())
+    try:  # the fused kernel saves about a fifth of each (overhead-bound) minibatch step
+        opt = torch.optim.Adam(params, lr=sched.learning_rate, weight_decay=weight_decay, fused=True)
+    except (RuntimeError, TypeError):
+        opt = torch.optim.Adam(params, lr=sched.learning_rate, weight_decay=weight_decay)
+    # GPS reads shuffled data in sequential batches; reshuffle whenever a pass is used up.
+    state = {"order": torch.randperm(N, generator=generator), "pos": 0}
+
+    def epoch():
+        for _ in range(sched.batches_per_epoch):
+            if B == N:
+                xb, mb, pb = X, M, P
+            else:
+                if state["pos"] + B > N:
+                    state["order"], state["pos"] = torch.randperm(N, generator=generator), 0
+                idx = state["order"][state["pos"] : state["pos"] + B]
+                state["pos"] += B
+                xb, mb, pb = X[idx], M[idx], P[idx]
+            opt.zero_grad(set_to_none=True)
+            loss = 0.5 * weighted_sq(policy.mean_tensor(xb), mb, pb).mean()
+            loss.backward()
+            opt.step()
+
+    return _epochs(epoch, policy, data, sched, weight_decay, "Adam")
+
+
+def train_lbfgs(policy: GaussianMLPPolicy, data, sched: TrainingSchedule, weight_decay: float):
+    """Fit by full-batch L-BFGS with a strong-Wolfe line search, ``batches_per_epoch`` iterations an epoch."""
+    opt = torch.optim.LBFGS(
+        policy.parameters(),
+        lr=sched.learning_rate,
+        max_iter=sched.batches_per_epoch,
+        history_size=100,
+        line_search_fn="strong_wolfe",
+        tolerance_grad=1e-12,
+        tolerance_change=1e-15,
+    )
+
+    def closure():
+        opt.zero_grad(set_to_none=True)
+        loss = objective(policy, data, weight_decay)
+        loss.backward()
+        return loss
+
+    return _epochs(lambda: opt.step(closure), policy, data, sched, weight_decay, "L-BFGS")

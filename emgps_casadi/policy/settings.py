@@ -1,0 +1,98 @@
+"""Hyper-parameters of the global policy and of its training (SPEC §9): one frozen dataclass."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from .covariance import check_rule
+from .network import ACTIVATIONS, INITIALISATIONS
+from .schedules import OPTIMIZERS, SCHEDULES, TrainingSchedule, check_schedule
+
+
+@dataclass(frozen=True)
+class PolicySettings:
+    """Hyper-parameters of the global policy and of its training (SPEC §9).
+
+    Fields left ``None`` take the value of the named ``schedule`` (:data:`SCHEDULES`).
+    """
+
+    hidden_sizes: tuple[int, ...] = (42, 42)
+    """Widths of the hidden layers (GPS/paper: two layers of 42)."""
+    activation: str = "relu"
+    """Hidden activation (:data:`~emgps_casadi.policy.network.ACTIVATIONS`)."""
+    init: str = "torch"
+    """Weight initialisation: ``"torch"`` (default uniform) or ``"gps"`` (``N(0, 0.01²)``, zero biases)."""
+    schedule: str = "default"
+    """Name of the training schedule: ``"default"`` (full-batch L-BFGS, early stopping), ``"paper"``
+    (Adam, 4000 × 50 × 25), ``"lbfgs"`` (the same as ``"default"``), ``"adam-full-batch"``."""
+    optimizer: str | None = None
+    """``"adam"`` or ``"lbfgs"``."""
+    learning_rate: float | None = None
+    """Adam's step size (GPS: 1e-3); for L-BFGS the initial step of the line search (1)."""
+    weight_decay: float = 5e-3
+    """L2 penalty ``(λ/2)‖ζ‖²`` on all network parameters (GPS: 5e-3)."""
+    epochs: int | None = None
+    """Maximum number of epochs per fit."""
+    batches_per_epoch: int | None = None
+    """Optimiser steps per epoch: Adam minibatches, or L-BFGS iterations on the full batch."""
+    batch_size: int | None = None
+    """Adam minibatch size; ``None`` uses the full batch (always the case for L-BFGS)."""
+    tolerance: float | None = None
+    """Early stopping: stop when ``patience`` epochs improve ``J`` by less than ``tolerance·|J|``
+    in total; ``0`` never stops early."""
+    patience: int | None = None
+    """Epochs over which the improvement is measured for early stopping."""
+    covariance_rule: str = "paper"
+    """``Σ^L`` rule: ``"paper"`` (eq. 22, averaged diagonal precisions) or ``"gps"``."""
+    initial_variance: float = 0.1
+    """``Σ^L_k`` before any fit, and for steps that have never had data (GPS ``init_var``)."""
+    accumulate: bool = True
+    """Keep the pairs of earlier fits and train on all of them (SPEC §9); ``False`` uses each fit's data alone."""
+    seed: int = 1
+    """Seed of the weight initialisation and of the minibatch order (GPS: 1)."""
+    num_threads: int | None = None
+    """Torch intra-op threads during a fit (restored afterwards); ``None`` leaves torch's setting.
+    The networks are tiny, so one thread is usually fastest, and far faster on a busy machine."""
+
+    def __post_init__(self):
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown schedule {self.schedule!r}; choose one of {sorted(SCHEDULES)}")
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        if not self.hidden_sizes or any(h < 1 for h in self.hidden_sizes):
+            raise ValueError(f"hidden_sizes must be a non-empty tuple of positive ints, got {self.hidden_sizes}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
+        if self.init not in INITIALISATIONS:
+            raise ValueError(f"init must be one of {INITIALISATIONS}, got {self.init!r}")
+        if self.optimizer is not None and self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay must be non-negative, got {self.weight_decay}")
+        if self.num_threads is not None and (int(self.num_threads) != self.num_threads or self.num_threads < 1):
+            raise ValueError(f"num_threads must be a positive integer or None, got {self.num_threads!r}")
+        if not self.initial_variance > 0:
+            raise ValueError(f"initial_variance must be positive, got {self.initial_variance}")
+        check_rule(self.covariance_rule)
+        self.resolved_schedule()  # validates the numbers
+
+    def resolved_schedule(self) -> TrainingSchedule:
+        """Return the schedule with every ``None`` field filled from the named preset."""
+        preset = SCHEDULES[self.schedule]
+        values = {f: preset[f] if getattr(self, f) is None else getattr(self, f) for f in TrainingSchedule._fields}
+        return check_schedule(TrainingSchedule(**values))
+
+    def to_dict(self) -> dict:
+        """Return the settings as a JSON-serialisable dict."""
+        d = dataclasses.asdict(self)
+        d["hidden_sizes"] = list(self.hidden_sizes)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicySettings":
+        """Build settings from :meth:`to_dict`'s output (unknown keys are an error)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown PolicySettings fields {sorted(unknown)}")
+        return cls(**d)
