@@ -68,7 +68,7 @@ def ltv_truth():
     return A, B, c, Ay, By, cy, Sig
 
 
-def simulate_ltv(M, varpi, seed, truth=None, gain=-0.5, exploration=1.0) -> Trajectories:
+def simulate_ltv(M, measurement_noise, seed, truth=None, gain=-0.5, exploration=1.0) -> Trajectories:
     """Return ``M`` rollouts of the test system under feedback on the *measured* state."""
     A, B, c, Ay, By, cy, Sig = ltv_truth() if truth is None else truth
     K = A.shape[0]
@@ -78,13 +78,13 @@ def simulate_ltv(M, varpi, seed, truth=None, gain=-0.5, exploration=1.0) -> Traj
     u = np.zeros((M, K, NU))
     y = np.zeros((M, K))
     x[:, 0] = rng.normal([1.0, 0.0], 1.0, size=(M, NX))
-    obs[:, 0] = x[:, 0] + np.sqrt(varpi) * rng.standard_normal((M, NX))
+    obs[:, 0] = x[:, 0] + np.sqrt(measurement_noise) * rng.standard_normal((M, NX))
     for k in range(K):
         u[:, k] = gain * obs[:, k, :1] + 0.2 + np.sqrt(exploration) * rng.standard_normal((M, NU))
         n = rng.multivariate_normal(np.zeros(NX + 1), Sig[k], size=M)
         x[:, k + 1] = x[:, k] @ A[k].T + u[:, k] @ B[k].T + c[k] + n[:, :NX]
         y[:, k] = (x[:, k] @ Ay[k].T + u[:, k] @ By[k].T + cy[k] + n[:, NX:])[:, 0]
-        obs[:, k + 1] = x[:, k + 1] + np.sqrt(varpi) * rng.standard_normal((M, NX))
+        obs[:, k + 1] = x[:, k + 1] + np.sqrt(measurement_noise) * rng.standard_normal((M, NX))
     Y = -y / BETA  # so that the "linear" cost channel -β·Y is exactly the linear output y
     return Trajectories(
         states=x, observations=obs, actions=u, costs=Y, observed_costs=np.exp(-BETA * Y), condition=np.zeros(M, int)
@@ -357,9 +357,9 @@ def test_small_m_prior_backed_fit_beats_the_best_per_step_ridge():
 # -- the point mass at the task's noise (SPEC §1, §2.5) -----------------------------------------
 
 
-def point_mass_data(noise, M, exploration, seed, gain=4.0):
+def point_mass_data(measurement_noise, M, exploration, seed, gain=4.0):
     """Rollouts under proportional feedback on the noisy position, ``u = -gain (p̃ - p*) + η``."""
-    env = PointMass(noise=noise)
+    env = PointMass(noise=measurement_noise)
     ctl = proportional_controller(env.task, gain=gain, variance=exploration)
     return env, sample_rollouts(env, ctl, [0], M, seed=seed)
 
@@ -372,14 +372,14 @@ def coefficients(model: TVLGModel, A0, B0):
 
 
 @pytest.mark.parametrize(
-    "noise,M,exploration",
+    "measurement_noise,M,exploration",
     [(0.3, 50, 0.5), (0.3, 20, 2.0), (0.03, 10, 0.5)],
     ids=["w0.3-M50", "w0.3-M20-s2", "w0.03-M10"],
 )
-def test_point_mass_noise_aware_vs_naive(noise, M, exploration):
+def test_point_mass_noise_aware_vs_naive(measurement_noise, M, exploration):
     rows = []
     for seed in range(3):
-        env, tr = point_mass_data(noise, M, exploration, seed)
+        env, tr = point_mass_data(measurement_noise, M, exploration, seed)
         A0, B0, _ = exact_linear_dynamics(env.task)
         aware, report = fit_dynamics(tr, None, DynamicsSettings.for_task(env.task), return_report=True)
         naive = fit_dynamics(tr, None, DynamicsSettings.for_task(env.task, method="naive"))
@@ -389,7 +389,7 @@ def test_point_mass_noise_aware_vs_naive(noise, M, exploration):
         assert report.converged and 0 < report.n_iter < 100 and report.events == (), report
         rows.append(coefficients(aware, A0, B0) + coefficients(naive, A0, B0))
     rows = np.array(rows)
-    print(f"\nϖ={noise} M={M} s={exploration}: per dataset (A00, A11, max rel. err of B) noise-aware | naive")
+    print(f"\nϖ={measurement_noise} M={M} s={exploration}: per dataset (A00, A11, max rel. err of B) noise-aware | naive")
     for r in rows:
         print(f"  {r[0]:.3f} {r[1]:.3f} {r[2]:.2f} | {r[3]:.3f} {r[4]:.3f} {r[5]:.2f}")
     med = np.median(rows, axis=0)
@@ -565,7 +565,7 @@ def test_singular_normal_equations_fall_back_to_minimum_norm_and_say_so():
     assert clean.events == ()  # negative control: well-posed data records nothing
 
 
-def test_em_converged_means_its_own_criterion():
+def test_em_converged_means_its_own_criterion(monkeypatch):
     tr = simulate_ltv(20, 0.05, seed=33, truth=ti_truth())
     R = 0.05 * np.eye(NX)
     init = naive_fit(tr.observations, tr.actions, R)
@@ -575,6 +575,21 @@ def test_em_converged_means_its_own_criterion():
     done = em_fit(tr.observations, tr.actions, R, init, tolerance=1e-3)
     gain = done.history[-1] - done.history[-2]
     assert done.converged and 0 <= gain < 1e-3 and done.events == (), (gain, done.events)
+    # A falling log-likelihood (what the eigenvalue floor can cause) is not convergence: an
+    # M-step that inflates Q makes the second iteration worse than the first.
+    module = importlib.import_module("emgps_casadi.dynamics.identification")
+    mstep = module.em_mstep
+
+    def worse(*args, **kw):
+        A, B, c, Q, m1, P1 = mstep(*args, **kw)
+        return A, B, c, 100.0 * Q, m1, P1
+
+    monkeypatch.setattr(module, "em_mstep", worse)
+    fell = em_fit(tr.observations, tr.actions, R, init)
+    assert fell.history[1] < fell.history[0] and fell.n_iter == 1
+    assert not fell.converged and any("log-likelihood fell" in e for e in fell.events), fell.events
+    assert fell.loglik == fell.history[0]  # the best model visited, the start
+    np.testing.assert_array_equal(fell.Q, init.Q)
 
 
 def test_gmm_non_convergence_is_recorded_and_the_report_is_json():
