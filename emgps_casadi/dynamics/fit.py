@@ -30,6 +30,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from ..inference.lgssm import TVLGModel
+from ..numerics import symmetrise
 from ..rollouts import Trajectories
 from .identification import identify
 from .latent import IdentifiedModel, LatentStates, initial_sample_moments, merge_events, smooth_states
@@ -39,7 +40,6 @@ from .posterior import (
     floor_eigenvalues,
     joint_from_conditional,
     niw_posterior,
-    symmetrize,
 )
 from .prior import GMMPrior
 from .settings import DynamicsSettings
@@ -181,7 +181,7 @@ def _pooled_moments(tuples, extra_cov):
     mean = flat.mean(axis=0)
     d = flat - mean
     cov = d.T @ d / (M * K) + (0.0 if extra_cov is None else extra_cov.mean(axis=0))
-    return mean, symmetrize(cov)
+    return mean, symmetrise(cov)
 
 
 def _condition(mean, cov, nz: int, s: DynamicsSettings, events: list, stage: str):
@@ -217,7 +217,7 @@ def _niw_prior(tuples, extra_cov, ident: IdentifiedModel, gmm_moments, s: Dynami
     Sig[:, nx:, :nx] = np.swapaxes(Sxy, 1, 2)
     Sig[:, nx:, nx:] = Syy
     Sig = floor_eigenvalues(Sig, s.min_variance)
-    cov_zz = symmetrize(cov_zz) + s.regularization * np.eye(nz)
+    cov_zz = symmetrise(cov_zz) + s.regularization * np.eye(nz)
     return joint_from_conditional(mean_z, cov_zz, A0, c0, Sig)
 
 

@@ -28,10 +28,9 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
-from ..inference import pack_data
+from ..inference import pack_sequences
+from ..numerics import LOG_2PI, symmetrise
 from .posterior import floor_eigenvalues
-
-_LOG_2PI = float(np.log(2.0 * np.pi))
 
 
 class IdentificationLayout(NamedTuple):
@@ -151,9 +150,9 @@ def _kernels(nx: int, nu: int, measurement_noise: tuple):
     RS = R @ Sinv
     G = ca.SX.eye(nx) - RS
     Pf = R - RS @ R
-    P_next = As @ (0.5 * (Pf + Pf.T)) @ As.T + Qs
+    P_next = As @ symmetrise(Pf) @ As.T + Qs
     cov_step = ca.Function(
-        "cov_step", [P, As, Qs], [G, Sinv, logdet, 0.5 * (P_next + P_next.T)],
+        "cov_step", [P, As, Qs], [G, Sinv, logdet, symmetrise(P_next)],
         ["P", "A", "Q"], ["G", "Sinv", "logdet", "P_next"],
     )
     return unpack, cov_step
@@ -177,7 +176,7 @@ def _loglik_function(nx: int, nu: int, K: int, N: int, measurement_noise: tuple)
     A, B, c, Q, m1, P = unpack(theta)
     M = ca.repmat(m1, 1, N)
     C = ca.repmat(c, 1, N)
-    ll = -0.5 * N * (K + 1) * nx * _LOG_2PI
+    ll = -0.5 * N * (K + 1) * nx * LOG_2PI
     for k in range(K + 1):
         G, Sinv, logdet, P_next = cov_step(P, A, Q)
         E = Y[:, k * N : (k + 1) * N] - M
@@ -213,9 +212,9 @@ def identification_loglik_function(nx: int, nu: int, K: int, N: int, R) -> ca.Fu
 def pack_identification_data(observations, actions):
     """Return ``(Y [nx, (K+1)·N], U [nu, K·N])``: the time-major columns the graph takes.
 
-    The layout of every sequence graph of the package (:func:`emgps_casadi.inference.pack_data`).
+    The layout of every sequence graph of the package (:func:`emgps_casadi.inference.pack_sequences`).
     """
-    return pack_data(observations), pack_data(actions)
+    return pack_sequences(observations), pack_sequences(actions)
 
 
 def theta_lower_bounds(nx: int, nu: int, min_variance: float) -> np.ndarray:

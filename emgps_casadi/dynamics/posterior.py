@@ -8,10 +8,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import linalg as sla
 
-
-def symmetrize(M: np.ndarray) -> np.ndarray:
-    """Return ``(M + Mᵀ)/2`` over the last two axes."""
-    return 0.5 * (M + np.swapaxes(M, -1, -2))
+from ..numerics import symmetrise
 
 
 def floor_eigenvalues(M: np.ndarray, floor: float) -> np.ndarray:
@@ -26,10 +23,10 @@ def floor_eigenvalues(M: np.ndarray, floor: float) -> np.ndarray:
     -------
     array [..., n, n], symmetric positive definite when ``floor > 0``
     """
-    M = symmetrize(np.asarray(M, dtype=float))
+    M = symmetrise(np.asarray(M, dtype=float))
     w, V = np.linalg.eigh(M)
     out = (V * np.maximum(w, floor)[..., None, :]) @ np.swapaxes(V, -1, -2)
-    return symmetrize(out)
+    return symmetrise(out)
 
 
 def empirical_moments(samples: np.ndarray, extra_cov: np.ndarray | None = None):
@@ -54,7 +51,7 @@ def empirical_moments(samples: np.ndarray, extra_cov: np.ndarray | None = None):
     cov = np.einsum("mki,mkj->kij", d, d) / samples.shape[0]
     if extra_cov is not None:
         cov = cov + extra_cov
-    return mean, symmetrize(cov)
+    return mean, symmetrise(cov)
 
 
 def niw_posterior(mean_hat, cov_hat, n, prior_mean, prior_cov, k0: float, n0: float):
@@ -92,7 +89,7 @@ def niw_posterior(mean_hat, cov_hat, n, prior_mean, prior_cov, k0: float, n0: fl
     d = mean_hat - prior_mean
     shift = (k0 * n / (k0 + n)) if k0 + n > 0 else 0.0
     cov = (k0 * np.asarray(prior_cov) + n * np.asarray(cov_hat) + shift * d[..., :, None] * d[..., None, :]) / (n + n0)
-    return mean, symmetrize(cov)
+    return mean, symmetrise(cov)
 
 
 def condition_gaussian(mean, cov, nz: int, regularization: float = 0.0, events: list | None = None):
@@ -119,7 +116,7 @@ def condition_gaussian(mean, cov, nz: int, regularization: float = 0.0, events: 
     Sigma : array [..., D-nz, D-nz], symmetric (PSD up to rounding)
     """
     mean = np.asarray(mean, dtype=float)
-    cov = symmetrize(np.asarray(cov, dtype=float))
+    cov = symmetrise(np.asarray(cov, dtype=float))
     batch = cov.shape[:-2]
     D = cov.shape[-1]
     covs = cov.reshape((-1, D, D))
@@ -144,7 +141,7 @@ def condition_gaussian(mean, cov, nz: int, regularization: float = 0.0, events: 
     return (
         A.reshape(batch + (D - nz, nz)),
         c.reshape(batch + (D - nz,)),
-        symmetrize(Sigma).reshape(batch + (D - nz, D - nz)),
+        symmetrise(Sigma).reshape(batch + (D - nz, D - nz)),
     )
 
 
@@ -178,4 +175,4 @@ def joint_from_conditional(mean_z, cov_zz, A, c, Sigma):
     mean = np.concatenate([mean_z, np.einsum("...ij,...j->...i", A, mean_z) + c], axis=-1)
     top = np.concatenate([cov_zz, np.swapaxes(Czetaz, -1, -2)], axis=-1)
     bottom = np.concatenate([Czetaz, Czetaz @ np.swapaxes(A, -1, -2) + Sigma], axis=-1)
-    return mean, symmetrize(np.concatenate([top, bottom], axis=-2))
+    return mean, symmetrise(np.concatenate([top, bottom], axis=-2))
