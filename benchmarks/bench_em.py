@@ -63,7 +63,7 @@ def main(argv=None):
     cost = task.make_cost()
     e0 = np.tile([1.5, 5.5], (K, 1))
     ctl = LinearGaussianController.constant(K, nx, nu, variance=0.5).with_params(e=e0)
-    opt = EMTrajectoryOptimizer(cost, EMSettings(mode=args.mode, covariance_update="information", ipopt_tol=args.tol))
+    opt = EMTrajectoryOptimizer(cost, EMSettings.paper(mode=args.mode, ipopt_tol=args.tol))
     prob = opt.problem(model)  # the observation problem of the default settings
     pm, Y = prob.model, prob.y
     m1, P1 = model.x1_mean, model.x1_cov

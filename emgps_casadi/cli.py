@@ -74,21 +74,31 @@ def cmd_em(args) -> int:
     else:
         A, B, c = exact_linear_dynamics(task)
         controller0 = finite_horizon_lqr(A, B, c, env.cost, task.horizon, variance=args.variance)
-    settings = EMSettings(
-        mode=args.mode, covariance_update=args.covariance_update, rollouts_per_condition=args.rollouts,
-        evaluation_rollouts=args.eval_rollouts, seed=args.seed,
-    )
+    preset = EMSettings.paper if args.step_rule == "paper" else EMSettings
+    chosen = {k: v for k, v in dict(
+        mode=args.mode, covariance_update=args.covariance_update, temperature=args.temperature,
+        noise_aware=args.noise_aware, latent=args.latent, inner_iterations=args.inner_iterations,
+        newton_steps=args.newton_steps,
+    ).items() if v is not None}
+    settings = preset(rollouts_per_condition=args.rollouts, evaluation_rollouts=args.eval_rollouts, seed=args.seed,
+                      **chosen)
     dynamics = DynamicsSettings.for_task(task, method=args.dynamics)
     opt = EMTrajectoryOptimizer(env.cost, settings, cost_channel=dynamics.cost_channel)
     out = Path(args.out)
     conditions = None if args.condition is None else [args.condition]
-    _, records = opt.run(env, None, controller0, args.iterations, dynamics_settings=dynamics,
+    _, records = opt.run(env, controller0, args.iterations, dynamics_settings=dynamics,
                          conditions=conditions, out_dir=out, progress=not args.quiet)
-    fig = plot_em_history(records, title=f"{task.name}: EM, mode {args.mode}")
+    fig = plot_em_history(records, title=f"{task.name}: EM, {settings.step_rule} step, mode {settings.mode}")
     fig.savefig(out / "em_history.png", dpi=110)
     first = np.mean([r.true_cost for r in records if r.iteration == 0])
-    last = np.mean([r.true_cost for r in records if r.iteration == args.iterations])
-    print(f"true cost-to-go {first:.0f} -> {last:.0f} after {args.iterations} EM iterations ({args.mode} mode)")
+    last = [r for r in records if r.iteration == args.iterations]
+    print(f"true cost-to-go {first:.1f} -> {np.mean([r.true_cost for r in last]):.1f} after {args.iterations} EM "
+          f"iterations ({settings.step_rule} step, {settings.mode} mode); success "
+          + ", ".join(f"condition {r.condition}: {r.success_rate:.0%}" for r in last))
+    for r in last:
+        if r.reference:
+            print(f"  condition {r.condition}: exact-model optimum {r.reference['oracle']:.1f}, "
+                  f"noise-blind LQR {r.reference['lqr']:.1f} (expected costs)")
     print(f"results in {out}/ (history.json, controllers.npz, rollouts_*.npz, em_history.png)")
     return 0
 
@@ -121,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_rollout)
 
     from .dynamics.settings import METHODS
-    from .em.settings import COVARIANCE_UPDATES, OBSERVATION_MODES
+    from .em.settings import COVARIANCE_UPDATES, LATENTS, OBSERVATION_MODES, STEP_RULES
 
     p = sub.add_parser(
         "em",
@@ -132,9 +142,20 @@ def build_parser() -> argparse.ArgumentParser:
         "DIR/controllers.npz, the rollouts and DIR/em_history.png; an interrupted run resumes.",
     )
     p.add_argument("task", help="task file, e.g. models/pointmass.toml")
-    p.add_argument("--mode", choices=OBSERVATION_MODES, default="quadratic", help="observation mode (default quadratic)")
-    p.add_argument("--covariance-update", choices=COVARIANCE_UPDATES, default="information",
-                   help="covariance update after the M-step (default information)")
+    p.add_argument("--step-rule", choices=STEP_RULES, default="newton",
+                   help="newton: Newton-accelerated EM on the mean parameters, Σ shrunk (default); "
+                        "paper: the full M-step and the information-matrix update, with the paper's "
+                        "temperature 1 and a noise-blind closed loop unless those flags say otherwise")
+    p.add_argument("--mode", choices=OBSERVATION_MODES, default=None, help="observation mode (default quadratic)")
+    p.add_argument("--covariance-update", choices=COVARIANCE_UPDATES, default=None,
+                   help="covariance update (default: shrink with --step-rule newton, information with paper)")
+    p.add_argument("--temperature", type=float, default=None,
+                   help="λ-1 of the quadratic mode (default 0.01 with newton, 1 with paper)")
+    p.add_argument("--noise-aware", action=argparse.BooleanOptionalAction, default=None,
+                   help="plan with the measurement noise F ϖ Fᵀ of feedback on measured states (default: on with newton)")
+    p.add_argument("--latent", choices=LATENTS, default=None, help="auxiliary function of the M-step (default state)")
+    p.add_argument("--inner-iterations", type=int, default=None, help="EM iterations on each fitted model (default 1)")
+    p.add_argument("--newton-steps", type=int, default=None, help="Newton steps per EM iteration (default 5)")
     p.add_argument("--dynamics", choices=METHODS, default="latent-ipopt", help="identification method (default latent-ipopt)")
     p.add_argument("--start", choices=("drift", "lqr"), default="drift",
                    help="initial controller: drift (no feedback, reaches the target at the end) or exact-model lqr")

@@ -24,6 +24,7 @@ import numpy as np
 
 from emgps_casadi.config import load_task
 from emgps_casadi.em import OBSERVATION_MODES, EMSettings, EMTrajectoryOptimizer
+from emgps_casadi.em.settings import STEP_RULES
 from emgps_casadi.envs import PointMass, drift_controller
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,11 +55,13 @@ def main(argv=None) -> int:
     ap.add_argument("--rollouts", type=int, default=10, help="S, rollouts per condition and iteration")
     ap.add_argument("--eval-rollouts", type=int, default=100)
     ap.add_argument("--modes", nargs="+", default=list(OBSERVATION_MODES), choices=OBSERVATION_MODES)
-    ap.add_argument("--covariance-update", default="information")
+    ap.add_argument("--step-rule", default=EMSettings.step_rule, choices=STEP_RULES)
+    ap.add_argument("--covariance-update", default=None, help="default: shrink (newton) or information (paper)")
     ap.add_argument("--inner-iterations", type=int, default=1)
     ap.add_argument("--temperature", type=float, default=EMSettings.temperature, help="λ - 1 of the quadratic mode")
     ap.add_argument("--latent", default=EMSettings.latent, choices=("state", "state-action"))
-    ap.add_argument("--noise-aware", action="store_true", help="model the controller acting on measured states")
+    ap.add_argument("--noise-aware", action=argparse.BooleanOptionalAction, default=EMSettings.noise_aware,
+                    help="model the controller acting on measured states (default on)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="2 iterations, 1 condition, 20 evaluation rollouts")
     args = ap.parse_args(argv)
@@ -73,14 +76,16 @@ def main(argv=None) -> int:
     ctl0 = drift_controller(task, variance=0.5)
     results, tables = {}, []
     for mode in args.modes:
-        settings = EMSettings(
-            mode=mode, covariance_update=args.covariance_update, rollouts_per_condition=args.rollouts,
+        preset = EMSettings.paper if args.step_rule == "paper" else EMSettings
+        extra = {} if args.covariance_update is None else {"covariance_update": args.covariance_update}
+        settings = preset(
+            mode=mode, rollouts_per_condition=args.rollouts, **extra,
             evaluation_rollouts=args.eval_rollouts, inner_iterations=args.inner_iterations, seed=args.seed,
             temperature=args.temperature, latent=args.latent, noise_aware=args.noise_aware,
         )
         opt = EMTrajectoryOptimizer(env.cost, settings)
         t0 = time.perf_counter()
-        _, records = opt.run(env, None, ctl0, args.iterations, conditions=conditions, out_dir=out / mode, progress=True)
+        _, records = opt.run(env, ctl0, args.iterations, conditions=conditions, out_dir=out / mode, progress=True)
         recs = [r.__dict__ for r in records]
         results[mode] = {"settings": settings.to_dict(), "records": recs, "seconds": time.perf_counter() - t0}
         tables.append(markdown_table(mode, recs, conditions))
@@ -95,7 +100,7 @@ def main(argv=None) -> int:
     doc = (
         f"## EM observation modes on the noisy point mass\n\n"
         f"Task `{task.name}`, ϖ = {task.noise.variance}, K = {task.horizon}, S = {args.rollouts} rollouts per "
-        f"condition and iteration, {args.iterations} iterations, covariance update `{args.covariance_update}`, "
+        f"condition and iteration, {args.iterations} iterations, step rule `{args.step_rule}`, covariance update `{settings.covariance_update}`, "
         f"{args.inner_iterations} EM iteration(s) per fitted model, temperature λ-1 = {args.temperature}, "
         f"latent `{args.latent}`, noise-aware closed loop {'on' if args.noise_aware else 'off'}, true cost-to-go = mean over "
         f"{args.eval_rollouts} fresh rollouts (± standard error), seed {args.seed}.\n\n"

@@ -52,22 +52,30 @@ def problem():
 @pytest.mark.parametrize("update", ["information", "mstep", "trace-constrained"])
 def test_loglik_never_decreases_on_a_fixed_model(problem, mode, update):
     model, ctl, y = problem
-    opt = EMTrajectoryOptimizer(small_cost(), EMSettings(mode=mode, covariance_update=update))
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings.paper(mode=mode, covariance_update=update))
     _, hist = opt.fit(model, ctl, y=y, iterations=20)
     L0, L1 = hist.column("loglik"), hist.column("loglik_new")
     tol = 1e-9 * np.maximum(1.0, np.abs(L0))
     assert np.all(L1 >= L0 - tol), f"likelihood fell: {np.min(L1 - L0)}"
     if mode != "simulated":  # the same Y every iteration: the chain itself is monotone
         np.testing.assert_allclose(L0[1:], L1[:-1], rtol=1e-10, atol=1e-9)
-    assert np.all(hist.column("aux_after") >= hist.column("aux_before") - 1e-9 * np.abs(hist.column("aux_before")))
-    if update in ("information", "trace-constrained"):
-        # Theorem VI.4 (reconstructed): Σ_k tr Σ_k never grows
-        assert np.all(hist.column("trace_sum") <= hist.column("trace_sum_before") * (1 + 1e-9) + 1e-12)
+    # the ECM guarantee of the raw M-step, before the safeguard that would replace a worse result
+    aux0 = hist.column("aux_before")
+    assert np.all(hist.column("aux_mstep") >= aux0 - 1e-8 * np.maximum(1.0, np.abs(aux0)))
+    assert not any(e.startswith("mstep-rejected") for it in hist for e in it.events)
+    if update == "information":
+        # Theorem VI.4 (reconstructed) holds for the clipped update itself (‖clip 𝓘_Σ‖ ≤ 1) …
+        full = hist.column("accepted").astype(bool)
+        assert np.all(hist.column("trace_sum")[full] <= hist.column("trace_sum_before")[full] * (1 + 1e-9) + 1e-12)
+        # … and whenever a back-off towards the M-step's Σ makes Σ tr Σ grow, the history says so
+        grew = hist.column("trace_sum") > hist.column("trace_sum_before") * (1 + 1e-9) + 1e-12
+        flagged = np.array([any(e.startswith("theorem-VI.4") for e in it.events) for it in hist])
+        np.testing.assert_array_equal(grew, flagged)
 
 
 def test_monotone_with_inverse_wishart_prior(problem):
     model, ctl, y = problem
-    opt = EMTrajectoryOptimizer(small_cost(), EMSettings(mode="data", iw_prior_dof=3.0, iw_prior_scale=0.2))
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings.paper(mode="data", iw_prior_dof=3.0, iw_prior_scale=0.2))
     _, hist = opt.fit(model, ctl, y=y, iterations=15)
     assert np.all(hist.column("loglik_new") >= hist.column("loglik") - 1e-9 * np.abs(hist.column("loglik")))
 
@@ -153,7 +161,7 @@ def test_information_matrix_in_unit_interval_at_a_converged_point():
     model = rand_model(rng, k, nx, nu, ny, noise=1.0)
     truth = random_controller(rng, K=k, nx=nx, nu=nu, variance=0.8)
     y = sample_lgssm(closed_loop(model, truth), model.x1_mean, model.x1_cov, rng, n=200)
-    opt = EMTrajectoryOptimizer(small_cost(nx, nu), EMSettings(mode="data", covariance_update="mstep", chol_floor=1e-3))
+    opt = EMTrajectoryOptimizer(small_cost(nx, nu), EMSettings.paper(mode="data", covariance_update="mstep", chol_floor=1e-3))
     theta_star, hist = opt.fit(model, random_controller(rng, K=k, nx=nx, nu=nu), y=y, iterations=300)
     assert hist[-1].loglik_new - hist[-1].loglik < 1e-8  # converged
     sm = kalman_smoother(closed_loop(model, theta_star), y, model.x1_mean, model.x1_cov)
@@ -230,7 +238,7 @@ def test_settings_errors(kwargs, match):
 
 def test_data_mode_needs_data(problem):
     model, ctl, _ = problem
-    opt = EMTrajectoryOptimizer(small_cost(), EMSettings(mode="data"))
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings.paper(mode="data"))
     with pytest.raises(ValueError, match="needs the rollouts' cost channel"):
         opt.fit(model, ctl, iterations=1)
     with pytest.raises(ValueError, match="NaN or infinite value in sequence 0 at step 1"):

@@ -4,8 +4,10 @@ Each iteration, for every condition: ``S`` rollouts under the current controller
 raised to the dynamics settings' ``exploration_variance``), a refit of
 the dynamics with the true states latent (SPEC §2.5), ``inner_iterations`` EM iterations on
 that model, and an evaluation of the controller on fresh rollouts of the true system (true
-cost-to-go, final distance). With ``out_dir`` every iteration is written atomically and an
-interrupted run resumes from the last completed iteration.
+cost-to-go, the paper's success test, the distance at the tested state), beside the
+exact-model optimum and the noise-blind LQR (SPEC §10). With ``out_dir`` every iteration is
+written atomically (the controllers of every iteration too) and an interrupted run resumes
+from the last completed iteration.
 """
 
 from __future__ import annotations
@@ -20,7 +22,9 @@ import numpy as np
 
 from ..controllers import LinearGaussianController
 from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values, with_exploration
+from ..metrics import SuccessTest, summarize
 from ..rollouts import Trajectories, sample_rollouts
+from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
 
 
 @dataclass
@@ -34,26 +38,37 @@ class LoopRecord:
     true_cost_se: float
     """Standard error of ``true_cost``."""
     final_distance: float
-    """Mean true final distance ``|p_{K+1} - p*|``."""
+    """Mean true distance ``|p_K - p*|`` at the state of the success test (SPEC §10)."""
     trace_sum: float
     """``Σ_k tr Σ_k`` of that controller."""
+    success_rate: float = float("nan")
+    """Fraction of the fresh rollouts that pass the paper's success test."""
     em: list = field(default_factory=list)
     """The EM iterations' records (dicts) run on this iteration's model."""
-    fit_seconds: float = 0.0
-    em_seconds: float = 0.0
+    fit_report: dict | None = None
+    """What the dynamics fit did (method used, convergence, fallbacks), when the fitter reports it."""
+    reference: dict | None = None
+    """Expected costs of the exact-model optimum and the noise-blind LQR from this condition."""
+    seconds: dict = field(default_factory=dict)
+    """Wall time of sampling, fitting, E-step, M-step and covariance update (graph builds included)."""
 
 
 def evaluate_controller(env, controller, condition: int, n: int, seed) -> dict:
-    """Return the true cost-to-go (mean, s.e.) and final distance of ``controller`` on ``n`` fresh rollouts."""
+    """Return the true cost-to-go (mean, s.e.), success rate and distance of ``controller`` on ``n`` fresh rollouts."""
     traj = sample_rollouts(env, controller, [condition], n, seed=seed)
-    ctg = traj.cost_to_go()
-    target = np.asarray(env.unwrapped.cost.x_target[:2])
-    dist = np.linalg.norm(traj.states[:, -1, :2] - target, axis=1)
-    return {
-        "true_cost": float(ctg.mean()),
-        "true_cost_se": float(ctg.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
-        "final_distance": float(dist.mean()),
-    }
+    m = summarize(traj, SuccessTest.for_task(env.unwrapped.task))
+    return {k: m[k] for k in ("true_cost", "true_cost_se", "final_distance", "success_rate")}
+
+
+def reference_costs(task, conditions) -> dict[int, dict] | None:
+    """Return per condition the expected costs of the exact-model optimum and the noise-blind LQR (SPEC §10).
+
+    ``None`` when the task is not the linear point mass (walls or a speed cap make it nonlinear).
+    """
+    if task.physics.walls or task.physics.speed_cap is not None:
+        return None
+    return {c: {"oracle": exact_model_optimum(task, c).expected_cost, "lqr": noise_blind_lqr(task, c).expected_cost}
+            for c in conditions}
 
 
 def _write_json(path: Path, data) -> None:
@@ -63,7 +78,7 @@ def _write_json(path: Path, data) -> None:
 
 
 def _save_controllers(path: Path, controllers: Sequence[LinearGaussianController]) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
+    tmp = path.with_name(path.stem + ".tmp.npz")
     arrays = {}
     for c, ctl in enumerate(controllers):
         arrays[f"F{c}"], arrays[f"e{c}"], arrays[f"chol{c}"] = ctl.F, ctl.e, ctl.chol
@@ -138,13 +153,17 @@ def run_em_loop(
             for j, c in enumerate(conditions):
                 for i in range(max(0, start - dyn.buffer_length), start):
                     fitters[j].fit(Trajectories.load(out / f"rollouts_it{i:02d}_c{c}.npz"))
+    if out is not None and start == 0:
+        _save_controllers(out / "controllers_it00.npz", controllers)
     root = np.random.SeedSequence(s.seed)
     seeds = root.generate_state(4 * (iterations + 1) * len(conditions)).reshape(iterations + 1, len(conditions), 4)
+
+    refs = reference_costs(task, conditions) or {}
 
     def final_records(i):
         for j, c in enumerate(conditions):
             ev = evaluate_controller(env, controllers[j], c, s.evaluation_rollouts, int(seeds[i, j, 0]))
-            records.append(LoopRecord(i, c, trace_sum=float(np.sum(controllers[j].chol ** 2)), **ev))
+            records.append(LoopRecord(i, c, trace_sum=float(np.sum(controllers[j].chol ** 2)), reference=refs.get(c), **ev))
 
     steps = range(start, iterations)
     if progress:
@@ -158,25 +177,36 @@ def run_em_loop(
             # the fit's rollouts explore at least at the exploration variance (SPEC §2.5: it helps the
             # identification more than more rollouts); the evaluation above uses the controller as is
             explorer = with_exploration(ctl, dyn.exploration_variance) if dyn.exploration_variance else ctl
+            t0 = time.perf_counter()
             traj = sample_rollouts(env, explorer, [c], s.rollouts_per_condition, seed=int(seeds[i, j, 1]))
+            t_sample = time.perf_counter() - t0
             t0 = time.perf_counter()
-            model = fitters[j].fit(traj).model_
+            fitted = fitters[j].fit(traj)
+            model = fitted.model_
             t_fit = time.perf_counter() - t0
+            report = getattr(fitted, "report_", None)
             y = cost_channel_values(traj.costs, dyn.cost_channel, dyn.cost_scale)[:, :, None]
-            t0 = time.perf_counter()
+            # the data mode conditions on the rollouts' costs, so its θ^i is the controller that
+            # produced them (the explorer), not the one it was derived from
+            start_ctl = explorer if s.mode == "data" else ctl
             new, hist = optimizer.fit(
-                model, ctl, y=y, iterations=s.inner_iterations, rng=np.random.default_rng(int(seeds[i, j, 2]))
+                model, start_ctl, y=y, iterations=s.inner_iterations, rng=np.random.default_rng(int(seeds[i, j, 2]))
             )
             controllers[j] = new
+            em_dicts = hist.to_dicts()
+            seconds = {"sampling": t_sample, "fit": t_fit}
+            for key in ("estep", "mstep", "covariance"):
+                seconds[key] = float(sum(it["seconds"][key] for it in em_dicts))
             records.append(
                 LoopRecord(
-                    i, c, trace_sum=float(np.sum(ctl.chol**2)), em=hist.to_dicts(), fit_seconds=t_fit,
-                    em_seconds=time.perf_counter() - t0, **ev,
+                    i, c, trace_sum=float(np.sum(ctl.chol**2)), em=em_dicts, fit_report=report,
+                    reference=refs.get(c), seconds=seconds, **ev,
                 )
             )
             if out is not None:
                 traj.save(out / f"rollouts_it{i:02d}_c{c}.npz")
         if out is not None:
+            _save_controllers(out / f"controllers_it{i + 1:02d}.npz", controllers)
             _save_controllers(out / "controllers.npz", controllers)
             _write_json(out / "history.json", {"completed_iterations": i + 1, "records": [r.__dict__ for r in records]})
     if not any(r.iteration == iterations for r in records):

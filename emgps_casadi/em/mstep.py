@@ -129,9 +129,10 @@ class MStepSolver:
         # Per-step Hessians: the auxiliary function separates over k, so its Hessian is the
         # block diagonal of these (cheap to build, unlike a Hessian of the expanded NLP).
         H_k, _ = ca.hessian(q + prior, th)
-        Hp_k, _ = ca.hessian(prior, th)
+        Hp_k, gp_k = ca.hessian(prior, th)
         self._kernel = kernel.map(K)
         self._kernel_hess = ca.Function("q_k_hess", [th, par], [H_k, Hp_k], {"cse": True}).map(K)
+        self._prior_grad = ca.Function("prior_grad", [th], [gp_k], {"cse": True}).map(K)
         self.n_params = par.numel()
 
         theta = ca.MX.sym("theta", K * p)
@@ -167,12 +168,18 @@ class MStepSolver:
             cols = pack_action_moments(action_moments, model.measurement_noise)
         return cols.reshape(-1, order="F")
 
+    @property
+    def diag_index(self) -> np.ndarray:
+        """Positions of the Cholesky diagonal entries ``U_k[j, j]`` in ``θ`` (the floored ones)."""
+        return self._diag
+
     def solve(self, theta0: np.ndarray, params: np.ndarray, chol_floor: float, fix_covariance: bool = False,
-              trace_bound: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+              trace_bound: np.ndarray | None = None, fix_mean: bool = False) -> tuple[np.ndarray, dict]:
         """Return ``(θ*, stats)`` maximising the auxiliary function from ``θ0``.
 
-        ``fix_covariance`` holds every ``vech U_k`` at ``θ0`` (the ECM step); ``trace_bound``
-        [K] imposes ``tr Σ_k ≤ trace_bound[k]``.
+        ``fix_covariance`` holds every ``vech U_k`` at ``θ0`` (the ECM step); ``fix_mean`` holds
+        every ``F_k, e_k`` (the covariance-only M-step); ``trace_bound`` [K] imposes
+        ``tr Σ_k ≤ trace_bound[k]``.
         """
         n = theta0.size
         lbx = np.full(n, -np.inf)
@@ -181,7 +188,10 @@ class MStepSolver:
         x0 = theta0.copy()
         x0[self._diag] = np.maximum(x0[self._diag], chol_floor)
         if fix_covariance:
-            lbx[self._chol] = ubx[self._chol] = theta0[self._chol]
+            lbx[self._chol] = ubx[self._chol] = x0[self._chol]
+        if fix_mean:
+            mean = np.setdiff1d(np.arange(n), self._chol)
+            lbx[mean] = ubx[mean] = x0[mean]
         ubg = np.full(self.K, np.inf) if trace_bound is None else np.asarray(trace_bound, float)
         t0 = time.perf_counter()
         sol = self.solver(x0=x0, p=params, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=ubg)
@@ -213,6 +223,10 @@ class MStepSolver:
         P = np.zeros((self.n_params, self.K)) if params is None else np.reshape(params, (self.n_params, self.K), order="F")
         return np.reshape(theta, (p, self.K), order="F"), P
 
+    def block_hessians(self, theta: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """Return the per-step blocks ``∇²_{θ_k} q_k`` [K, p, p] of the auxiliary function's Hessian."""
+        return self._block_hessians(theta, params)[0]
+
     def _block_hessians(self, theta, params):
         H, Hp = self._kernel_hess(*self._steps(theta, params))
         p = self.layout.size
@@ -230,6 +244,11 @@ class MStepSolver:
     def log_prior(self, theta: np.ndarray) -> float:
         """Return the inverse-Wishart log prior of ``θ``'s covariances (0 without a prior)."""
         return float(np.sum(np.asarray(self._kernel(*self._steps(theta, None))[1])))
+
+    def prior_gradient(self, theta: np.ndarray) -> np.ndarray:
+        """Return the gradient of the log prior [K·p] (zeros without a prior)."""
+        G = np.asarray(self._prior_grad(np.reshape(theta, (self.layout.size, self.K), order="F")))
+        return G.reshape(-1, order="F")
 
     def prior_hessian(self, theta: np.ndarray) -> np.ndarray:
         """Return the dense Hessian of the log prior (zeros without a prior)."""

@@ -25,6 +25,7 @@ from .information import information_update
 from .mstep import mstep_solver
 from .observations import ObservationProblem, make_observations, resample
 from .settings import EMSettings
+from .steps import levenberg_marquardt
 
 log = logging.getLogger(__name__)
 
@@ -35,9 +36,10 @@ class EMIteration:
 
     iteration: int
     loglik: float
-    """``L_{θ^i}(Y)`` (plus the log prior of θ, if any) before the iteration."""
+    """``L_{θ^i}(Y)`` (plus the log prior of θ, if any) before the iteration; with
+    ``step_rule="newton"`` at the planning noise ``Σ = chol_floor² I``."""
     loglik_new: float
-    """``L_{θ^{i+1}}(Y)`` on the same ``Y``; EM guarantees ``loglik_new ≥ loglik``."""
+    """``L_{θ^{i+1}}(Y)`` on the same ``Y`` (and the same ``Σ``); ``loglik_new ≥ loglik`` always."""
     aux_before: float
     """``𝓛(θ^i, θ^i)``."""
     aux_after: float
@@ -55,6 +57,13 @@ class EMIteration:
     """Fraction of the information update kept after backtracking (1 = all of it)."""
     info_eigenvalues: list | None = None
     """Eigenvalues (real parts) of the raw ``𝓘_Σ``."""
+    aux_mstep: float | None = None
+    """``𝓛`` at the M-step's raw solution, before any safeguard (ECM: ``≥ aux_before``)."""
+    step_rule: str = "paper"
+    newton: dict | None = None
+    """``"newton"``: the decision (``"newton"`` or the ``"em"`` fallback), both likelihoods, the damping, step counts."""
+    events: list = field(default_factory=list)
+    """Every safeguard that fired this iteration, in one line each (none: an empty list)."""
     solver: dict = field(default_factory=dict)
     """IPOPT's status, iteration count and time of the M-step."""
     seconds: dict = field(default_factory=dict)
@@ -128,10 +137,11 @@ class EMTrajectoryOptimizer:
         problem = self.problem(model, y)
         controller = self._floored(controller0)
         history = EMHistory()
+        state: dict = {}
         for i in range(iterations):
             if problem.resample:
                 problem = resample(problem, controller, rng, m1, P1)
-            controller, record = self.iterate(problem, controller, m1, P1, model)
+            controller, record = self.iterate(problem, controller, m1, P1, model, state)
             record.iteration = i
             history.append(record)
         return controller, history
@@ -142,14 +152,30 @@ class EMTrajectoryOptimizer:
         chol[:, idx, idx] = np.maximum(chol[:, idx, idx], self.settings.chol_floor)
         return controller.with_params(chol=chol)
 
-    def iterate(self, problem: ObservationProblem, controller: LinearGaussianController, m1, P1, model=None):
-        """Return ``(θ^{i+1}, record)`` of one EM iteration on ``problem`` from ``θ^i = controller``."""
+    def iterate(self, problem: ObservationProblem, controller: LinearGaussianController, m1, P1, model=None,
+                state: dict | None = None):
+        """Return ``(θ^{i+1}, record)`` of one EM iteration on ``problem`` from ``θ^i = controller``.
+
+        ``state`` carries what one iteration hands the next (the Newton damping); :meth:`fit`
+        passes the same dict to every iteration.
+        """
         s = self.settings
+        state = {} if state is None else state
         pm, Y = problem.model, problem.y
         K, nx, nu, ny = pm.K, pm.nx, pm.nu, pm.ny
         solver = mstep_solver(K, nx, nu, ny, s.latent, s.iw_prior_dof, s.iw_prior_scale, s.ipopt_tol, s.ipopt_max_iter)
+        newton_rule = s.step_rule == "newton"
+        executed = controller
+        if newton_rule:
+            # plan (F, e) with Σ held at the noise the controller converges to (SPEC §7b): held, so a
+            # gain cannot hide F ϖ Fᵀ in Σ; at the floor, so a large exploration Σ does not bias
+            # the risk-seeking log E exp(-T·cost) towards variance (measured: with Σ = 0.5 I held
+            # from the drift start, 15 iterations stayed at +400 %; at the floor they reach the optimum)
+            controller = controller.with_params(chol=np.broadcast_to(s.chol_floor * np.eye(nu), (K, nu, nu)).copy())
         theta_i = controller.to_theta()
+        events: list[str] = []
 
+        # -- E-step (SPEC §4) ----------------------------------------------------------------
         t0 = time.perf_counter()
         sm = kalman_smoother(closed_loop(pm, controller), Y, m1, P1)
         moments = expected_moments(sm, Y)
@@ -159,19 +185,6 @@ class EMTrajectoryOptimizer:
             params = solver.params(pm, action_moments=action_moments(pm, controller, moments))
         L0 = float(np.sum(sm.loglik)) + solver.log_prior(theta_i)
         t_e = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        aux0 = solver.objective(theta_i, params)
-        tr_i = np.sum(controller.chol**2, axis=(1, 2))
-        bound = tr_i if s.covariance_update == "trace-constrained" else None
-        theta_m, stats = solver.solve(theta_i, params, s.chol_floor, trace_bound=bound)
-        if not np.isfinite(stats["objective"]) or stats["objective"] < aux0:
-            # EM's guarantee needs 𝓛(θ^{i+1}) ≥ 𝓛(θ^i); never take a step that lowers it.
-            # At convergence the gain is at rounding level, and keeping θ^i is the answer.
-            if not np.isfinite(stats["objective"]) or aux0 - stats["objective"] > 1e-8 * max(1.0, abs(aux0)):
-                log.warning("M-step did not improve the auxiliary function (%s); keeping θ^i", stats["status"])
-            theta_m, stats["objective"] = theta_i.copy(), aux0
-        t_m = time.perf_counter() - t0
 
         seen: dict[bytes, float] = {}
 
@@ -183,40 +196,113 @@ class EMTrajectoryOptimizer:
                 seen[key] = _loglik(problem, c, m1, P1) + solver.log_prior(theta)
             return seen[key]
 
+        seen[theta_i.tobytes()] = L0
+
+        # -- M-step (SPEC §5): the full one ("paper"), or Σ held and Newton on (F, e) (SPEC §7b)
+        t0 = time.perf_counter()
+        aux0 = solver.objective(theta_i, params)
+        tr_i = np.sum(executed.chol**2, axis=(1, 2))
+        bound = tr_i if (s.covariance_update == "trace-constrained" and not newton_rule) else None
+        theta_m, stats = solver.solve(theta_i, params, s.chol_floor, fix_covariance=newton_rule, trace_bound=bound)
+        aux_raw = float(stats["objective"])
+        if not np.isfinite(aux_raw) or aux_raw < aux0:
+            # EM's guarantee needs 𝓛(θ^{i+1}) ≥ 𝓛(θ^i); never take a step that lowers it.
+            # At convergence the gain is at rounding level, and keeping θ^i is the answer.
+            if not np.isfinite(aux_raw) or aux0 - aux_raw > 1e-8 * max(1.0, abs(aux0)):
+                events.append(f"mstep-rejected: 𝓛 fell from {aux0:.6g} to {aux_raw:.6g} ({stats['status']}); kept θ^i")
+                log.warning("M-step did not improve the auxiliary function (%s); keeping θ^i", stats["status"])
+            theta_m, stats["objective"] = theta_i.copy(), aux0
+        newton_info = None
+        H_obs = None
+        if newton_rule:
+            theta_m, newton_info, H_obs = self._newton(problem, solver, params, theta_i, theta_m, L, m1, P1, state, events)
+        t_m = time.perf_counter() - t0
+
+        # -- covariance update (SPEC §7) -----------------------------------------------------------
         t0 = time.perf_counter()
         accepted = step = eig = None
         theta_new = theta_m
-        if s.covariance_update == "information":
-            theta_new, accepted, step, eig = self._information_step(problem, solver, params, theta_i, theta_m, L0, L, m1, P1)
+        if newton_rule:
+            # Σ_k ← max(floor, sigma_shrink·U_k): the expected cost falls as Σ does, so every
+            # unbiased update sends Σ to the floor; the bound keeps exploration for the next fit
+            chol = executed.chol * s.sigma_shrink
+            idx = np.arange(nu)
+            chol[:, idx, idx] = np.maximum(chol[:, idx, idx], s.chol_floor)
+            theta_new = LinearGaussianController.from_theta(theta_m, K, nx, nu).with_params(chol=chol).to_theta()
+        elif s.covariance_update == "information":
+            theta_new, accepted, step, eig = self._information_step(problem, solver, params, theta_i, theta_m, L0, L,
+                                                                    m1, P1, events)
         t_c = time.perf_counter() - t0
 
         new = LinearGaussianController.from_theta(theta_new, K, nx, nu)
-        L1 = L(theta_new)
-        pred_model = pm if model is None else model.replace(measurement_noise=pm.measurement_noise)
+        L1 = L(theta_m) if newton_rule else L(theta_new)
+        tr_new = float(np.sum(new.chol**2))
+        if s.covariance_update == "information" and tr_new > float(tr_i.sum()) * (1 + 1e-9) + 1e-12:
+            events.append(f"theorem-VI.4: Σ_k tr Σ_k grew from {tr_i.sum():.6g} to {tr_new:.6g}")
+        # the prediction always sees the measurement noise of the states the controller acts on
+        pred_model = pm if model is None else model
         record = EMIteration(
             iteration=0,
             loglik=L0,
             loglik_new=L1,
             aux_before=aux0,
             aux_after=float(stats["objective"]),
+            aux_mstep=aux_raw,
             predicted_cost=predicted_cost_to_go(pred_model, new, self.cost, m1, P1),
             trace_sum_before=float(tr_i.sum()),
-            trace_sum=float(np.sum(new.chol**2)),
+            trace_sum=tr_new,
             covariance_update=s.covariance_update,
+            step_rule=s.step_rule,
             accepted=accepted,
             step=step,
             info_eigenvalues=None if eig is None else [float(v) for v in eig],
+            newton=newton_info,
+            events=events,
             solver={k: stats[k] for k in ("status", "success", "iterations", "seconds")},
             seconds={"estep": t_e, "mstep": t_m, "covariance": t_c},
         )
         return new, record
 
-    def _information_step(self, problem, solver, params, theta_i, theta_m, L0, L, m1, P1):
+    def _newton(self, problem, solver, params, theta_i, theta_em, L, m1, P1, state, events):
+        """Return ``(θ, info, ∇²L(θ^i))``: damped Newton on ``(F, e)`` with the EM step as fallback (SPEC §7b)."""
+        s = self.settings
+        pm, Y = problem.model, problem.y
+        K, p = pm.K, solver.layout.size
+        sym = symbolic_inference(K, pm.nx, pm.nu, pm.ny, N=Y.shape[0])
+        index = np.setdiff1d(np.arange(K * p), solver.sigma_index)
+
+        def grad_hess(theta):
+            out = sym.loglik_hess(*sym.inputs(theta, pm, Y, m1, P1))
+            return (float(np.asarray(out[0]).ravel()[0]) + solver.log_prior(theta),
+                    np.asarray(out[1]).ravel(), np.asarray(out[2]))
+
+        t0 = time.perf_counter()
+        res = levenberg_marquardt(theta_i, index, grad_hess, L, state.get("mu", s.newton_damping), s.newton_steps)
+        if res.steps and not res.steps[-1]["accepted"]:
+            # converged (no rise left): the next iteration starts from the initial damping again
+            res = res._replace(mu=s.newton_damping)
+        state["mu"] = res.mu
+        L_em = L(theta_em)
+        decision = "newton"
+        theta = res.theta
+        if res.loglik < L_em:
+            # the EM step (monotone by the ECM guarantee) is the fallback that keeps L from falling
+            decision, theta = "em", theta_em
+            events.append(f"newton-fallback: Newton reached L = {res.loglik:.8g}, the EM step {L_em:.8g}")
+        info = {"decision": decision, "loglik_newton": res.loglik, "loglik_em": L_em, "mu": res.mu,
+                "hessians": res.hessians,
+                "accepted_steps": sum(1 for st in res.steps if st["accepted"]), "tries": len(res.steps),
+                "seconds": time.perf_counter() - t0}
+        return theta, info, res.hessian_at_start
+
+    def _information_step(self, problem, solver, params, theta_i, theta_m, L0, L, m1, P1, events):
         """Apply ``σ ← clip(𝓘_Σ) σ^i`` on top of the M-step, with the SPEC §7 safeguards.
 
-        The candidate is accepted if its likelihood does not fall. Otherwise it is blended
-        towards the trace-constrained M-step (``tr Σ_k ≤ tr Σ_k^i``, monotone by construction);
-        both ends have ``‖σ‖ ≤ ‖σ^i‖``, so every blend keeps Theorem VI.4's ``Σ tr Σ`` non-increasing.
+        The candidate is accepted if its likelihood does not fall below ``L(θ^i)``. Otherwise
+        its ``σ`` backs off towards the M-step's (``F`` and ``e`` stay at the M-step's, which
+        EM guarantees not to lower ``L``), in ``backtracking_steps`` halvings; if none is
+        admissible, the M-step's ``Σ`` is kept. Theorem VI.4 (``Σ tr Σ`` non-increasing) holds for
+        the clipped update but not for a back-off; the optimizer checks it every iteration.
         """
         s = self.settings
         pm, Y = problem.model, problem.y
@@ -227,41 +313,41 @@ class EMTrajectoryOptimizer:
         H_obs = np.asarray(sym.loglik_hess_cov(*sym.inputs(theta_i, pm, Y, m1, P1)))
         H_obs = H_obs + solver.prior_hessian(theta_i)[:, sig_idx]
         upd = information_update(H_aux, H_obs, sig_idx, theta_i[sig_idx])
+        if upd.singular_directions:
+            events.append(f"information-update: {upd.singular_directions} directions without information left unchanged")
         cand = theta_m.copy()
         cand[sig_idx] = upd.sigma
-        diag = np.arange(K)[:, None] * solver.layout.size + solver.layout.diag_positions[None, :]
+        diag = solver.diag_index
 
         def admissible(theta):
             return np.all(theta[diag] >= s.chol_floor * (1 - 1e-12)) and L(theta) >= L0
 
         if admissible(cand):
             return cand, True, 1.0, upd.raw_eigenvalues
-        tr_i = np.sum(LinearGaussianController.from_theta(theta_i, K, nx, nu).chol ** 2, axis=(1, 2))
-        theta_tc, st = solver.solve(theta_i, params, s.chol_floor, trace_bound=tr_i)
-        if not np.isfinite(st["objective"]) or st["objective"] < solver.objective(theta_i, params):
-            theta_tc = theta_i
         alpha = 1.0
         for _ in range(s.backtracking_steps):
             alpha *= 0.5
-            blend = alpha * cand + (1 - alpha) * theta_tc
+            blend = theta_m.copy()
+            blend[sig_idx] = alpha * cand[sig_idx] + (1 - alpha) * theta_m[sig_idx]
             if admissible(blend):
+                events.append(f"information-update-backtracked: kept {alpha:g} of it")
                 return blend, False, alpha, upd.raw_eigenvalues
-        return theta_tc, False, 0.0, upd.raw_eigenvalues
+        events.append("information-update-rejected: kept the M-step's Σ")
+        return theta_m, False, 0.0, upd.raw_eigenvalues
 
     # -- the real loop -------------------------------------------------------------------------
-    def run(self, env, task, controller0, iterations: int = 9, dynamics_settings=None, conditions=None,
+    def run(self, env, controller0, iterations: int = 9, dynamics_settings=None, conditions=None,
             out_dir=None, progress: bool = False):
         """Return ``(controllers, records)`` of the real loop on ``env`` (see :func:`~.loop.run_em_loop`).
 
-        ``env`` is the true system; with ``env=None`` a :class:`~emgps_casadi.envs.PointMass` of
-        ``task`` is made (``task`` may be ``None`` when ``env`` is given).
+        ``env`` is the true system, or a :class:`~emgps_casadi.config.Task` to build a
+        :class:`~emgps_casadi.envs.PointMass` of.
         """
         from .loop import run_em_loop
+        from ..config import Task
 
-        if env is None:
+        if isinstance(env, Task):
             from ..envs import PointMass
 
-            env = PointMass(task)
-        elif task is not None and task != env.unwrapped.task:
-            raise ValueError("task differs from env's task; pass env=None to build the system from task")
+            env = PointMass(env)
         return run_em_loop(self, env, controller0, iterations, dynamics_settings, conditions, out_dir, progress)

@@ -10,8 +10,16 @@ import numpy as np
 OBSERVATION_MODES = ("quadratic", "target", "data", "simulated")
 """What the E-step conditions on (SPEC §6); see :mod:`emgps_casadi.em.observations`."""
 
-COVARIANCE_UPDATES = ("information", "mstep", "trace-constrained")
-"""How ``Σ_k`` is updated after the M-step (SPEC §7)."""
+COVARIANCE_UPDATES = ("shrink", "information", "mstep", "trace-constrained")
+"""How ``Σ_k`` is updated after the M-step (SPEC §7): ``"shrink"`` (``U_k ← max(floor, sigma_shrink·U_k)``,
+the one update of ``step_rule="newton"``), ``"information"`` (paper eqs. 17–18), ``"mstep"`` (the
+M-step's ``Σ``), ``"trace-constrained"`` (``tr Σ_k ≤ tr Σ_k^i``)."""
+
+STEP_RULES = ("newton", "paper")
+"""How ``θ`` moves each iteration (SPEC §7b): ``"newton"`` (default: ``Σ`` held at the executed noise,
+Levenberg–Marquardt on ``L_θ(Y)`` over ``(F, e)`` in EM's metric, see :mod:`~emgps_casadi.em.steps`,
+then the covariance update) or ``"paper"`` (the full M-step over ``(F, e, Σ)`` and then the
+covariance update, as the paper writes it)."""
 
 LATENTS = ("state", "state-action")
 """Which auxiliary function the M-step maximises: ``"state"`` (SPEC §5, actions marginalised
@@ -23,6 +31,11 @@ closed-form M-step and more missing information)."""
 class EMSettings:
     """Settings of :class:`~emgps_casadi.em.EMTrajectoryOptimizer`."""
 
+    step_rule: str = "newton"
+    """See :data:`STEP_RULES`. Measured on the exact point mass (``docs/em_optimum.md``): from the
+    noise-blind LQR ``"newton"`` reaches the exact-model optimum within 0.1 % in 5 iterations,
+    where ``"paper"`` leaves the LQR where it is (its fixed point)."""
+
     mode: str = "quadratic"
     """Observation mode (SPEC §6): ``"quadratic"`` (default: exact Gaussian pseudo-observations
     of the cost, the one mode that lowered the true cost-to-go in our study, see
@@ -30,27 +43,52 @@ class EMSettings:
     rollouts' cost channel: identification) or ``"simulated"`` (one sequence drawn from the
     fitted model, as the authors' scripts did)."""
 
-    covariance_update: str = "information"
-    """``"information"`` (paper eqs. 17–18, ``σ ← 𝓘_Σ σ`` with the SPEC §7 safeguards),
-    ``"mstep"`` (keep the M-step's ``Σ``) or ``"trace-constrained"`` (M-step subject to
-    ``tr Σ_k ≤ tr Σ_k^i``, monotone by construction)."""
+    covariance_update: str = "shrink"
+    """``"shrink"`` (default, and the only choice with ``step_rule="newton"``): each ``U_k`` is
+    multiplied by ``sigma_shrink`` and its diagonal floored at ``chol_floor``. With
+    ``step_rule="paper"``: ``"information"`` (paper eqs. 17–18, ``σ ← 𝓘_Σ σ`` with the SPEC §7
+    safeguards), ``"mstep"`` (the M-step's ``Σ``) or ``"trace-constrained"`` (M-step subject to
+    ``tr Σ_k ≤ tr Σ_k^i``, monotone by construction). Why not ``"information"`` with Newton:
+    measured on the exact point mass at the unbiased temperature 0.01, the pseudo-observations
+    carry little information, ``𝓘_Σ ≈ I`` and ``Σ`` shrank about 5 % per iteration (from
+    ``Σ = 0.25 I``); a Newton step of ``L_θ(Y)`` in ``σ`` made it *grow* from the drift start
+    (30 → 58 in four iterations: ``log E exp(-T·cost)`` is risk-seeking far from the optimum),
+    while the expected cost always falls with ``Σ``."""
 
     latent: str = "state"
     """Auxiliary function of the M-step, see :data:`LATENTS`."""
 
-    noise_aware: bool = False
+    noise_aware: bool = True
     """Whether the closed loop accounts for the controller acting on measured states
-    (``u = F x̃ + e``: extra action noise ``F diag(ϖ) Fᵀ`` with the model's ϖ). Off (default), EM
-    plans as if it saw the true state. On is the exact model, but in our study it shrank ``Σ``
-    faster, the information update was never accepted, and 9 iterations lowered the true
-    cost-to-go less (-55 % against -63 %, ``docs/em_observation_modes.md``)."""
+    (``u = F x̃ + e``: extra action noise ``F diag(ϖ) Fᵀ`` with the model's ϖ). On (default) is
+    the exact closed loop: without it the noise-blind LQR is EM's fixed point (late gains ≈ 20,
+    0 % success, SPEC §7b). With ``step_rule="paper"`` it mostly re-parameterises ``Σ`` (the
+    M-step hides ``F ϖ Fᵀ`` in ``Σ``); ``"newton"`` holds ``Σ`` so the gains see the noise."""
 
-    temperature: float = 1.0
-    """``λ - 1`` of the quadratic mode: the pseudo-observations carry ``exp(-(λ-1) Y_k)``."""
+    temperature: float = 0.01
+    """``λ - 1`` of the quadratic mode: the pseudo-observations carry ``exp(-(λ-1) Y_k)``. Exact
+    inference on them maximises ``log E exp(-(λ-1) cost)``, a risk-seeking objective: its
+    maximiser costs +10.8 % at 1, +0.10 % at 0.1 and equals the optimum at 0.01 (SPEC §7b).
+    Temperature is a bias, not a speed; the Newton step does not slow down when it is small."""
+
+    newton_steps: int = 5
+    """``"newton"``: Levenberg–Marquardt steps on ``L_θ(Y)`` per EM iteration (each one exact
+    Hessian). From the noise-blind LQR about 13 steps reach the optimum, from the drift start
+    about 60 (``docs/em_optimum.md``)."""
+
+    newton_damping: float = 1e-3
+    """``"newton"``: the initial damping ``μ`` of the Newton step (relative to the largest curvature); it is
+    adapted from the ratio of actual to predicted rise and carried from iteration to iteration."""
+
+    sigma_shrink: float = 0.5
+    """``"shrink"``: per iteration each ``U_k`` is multiplied by this (then floored), so ``Σ``
+    cannot collapse in one step: from ``Σ = 0.5 I`` it reaches the floor in 7 iterations."""
 
     chol_floor: float = 0.01
-    """Lower bound on the diagonal of the Cholesky factors ``U_k`` (so ``Σ_k ⪆ floor²·I``):
-    the cost sequence does not identify ``Σ`` (SPEC §5 [fill], G4)."""
+    """Lower bound on the diagonal of the Cholesky factors ``U_k``: each conditional variance of
+    ``Σ_k`` (``U_k[j, j]²``, the variance of ``u_j`` given the components before it) is at least
+    ``floor²``, so ``det Σ_k ≥ floor^(2 nu)``; it does not bound ``Σ_k``'s smallest eigenvalue.
+    The cost sequence does not identify ``Σ`` (SPEC §5 [fill], G4)."""
 
     iw_prior_dof: float = 0.0
     """Inverse-Wishart prior on ``Σ_k`` (SPEC §5): degrees of freedom beyond ``nu + 1``;
@@ -75,28 +113,48 @@ class EMSettings:
     """IPOPT's ``max_iter`` for the M-step."""
 
     backtracking_steps: int = 8
-    """Halvings of the information update towards the M-step's ``Σ`` before it is rejected."""
+    """Halvings of the information update's ``σ`` towards the M-step's ``Σ`` (``F`` and ``e``
+    stay at the M-step's) before it is rejected and the M-step's ``Σ`` kept."""
 
     seed: int | None = 0
     """Seed of the sampling in :meth:`run` and of the ``simulated`` mode."""
 
     def __post_init__(self):
-        for name, options in (("mode", OBSERVATION_MODES), ("covariance_update", COVARIANCE_UPDATES), ("latent", LATENTS)):
+        for name, options in (("step_rule", STEP_RULES), ("mode", OBSERVATION_MODES), ("covariance_update", COVARIANCE_UPDATES), ("latent", LATENTS)):
             if getattr(self, name) not in options:
                 raise ValueError(f"{name}: unknown value {getattr(self, name)!r} (choose from {', '.join(options)})")
-        for name in ("temperature", "chol_floor", "iw_prior_scale", "ipopt_tol"):
+        if (self.covariance_update == "shrink") != (self.step_rule == "newton"):
+            raise ValueError(
+                f"covariance_update: {self.covariance_update!r} does not go with step_rule={self.step_rule!r} "
+                '("newton" takes "shrink"; "paper" takes information, mstep or trace-constrained)'
+            )
+        for name in ("temperature", "chol_floor", "iw_prior_scale", "ipopt_tol", "newton_damping"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be a positive number, got {v!r}")
         if not isinstance(self.noise_aware, bool):
             raise ValueError(f"noise_aware: expected True or False, got {self.noise_aware!r}")
+        if not (isinstance(self.sigma_shrink, (int, float)) and 0 < self.sigma_shrink <= 1):
+            raise ValueError(f"sigma_shrink: must be in (0, 1], got {self.sigma_shrink!r}")
         if not (np.isfinite(self.iw_prior_dof) and self.iw_prior_dof >= 0):
             raise ValueError(f"iw_prior_dof: must be a non-negative number, got {self.iw_prior_dof!r}")
         for name, low in (("inner_iterations", 1), ("rollouts_per_condition", 1), ("evaluation_rollouts", 1),
-                          ("ipopt_max_iter", 1), ("backtracking_steps", 0)):
+                          ("ipopt_max_iter", 1), ("backtracking_steps", 0), ("newton_steps", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
                 raise ValueError(f"{name}: must be an integer >= {low}, got {v!r}")
+
+    @classmethod
+    def paper(cls, **changes) -> "EMSettings":
+        """Return the paper's iteration as this toolbox first implemented it: full M-step over
+        ``(F, e, Σ)``, the information update, ``λ - 1 = 1``, noise-blind closed loop."""
+        return cls(step_rule="paper", covariance_update="information", temperature=1.0,
+                   noise_aware=False).replace(**changes)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "EMSettings":
+        """Return validated settings from plain data (unknown keys raise ``ValueError``)."""
+        return cls().replace(**dict(data))
 
     def replace(self, **changes) -> "EMSettings":
         """Return a validated copy with some fields replaced (unknown names raise ``ValueError``)."""
