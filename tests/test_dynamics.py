@@ -457,6 +457,8 @@ def test_cost_channel_transforms():
     Y = np.array([0.0, 100.0, 5000.0])
     np.testing.assert_allclose(cost_channel_values(Y, "linear", 0.01), [0.0, -1.0, -50.0])
     np.testing.assert_allclose(cost_channel_values(Y, "exp", 0.01), np.exp([0.0, -1.0, -50.0]))
+    with pytest.raises(ValueError, match="cost_channel.*'log'.*linear, exp"):
+        cost_channel_values(Y, "log")
     tr = simulate_ltv(20, 0.05, seed=9)
     costs = 800.0 + np.abs(tr.costs)
     big = Trajectories(tr.states, tr.observations, tr.actions, costs, tr.observed_costs, tr.condition)

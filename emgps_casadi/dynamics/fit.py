@@ -29,6 +29,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from ..costs import check_cost_channel
 from ..inference.lgssm import TVLGModel
 from ..numerics import symmetrise
 from ..rollouts import Trajectories
@@ -117,11 +118,9 @@ def cost_channel_values(costs, channel: str = "linear", scale: float = 0.01) -> 
     array [..., K]
     """
     costs = np.asarray(costs, dtype=float)
-    if channel == "linear":
+    if check_cost_channel(channel) == "linear":
         return -scale * costs
-    if channel == "exp":
-        return np.exp(-scale * costs)
-    raise ValueError(f"cost_channel: unknown value {channel!r} (choose from linear, exp)")
+    return np.exp(-scale * costs)
 
 
 def dynamics_tuples(states, actions, y) -> np.ndarray:

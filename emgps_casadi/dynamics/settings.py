@@ -12,12 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..costs import check_cost_channel
+
 METHODS = ("latent-ipopt", "latent-em", "bcls", "naive")
 """Identification methods: latent-state maximum likelihood by IPOPT or by EM (SPEC §2.5),
 bias-compensated least squares, and the plain regression on the measured states."""
-
-COST_CHANNELS = ("linear", "exp")
-"""Transforms of the cost modelled as the output ``y_k``: ``-β·Y_k`` or ``exp(-β·Y_k)``."""
 
 CONDITIONING_MEANS = ("empirical", "posterior")
 """Which mean the NIW posterior is conditioned at (SPEC §2.2)."""
@@ -131,10 +130,7 @@ class DynamicsSettings:
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method: unknown value {self.method!r} (choose from {', '.join(METHODS)})")
-        if self.cost_channel not in COST_CHANNELS:
-            raise ValueError(
-                f"cost_channel: unknown value {self.cost_channel!r} (choose from {', '.join(COST_CHANNELS)})"
-            )
+        check_cost_channel(self.cost_channel)
         if self.conditioning_mean not in CONDITIONING_MEANS:
             raise ValueError(
                 f"conditioning_mean: unknown value {self.conditioning_mean!r} "
