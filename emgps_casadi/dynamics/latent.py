@@ -39,8 +39,9 @@ class IdentifiedModel(NamedTuple):
     x1_cov: np.ndarray
     """[nx, nx]: covariance of the initial state (symmetric PD)."""
     method: str
-    """The method that actually produced these numbers (``"naive"`` when a requested method
-    reduced to it or fell back to it; ``events`` then says why)."""
+    """The method that actually produced these numbers: ``"naive"`` when the requested method
+    reduced to it (``ϖ = 0``), the starting point's method after a failed IPOPT solve;
+    ``events`` then says why."""
     n_iter: int
     """EM or IPOPT iterations run (0 for the closed forms), including those of a failed attempt."""
     loglik: float
