@@ -24,9 +24,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from emgps_casadi.dynamics import DynamicsSettings, GMMPrior, fit_dynamics, identify
-from emgps_casadi.dynamics.identify import em_fit, naive_fit
-from emgps_casadi.dynamics.likelihood import ipopt_fit
+from emgps_casadi.dynamics import DynamicsSettings, GMMPrior, em_fit, fit_dynamics, identify, ipopt_fit, naive_fit
 from emgps_casadi.envs import PointMass, exact_linear_dynamics, proportional_controller
 from emgps_casadi.rollouts import sample_rollouts
 

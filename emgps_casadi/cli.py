@@ -3,19 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__
-
-
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    tmp.replace(path)
+from .files import write_json
 
 
 def cmd_rollout(args) -> int:
@@ -50,7 +44,7 @@ def cmd_rollout(args) -> int:
         "mean_cost_to_go": float(traj.cost_to_go().mean()),
         "median_final_distance": float(np.median(dist)),
     }
-    _write_json(out / "summary.json", summary)
+    write_json(out / "summary.json", summary)
     print(
         f"{traj.N} rollouts of the {args.controller} controller on {task.name}: mean cost-to-go "
         f"{summary['mean_cost_to_go']:.1f}, median final distance {summary['median_final_distance']:.2f}"

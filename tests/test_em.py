@@ -243,3 +243,81 @@ def test_data_mode_needs_data(problem):
         opt.fit(model, ctl, iterations=1)
     with pytest.raises(ValueError, match="NaN or infinite value in sequence 0 at step 1"):
         opt.fit(model, ctl, y=np.array([[[0.0], [np.nan], [0.0], [0.0]]]), iterations=1)
+
+
+# -- every safeguard fires when it must, and the history says so -------------------------------
+def test_a_worse_mstep_result_is_replaced_and_recorded(problem, monkeypatch):
+    from emgps_casadi.em.mstep import MStepSolver
+
+    model, ctl, y = problem
+    real = MStepSolver.solve
+
+    def broken(self, theta0, params, *a, **kw):  # an M-step that lands somewhere worse
+        theta, st = real(self, theta0, params, *a, **kw)
+        bad = theta0 + 0.5
+        return bad, dict(st, objective=self.objective(bad, params))
+
+    monkeypatch.setattr(MStepSolver, "solve", broken)
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings.paper(mode="data", covariance_update="mstep"))
+    new, hist = opt.fit(model, ctl, y=y, iterations=1)
+    assert hist[0].aux_mstep < hist[0].aux_before  # the raw result broke the ECM guarantee …
+    assert any(e.startswith("mstep-rejected") for e in hist[0].events)  # … was caught and recorded
+    np.testing.assert_allclose(new.to_theta(), opt._floored(ctl).to_theta())
+
+
+def test_a_harmful_information_update_backs_off_and_is_recorded(problem, monkeypatch):
+    import emgps_casadi.em.optimizer as optimizer_module
+
+    model, ctl, y = problem
+    real = optimizer_module.information_update
+
+    def inflated(*a, **kw):  # an update that blows Σ up, so the likelihood falls
+        upd = real(*a, **kw)
+        return upd._replace(sigma=upd.sigma * 50.0)
+
+    monkeypatch.setattr(optimizer_module, "information_update", inflated)
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings.paper(mode="data"))
+    _, hist = opt.fit(model, ctl, y=y, iterations=1)
+    it = hist[0]
+    assert it.accepted is False and it.step < 1.0
+    assert any(e.startswith("information-update-") for e in it.events)
+    assert it.loglik_new >= it.loglik - 1e-9 * abs(it.loglik)
+
+
+def test_a_failing_newton_step_falls_back_to_the_em_step(problem, monkeypatch):
+    import emgps_casadi.em.optimizer as optimizer_module
+
+    model, ctl, y = problem
+    real = optimizer_module.levenberg_marquardt
+
+    def stuck(theta0, *a, **kw):  # Newton that gets nowhere
+        res = real(theta0, *a, **kw)
+        return res._replace(theta=np.asarray(theta0, float).copy(), loglik=-np.inf)
+
+    monkeypatch.setattr(optimizer_module, "levenberg_marquardt", stuck)
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings(temperature=1.0))
+    _, hist = opt.fit(model, ctl, iterations=1)
+    it = hist[0]
+    assert it.newton["decision"] == "em"
+    assert any(e.startswith("newton-fallback") for e in it.events)
+    assert it.loglik_new > it.loglik  # the ECM step still made progress
+
+
+def test_noise_aware_paper_rule_is_monotone(problem):
+    """The paper's iteration with the noise-aware closed loop (ϖ > 0 in every test model)."""
+    model, ctl, y = problem
+    assert np.all(model.measurement_noise > 0)
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings.paper(mode="data", noise_aware=True, covariance_update="mstep"))
+    _, hist = opt.fit(model, ctl, y=y, iterations=10)
+    assert np.all(hist.column("loglik_new") >= hist.column("loglik") - 1e-9 * np.abs(hist.column("loglik")))
+    assert all(it.events == [] for it in hist)
+
+
+def test_settings_from_dict_and_rule_pairing():
+    s = EMSettings.from_dict({"temperature": 0.1, "newton_steps": 3})
+    assert s.temperature == 0.1 and s.newton_steps == 3 and s.step_rule == "newton"
+    assert EMSettings.from_dict(EMSettings.paper().to_dict()) == EMSettings.paper()
+    with pytest.raises(ValueError, match="does not go with step_rule"):
+        EMSettings(covariance_update="information")
+    with pytest.raises(ValueError, match="unknown EM setting"):
+        EMSettings.from_dict({"temprature": 0.1})

@@ -16,6 +16,7 @@ import numpy as np
 from ..controllers import LinearGaussianController
 from ..inference import Moments, TVLGModel, closed_loop_gamma, closed_loop_noise
 from ..inference.lgssm import effective_action_cov
+from ..numerics import symmetrise
 
 
 def ecm_gains(model: TVLGModel, controller: LinearGaussianController, moments: Moments) -> LinearGaussianController:
@@ -73,7 +74,7 @@ def action_moments(model: TVLGModel, controller: LinearGaussianController, momen
         Euz[k] = M @ np.vstack([moments.S[k], moments.Psi[k]])
         cond = Sig[k] - Ku @ model.BP[k] @ Sig[k]
         Euu[k] = moments.N * cond + M @ joint @ M.T
-        Euu[k] = 0.5 * (Euu[k] + Euu[k].T)
+        Euu[k] = symmetrise(Euu[k])
     return ActionMoments(Euu=Euu, Euz=Euz, S=moments.S, N=moments.N)
 
 

@@ -7,6 +7,7 @@ import numpy as np
 from ..controllers import LinearGaussianController
 from ..costs import QuadraticCost
 from ..inference import TVLGModel
+from ..numerics import symmetrise
 from ..inference.lgssm import effective_action_cov
 
 
@@ -35,5 +36,5 @@ def predicted_cost_to_go(model: TVLGModel, controller: LinearGaussianController,
         Bd = model.Bd[k]
         m = A @ m + Bd @ e + model.cd[k]
         P = A @ P @ A.T + Bd @ Su @ Bd.T + model.Sigma_P[k, :nx, :nx]
-        P = 0.5 * (P + P.T)
+        P = symmetrise(P)
     return float(total)

@@ -14,6 +14,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..numerics import symmetrise
+
 
 class InformationUpdate(NamedTuple):
     """The covariance block of the information matrix and the update it gives."""
@@ -52,7 +54,7 @@ def _sigma_block(aux_hessian, obs_hessian_cols, sigma_index, rel_tol: float = 1e
         )
     # (A⁻¹ B)[Σ, Σ] = (A⁻¹ B[:, Σ])[Σ, :]: only the covariance columns of B are needed. A is
     # symmetric and may be singular (no information in some direction): a pseudo-inverse by eigh.
-    w, V = np.linalg.eigh(-0.5 * (aux_hessian + aux_hessian.T))
+    w, V = np.linalg.eigh(-symmetrise(aux_hessian))
     keep = np.abs(w) > rel_tol * max(np.abs(w).max(), 1e-300)
     X = (V[:, keep] / w[keep]) @ (V[:, keep].T @ -obs_hessian_cols)
     return np.eye(sigma_index.size) - X[sigma_index, :], int((~keep).sum())
@@ -60,7 +62,7 @@ def _sigma_block(aux_hessian, obs_hessian_cols, sigma_index, rel_tol: float = 1e
 
 def clip_unit_interval(M: np.ndarray) -> np.ndarray:
     """Return the symmetric part of ``M`` with its eigenvalues clipped to ``[0, 1]``."""
-    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    w, V = np.linalg.eigh(symmetrise(M))
     return (V * np.clip(w, 0.0, 1.0)) @ V.T
 
 

@@ -22,6 +22,7 @@ import numpy as np
 
 from ..controllers import LinearGaussianController
 from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values, with_exploration
+from ..files import save_npz, write_json
 from ..metrics import SuccessTest, summarize
 from ..rollouts import Trajectories, sample_rollouts
 from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
@@ -71,19 +72,11 @@ def reference_costs(task, conditions) -> dict[int, dict] | None:
             for c in conditions}
 
 
-def _write_json(path: Path, data) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    tmp.replace(path)
-
-
 def _save_controllers(path: Path, controllers: Sequence[LinearGaussianController]) -> None:
-    tmp = path.with_name(path.stem + ".tmp.npz")
     arrays = {}
     for c, ctl in enumerate(controllers):
         arrays[f"F{c}"], arrays[f"e{c}"], arrays[f"chol{c}"] = ctl.F, ctl.e, ctl.chol
-    np.savez(tmp, **arrays)
-    tmp.replace(path)
+    save_npz(path, **arrays)
 
 
 def load_controllers(path) -> list[LinearGaussianController]:
@@ -208,9 +201,9 @@ def run_em_loop(
         if out is not None:
             _save_controllers(out / f"controllers_it{i + 1:02d}.npz", controllers)
             _save_controllers(out / "controllers.npz", controllers)
-            _write_json(out / "history.json", {"completed_iterations": i + 1, "records": [r.__dict__ for r in records]})
+            write_json(out / "history.json", {"completed_iterations": i + 1, "records": [r.__dict__ for r in records]})
     if not any(r.iteration == iterations for r in records):
         final_records(iterations)
         if out is not None:
-            _write_json(out / "history.json", {"completed_iterations": iterations, "records": [r.__dict__ for r in records]})
+            write_json(out / "history.json", {"completed_iterations": iterations, "records": [r.__dict__ for r in records]})
     return controllers, records

@@ -31,10 +31,10 @@ import numpy as np
 import scipy.linalg as sla
 
 from ..controllers import LinearGaussianController, theta_step_layout
+from ..numerics import LOG_2PI
 from ..inference import Moments, TVLGModel, pack_model, pack_moments, symbolic_inference
 from .closed_form import ActionMoments
 
-LOG_2PI = float(np.log(2.0 * np.pi))
 
 
 class MStepResult(NamedTuple):

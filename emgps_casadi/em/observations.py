@@ -19,10 +19,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..costs import QuadraticCost
+from ..costs import QuadraticCost, check_cost_channel
+from ..numerics import sample_gaussian, symmetrise
 from ..inference import LGSSM, TVLGModel, closed_loop
 
-COST_CHANNELS = ("linear", "exp")
 
 
 class ObservationProblem(NamedTuple):
@@ -37,14 +37,12 @@ class ObservationProblem(NamedTuple):
 
 def zero_cost_value(cost_channel: str) -> float:
     """Return the cost channel's value at ``Y = 0``: ``-β·0 = 0`` (linear) or ``exp(0) = 1``."""
-    if cost_channel not in COST_CHANNELS:
-        raise ValueError(f"cost_channel: unknown value {cost_channel!r} (choose from {', '.join(COST_CHANNELS)})")
-    return 0.0 if cost_channel == "linear" else 1.0
+    return 0.0 if check_cost_channel(cost_channel) == "linear" else 1.0
 
 
 def factor_weight(Q: np.ndarray, tol: float = 1e-12) -> np.ndarray:
     """Return ``L`` [rank, n] with ``Lᵀ L = Q`` for a symmetric PSD ``Q`` (zero directions dropped)."""
-    w, V = np.linalg.eigh(0.5 * (Q + Q.T))
+    w, V = np.linalg.eigh(symmetrise(Q))
     keep = w > tol * max(1.0, w.max())
     return (np.sqrt(w[keep])[:, None] * V[:, keep].T)
 
@@ -82,14 +80,10 @@ def sample_lgssm(lgssm: LGSSM, m1: np.ndarray, P1: np.ndarray, rng: np.random.Ge
     K, nx, ny = lgssm.K, lgssm.nx, lgssm.ny
     out = np.empty((n, K, ny))
 
-    def draw(cov, size):
-        w, V = np.linalg.eigh(0.5 * (cov + cov.T))
-        return rng.standard_normal((size, len(w))) * np.sqrt(np.clip(w, 0, None)) @ V.T
-
-    x = m1 + draw(P1, n)
+    x = sample_gaussian(m1, P1, rng, n)
     for k in range(K):
         Pi = np.block([[lgssm.Q[k], lgssm.S[k]], [lgssm.S[k].T, lgssm.R[k]]])
-        noise = draw(Pi, n)
+        noise = sample_gaussian(np.zeros(len(Pi)), Pi, rng, n)
         out[:, k] = x @ lgssm.C[k].T + lgssm.d[k] + noise[:, nx:]
         x = x @ lgssm.A[k].T + lgssm.b[k] + noise[:, :nx]
     return out

@@ -37,6 +37,8 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
+from ..numerics import symmetrise
+
 MU_MIN, MU_MAX = 1e-10, 1e8
 
 
@@ -84,7 +86,7 @@ def levenberg_marquardt(
     log: list[dict] = []
     for step in range(max_steps):
         gi, Hi = g[index], -H[np.ix_(index, index)]
-        Hi = 0.5 * (Hi + Hi.T)
+        Hi = symmetrise(Hi)
         dg = np.abs(np.diag(Hi))
         D = np.sqrt(np.maximum(dg, 1e-12 * max(dg.max(), 1e-300)))
         lam, V = np.linalg.eigh(Hi / D[:, None] / D[None, :])

@@ -58,3 +58,44 @@ def plot_em_history(records, title: str = "") -> Figure:
     if title:
         fig.suptitle(title)
     return fig
+
+
+def plot_em_against_references(runs: dict, title: str = "") -> Figure:
+    """Return a figure of cost-to-go and success per EM iteration, with the exact-model yardsticks.
+
+    ``runs`` maps a label (e.g. ``"drift start"``) to a list of runs (one per seed), each a list of
+    loop-record dicts (``iteration``, ``condition``, ``true_cost``, ``success_rate``, ``reference``).
+    Per label and condition the mean over seeds is drawn with the range over seeds shaded; the
+    exact-model optimum and the noise-blind LQR (expected costs; success from the records'
+    ``reference`` if present) are horizontal lines.
+    """
+    fig = Figure(figsize=(11, 4.4 * max(1, len(runs))), layout="constrained")
+    axes = fig.subplots(max(1, len(runs)), 2, squeeze=False)
+    for row, (label, seeds) in enumerate(runs.items()):
+        ax_c, ax_s = axes[row]
+        conditions = sorted({r["condition"] for run in seeds for r in run})
+        for j, c in enumerate(conditions):
+            its = sorted({r["iteration"] for r in seeds[0] if r["condition"] == c})
+            cost = np.array([[next(r["true_cost"] for r in run if r["condition"] == c and r["iteration"] == i)
+                              for i in its] for run in seeds])
+            succ = 100 * np.array([[next(r["success_rate"] for r in run if r["condition"] == c and r["iteration"] == i)
+                                    for i in its] for run in seeds])
+            col = f"C{j}"
+            for ax, val in ((ax_c, cost), (ax_s, succ)):
+                ax.plot(its, val.mean(0), "o-", color=col, label=f"condition {c} (mean of {len(seeds)})")
+                ax.fill_between(its, val.min(0), val.max(0), color=col, alpha=0.2)
+            ref = next((r["reference"] for r in seeds[0] if r["condition"] == c and r.get("reference")), None)
+            if ref:
+                ax_c.axhline(ref["oracle"], color=col, ls="--", lw=1, label=f"optimum c{c} ({ref['oracle']:.1f})")
+                ax_c.axhline(ref["lqr"], color=col, ls=":", lw=1, label=f"noise-blind LQR c{c} ({ref['lqr']:.1f})")
+                if "oracle_success" in ref:
+                    ax_s.axhline(100 * ref["oracle_success"], color=col, ls="--", lw=1)
+        ax_c.set(xlabel="EM iteration", ylabel="true cost-to-go", title=f"{label}: cost on the true system",
+                 yscale="log")
+        ax_s.set(xlabel="EM iteration", ylabel="success (%)", title=f"{label}: paper's success test", ylim=(-3, 100))
+        for ax in (ax_c, ax_s):
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    return fig

@@ -27,6 +27,7 @@ import numpy as np
 from ..config import Task
 from ..controllers import LinearGaussianController
 from ..envs import exact_linear_dynamics
+from ..numerics import symmetrise
 from .lqr import finite_horizon_lqr
 
 
@@ -70,7 +71,7 @@ def _step_sx(nx: int, nu: int):
     Acl = A + B @ F
     m_next = Acl @ m + B @ e + c
     P_next = Acl @ P @ Acl.T + B @ Su @ B.T
-    P_next = 0.5 * (P_next + P_next.T)
+    P_next = symmetrise(P_next)
     par = ca.vertcat(*(ca.vec(v) for v in (A, B, c, Qx, Qu, xs, us, varpi, Sig)))
     f = ca.Function("moment_step", [m, P, J, ca.vec(F), e, par], [m_next, P_next, J + EY], {"cse": True})
     return f, par.numel()
