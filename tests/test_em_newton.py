@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from emgps_casadi.config import Task
-from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.dynamics.exact import exact_model
 from emgps_casadi.em import EMSettings, EMTrajectoryOptimizer
 from emgps_casadi.em.steps import levenberg_marquardt
