@@ -27,6 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .config import Task
+from .numerics import symmetrise
 
 
 class ControllerThetaLayout(NamedTuple):
@@ -254,3 +255,17 @@ def drift_controller(task: Task | None = None, variance: float = 0.5):
     velocity = (np.asarray(task.cost.x_target[:2]) - start) / (K * dt)
     e = velocity / damp - np.asarray(task.physics.gravity) * dt  # v' = (u + g dt)(1 - c dt)
     return LinearGaussianController.constant(K, task.nx, task.nu, e=e, variance=variance)
+
+
+def with_exploration(controller: LinearGaussianController, variance: float) -> LinearGaussianController:
+    """Return ``controller`` with every covariance ``Σ_k`` raised to at least ``variance·I``.
+
+    How :attr:`~emgps_casadi.dynamics.DynamicsSettings.exploration_variance` is applied when
+    collecting rollouts for the fit: the eigenvalues of ``Σ_k`` below ``variance`` are lifted to
+    it; ``F`` and ``e`` are unchanged.
+    """
+    if not (np.isfinite(variance) and variance > 0):
+        raise ValueError(f"variance must be a positive number, got {variance!r}")
+    w, V = np.linalg.eigh(symmetrise(controller.cov))
+    cov = (V * np.maximum(w, float(variance))[..., None, :]) @ np.swapaxes(V, -1, -2)
+    return LinearGaussianController.from_covariance(controller.F, controller.e, symmetrise(cov))

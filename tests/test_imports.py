@@ -97,3 +97,44 @@ def test_all_lists_public_documented_names(subpackage):
         assert not name.startswith("_") and name not in submodules, name
         if callable(obj):
             assert inspect.getdoc(obj), f"{subpackage}.{name} has no docstring"
+
+
+STAGES = {
+    # the shared vocabulary at the bottom, then the pipeline in its order (README "Layout")
+    "numerics": 0, "files": 0, "config": 1, "costs": 1, "controllers": 2,
+    "envs": 3, "rollouts": 3, "metrics": 4, "trajopt": 4, "inference": 5, "dynamics": 6,
+    "em": 7, "policy": 8, "evaluation": 9, "cli": 10,
+}
+
+
+def stage_imports() -> list[tuple[str, str, str]]:
+    """Return ``(file, its stage, imported stage)`` for every import of one package module by another."""
+    out = []
+    for path in PACKAGE_ROOT.rglob("*.py"):
+        rel = path.relative_to(PACKAGE_ROOT)
+        if rel.parts == ("__init__.py",):
+            continue  # the package's front door re-exports from every stage
+        stage = rel.parts[0].removesuffix(".py")
+        package = ["emgps_casadi", *rel.parts[:-1]]
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.ImportFrom):
+                continue
+            if node.level:
+                base = package[: len(package) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+                names = [target + "." + a.name for a in node.names] if not node.module else [target]
+            else:
+                names = [node.module or ""]
+            for name in names:
+                parts = name.split(".")
+                if parts[0] == "emgps_casadi" and len(parts) > 1 and parts[1] in STAGES:
+                    out.append((str(rel), stage, parts[1]))
+    return out
+
+
+def test_stages_import_downwards_only():
+    imports = stage_imports()
+    assert len(imports) > 50
+    assert {s for _, s, _ in imports} <= set(STAGES), "a module outside the known stages"
+    upward = [(f, s, t) for f, s, t in imports if STAGES[t] > STAGES[s]]
+    assert upward == [], upward

@@ -35,6 +35,5 @@ def test_inference_names_survive_the_split(module):
 
     mod = importlib.import_module(module)
     names = ["SymbolicInference", "symbolic_inference", "symbolic_lgssm_loglik", "pack_model", "pack_moments",
-             "pack_lgssm", "pack_sequences", "pack_data"]
+             "pack_lgssm", "pack_sequences"]
     assert all(hasattr(mod, n) for n in names)
-    assert mod.pack_data is mod.pack_sequences  # the former name, kept for callers

@@ -21,7 +21,8 @@ from .identification import bcls_fit, em_fit, identify, ipopt_fit, naive_fit
 from .latent import IdentifiedModel, LatentStates, smooth_states
 from .posterior import condition_gaussian, joint_from_conditional, niw_posterior
 from .prior import GMMPrior, PriorMoments
-from .settings import DynamicsSettings, with_exploration
+from ..controllers import with_exploration
+from .settings import DynamicsSettings
 
 __all__ = [
     "DynamicsFitter",

@@ -50,7 +50,7 @@ class DynamicsSettings:
     """Smallest exploration variance the data-collecting controller should have. The fit
     cannot change the data it gets, but more exploration helps the identification more than
     more rollouts do (sysid-prototype-findings: 20 rollouts at variance 2 ≈ 50 at 0.5);
-    :func:`~emgps_casadi.dynamics.with_exploration` applies it to a controller."""
+    :func:`~emgps_casadi.controllers.with_exploration` applies it to a controller."""
 
     prior_strength: float = 10.0
     """NIW prior strength in pseudo-samples, ``k0 = n0`` of SPEC §2.2. Per-step variation
@@ -217,27 +217,3 @@ class DynamicsSettings:
         noise = task.noise
         measurement_noise = noise.variance if noise.mode == "measurement" else 0.0
         return cls(measurement_noise=measurement_noise).replace(**overrides)
-
-
-def with_exploration(controller, variance: float):
-    """Return ``controller`` with every covariance ``Σ_k`` raised to at least ``variance·I``.
-
-    How :attr:`DynamicsSettings.exploration_variance` is applied when collecting rollouts for
-    the fit: the eigenvalues of ``Σ_k`` below ``variance`` are lifted to it; ``F`` and ``e``
-    are unchanged.
-
-    Parameters
-    ----------
-    controller : LinearGaussianController
-    variance : float
-
-    Returns
-    -------
-    LinearGaussianController
-    """
-    from .posterior import floor_eigenvalues
-
-    if not (np.isfinite(variance) and variance > 0):
-        raise ValueError(f"variance must be a positive number, got {variance!r}")
-    cov = floor_eigenvalues(controller.cov, float(variance))
-    return type(controller).from_covariance(controller.F, controller.e, cov)

@@ -20,8 +20,8 @@ from typing import Sequence
 
 import numpy as np
 
-from ..controllers import LinearGaussianController
-from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values, with_exploration
+from ..controllers import LinearGaussianController, with_exploration
+from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values
 from ..files import save_npz, write_json
 from ..metrics import SuccessTest, summarize
 from ..rollouts import Trajectories, sample_rollouts

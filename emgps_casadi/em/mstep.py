@@ -30,7 +30,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg as sla
 
-from ..controllers import LinearGaussianController, theta_step_layout
+from ..controllers import LinearGaussianController, theta_step_layout, theta_step_sx
 from ..numerics import LOG_2PI
 from ..inference import Moments, TVLGModel, pack_model, pack_moments, symbolic_inference
 from .closed_form import ActionMoments
@@ -49,21 +49,6 @@ class MStepResult(NamedTuple):
     seconds: float
 
 
-def _chol_sx(theta_k, nx: int, nu: int):
-    lay = theta_step_layout(nx, nu)
-    c = theta_k[lay.chol]
-    U = ca.SX.zeros(nu, nu)
-    for j, (r, s) in enumerate(zip(lay.triu_rows, lay.triu_cols)):
-        U[int(r), int(s)] = c[j]
-    return U
-
-
-def _gain_sx(theta_k, nx: int, nu: int):
-    lay = theta_step_layout(nx, nu)
-    F = ca.reshape(theta_k[lay.F], nu, nx)  # vec F is column-major, as casadi's reshape
-    return ca.horzcat(F, theta_k[lay.e])
-
-
 def _log_iw_prior_sx(U, nu: int, dof: float, scale: float):
     """``-(a/2)(log det Σ + s tr Σ⁻¹)`` with ``Σ = UᵀU``; its maximiser is ``Σ = s I``."""
     logdet = 2.0 * ca.sum1(ca.log(ca.diag(U)))
@@ -80,9 +65,8 @@ def _state_action_q_sx(theta_k, par, nx: int, nu: int):
     S = ca.reshape(par[o : o + n1 * n1], n1, n1)
     N = par[o + n1 * n1]
     varpi = par[o + n1 * n1 + 1 : o + n1 * n1 + 1 + nx]
-    G = _gain_sx(theta_k, nx, nu)
-    U = _chol_sx(theta_k, nx, nu)
-    F = G[:, :nx]
+    F, e, U = theta_step_sx(theta_k, nx, nu)
+    G = ca.horzcat(F, e)
     # the action noise of a controller acting on measured states: Σ + F diag(ϖ) Fᵀ
     Sig = U.T @ U + F @ ca.diag(varpi) @ F.T
     W = Euu - G @ Euz.T - Euz @ G.T + G @ S @ G.T
@@ -123,7 +107,7 @@ class MStepSolver:
             q = _state_action_q_sx(th, par, nx, nu)
         else:
             raise ValueError(f"latent: unknown value {latent!r} (choose from state, state-action)")
-        U = _chol_sx(th, nx, nu)
+        U = theta_step_sx(th, nx, nu)[2]
         prior = _log_iw_prior_sx(U, nu, iw_dof, iw_scale) if iw_dof > 0 else ca.SX(0.0)
         kernel = ca.Function("q_k", [th, par], [q + prior, prior, ca.sumsqr(U)], {"cse": True})
         # Per-step Hessians: the auxiliary function separates over k, so its Hessian is the

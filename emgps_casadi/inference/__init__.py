@@ -17,7 +17,6 @@ from .kalman import (
 from .lgssm import LGSSM, TVLGModel, closed_loop, closed_loop_gamma, closed_loop_noise
 from .symbolic import (
     SymbolicInference,
-    pack_data,
     pack_lgssm,
     pack_model,
     pack_moments,
@@ -45,6 +44,5 @@ __all__ = [
     "pack_model",
     "pack_moments",
     "pack_sequences",
-    "pack_data",
     "pack_lgssm",
 ]

@@ -133,8 +133,6 @@ def pack_sequences(y) -> np.ndarray:
     return np.ascontiguousarray(Y.transpose(2, 1, 0).reshape(ny, K * N))
 
 
-pack_data = pack_sequences
-"""Former name of :func:`pack_sequences` (``dynamics.likelihood.pack_data`` is a different function)."""
 
 
 def unpack_states(X: np.ndarray, N: int) -> np.ndarray:

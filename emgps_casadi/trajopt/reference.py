@@ -44,7 +44,7 @@ class ReferenceController(NamedTuple):
 
 def initial_state_moments(task: Task, condition: int) -> tuple[np.ndarray, np.ndarray]:
     """Return the mean and covariance of the true ``x_1`` of a condition (``noise.mode = "initial"`` included)."""
-    m1, P1 = task.condition_mean(condition), task.condition_cov(condition)
+    m1, P1 = task.initial_moments(condition)
     if task.noise.mode == "initial":
         P1 = P1 + task.noise.variance * np.eye(P1.shape[0])
     return m1, P1
