@@ -132,13 +132,13 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results/em_optimum")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--skip-exact", action="store_true", help="only the true-system part")
-    ap.add_argument("--quick", action="store_true", help="1 seed, 1 condition, 2 iterations, 20 evaluation rollouts")
+    ap.add_argument("--quick", action="store_true", help="1 seed, 1 condition, 1 iteration, 20 evaluation rollouts")
     args = ap.parse_args(argv)
     task = load_task(args.task)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.quick:
-        iterations, seeds, conditions, n_eval, n_success = {"lqr": 1, "drift": 2}, [0], [0], 20, 50
+        iterations, seeds, conditions, n_eval, n_success = {"lqr": 1, "drift": 1}, [0], [0], 20, 50
     else:
         iterations, seeds, conditions, n_eval, n_success = {"lqr": 9, "drift": 15}, list(range(args.seeds)), None, 100, 500
     exact = {} if args.skip_exact else exact_model_part(task, iterations, n_success)
