@@ -39,7 +39,7 @@ def test_loop_lowers_the_true_cost_on_fresh_rollouts(env):
         assert np.isfinite(r.true_cost) and r.true_cost_se > 0 and r.final_distance >= 0
         assert 0.0 <= r.success_rate <= 1.0
         assert r.reference["oracle"] == pytest.approx(256.5, abs=0.1) and r.reference["lqr"] > r.reference["oracle"]
-    assert set(recs[0].seconds) == {"sampling", "fit", "estep", "mstep", "covariance"}
+    assert set(recs[0].seconds) == {"sampling", "fit", "build", "estep", "mstep", "covariance"}
     assert isinstance(ctls[0], LinearGaussianController)
 
 

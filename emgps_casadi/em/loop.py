@@ -188,7 +188,7 @@ def run_em_loop(
             controllers[j] = new
             em_dicts = hist.to_dicts()
             seconds = {"sampling": t_sample, "fit": t_fit}
-            for key in ("estep", "mstep", "covariance"):
+            for key in ("build", "estep", "mstep", "covariance"):
                 seconds[key] = float(sum(it["seconds"][key] for it in em_dicts))
             records.append(
                 LoopRecord(

@@ -64,11 +64,11 @@ def _state_action_q_sx(theta_k, par, nx: int, nu: int):
     o = nu * nu + nu * n1
     S = ca.reshape(par[o : o + n1 * n1], n1, n1)
     N = par[o + n1 * n1]
-    varpi = par[o + n1 * n1 + 1 : o + n1 * n1 + 1 + nx]
+    measurement_noise = par[o + n1 * n1 + 1 : o + n1 * n1 + 1 + nx]
     F, e, U = theta_step_sx(theta_k, nx, nu)
     G = ca.horzcat(F, e)
     # the action noise of a controller acting on measured states: Σ + F diag(ϖ) Fᵀ
-    Sig = U.T @ U + F @ ca.diag(varpi) @ F.T
+    Sig = U.T @ U + F @ ca.diag(measurement_noise) @ F.T
     W = Euu - G @ Euz.T - Euz @ G.T + G @ S @ G.T
     L = ca.chol(Sig)  # upper factor, Sig = LᵀL, exact in SX for these small sizes
     Linv = ca.solve(L, ca.SX.eye(nu))
@@ -136,8 +136,8 @@ class MStepSolver:
         self.solver = ca.nlpsol("mstep", "ipopt", nlp, opts)
         self.build_seconds = time.perf_counter() - t0
         # bounds: the Cholesky diagonal is floored; off-diagonals and gains are free
-        self._diag = (np.arange(K)[:, None] * p + lay.diag_positions[None, :]).reshape(-1)
-        self._chol = (np.arange(K)[:, None] * p + np.arange(lay.chol.start, lay.chol.stop)[None, :]).reshape(-1)
+        self._diag = lay.chol_diag_index(K)
+        self._chol = lay.sigma_index(K)
 
     @property
     def sigma_index(self) -> np.ndarray:

@@ -67,7 +67,8 @@ class EMIteration:
     solver: dict = field(default_factory=dict)
     """IPOPT's status, iteration count and time of the M-step."""
     seconds: dict = field(default_factory=dict)
-    """Wall time of the E-step, M-step and covariance update."""
+    """Wall time of the M-step NLP build (first call per shape), E-step, M-step (with the first
+    build of the likelihood's Hessian graph) and covariance update."""
 
 
 class EMHistory(list):
@@ -163,7 +164,9 @@ class EMTrajectoryOptimizer:
         state = {} if state is None else state
         pm, Y = problem.model, problem.y
         K, nx, nu, ny = pm.K, pm.nx, pm.nu, pm.ny
+        t0 = time.perf_counter()
         solver = mstep_solver(K, nx, nu, ny, s.latent, s.iw_prior_dof, s.iw_prior_scale, s.ipopt_tol, s.ipopt_max_iter)
+        t_build = time.perf_counter() - t0  # the M-step NLP, built on the first call per shape
         newton_rule = s.step_rule == "newton"
         executed = controller
         if newton_rule:
@@ -259,7 +262,7 @@ class EMTrajectoryOptimizer:
             newton=newton_info,
             events=events,
             solver={k: stats[k] for k in ("status", "success", "iterations", "seconds")},
-            seconds={"estep": t_e, "mstep": t_m, "covariance": t_c},
+            seconds={"build": t_build, "estep": t_e, "mstep": t_m, "covariance": t_c},
         )
         return new, record
 

@@ -63,8 +63,8 @@ def _step_sx(nx: int, nu: int):
     A, B, c = ca.SX.sym("A", nx, nx), ca.SX.sym("B", nx, nu), ca.SX.sym("c", nx)
     Qx, Qu = ca.SX.sym("Qx", nx, nx), ca.SX.sym("Qu", nu, nu)
     xs, us = ca.SX.sym("xs", nx), ca.SX.sym("us", nu)
-    varpi, Sig = ca.SX.sym("varpi", nx), ca.SX.sym("Sigma", nu, nu)
-    Su = Sig + F @ ca.diag(varpi) @ F.T  # the action noise of feedback on x̃ (SPEC §7b)
+    noise, Sig = ca.SX.sym("measurement_noise", nx), ca.SX.sym("Sigma", nu, nu)
+    Su = Sig + F @ ca.diag(noise) @ F.T  # the action noise of feedback on x̃ (SPEC §7b)
     mu = F @ m + e
     dx, du = m - xs, mu - us
     EY = ca.bilin(Qx, dx, dx) + ca.trace(Qx @ P) + ca.bilin(Qu, du, du) + ca.trace(Qu @ (F @ P @ F.T + Su))
@@ -72,7 +72,7 @@ def _step_sx(nx: int, nu: int):
     m_next = Acl @ m + B @ e + c
     P_next = Acl @ P @ Acl.T + B @ Su @ B.T
     P_next = symmetrise(P_next)
-    par = ca.vertcat(*(ca.vec(v) for v in (A, B, c, Qx, Qu, xs, us, varpi, Sig)))
+    par = ca.vertcat(*(ca.vec(v) for v in (A, B, c, Qx, Qu, xs, us, noise, Sig)))
     f = ca.Function("moment_step", [m, P, J, ca.vec(F), e, par], [m_next, P_next, J + EY], {"cse": True})
     return f, par.numel()
 
@@ -115,12 +115,12 @@ def _oracle_nlp(K: int, nx: int, nu: int) -> _OracleNLP:
     return _OracleNLP(K, nx, nu)
 
 
-def _parameters(task: Task, condition: int, action_cov: np.ndarray, varpi: np.ndarray) -> np.ndarray:
+def _parameters(task: Task, condition: int, action_cov: np.ndarray, measurement_noise: np.ndarray) -> np.ndarray:
     A, B, c = exact_linear_dynamics(task)
     cost = task.make_cost()
     K = task.horizon
     col = np.concatenate([A.reshape(-1, order="F"), B.reshape(-1, order="F"), c, cost.Qx.reshape(-1, order="F"),
-                          cost.Qu.reshape(-1, order="F"), cost.x_target, cost.u_target, varpi])
+                          cost.Qu.reshape(-1, order="F"), cost.x_target, cost.u_target, measurement_noise])
     par = np.stack([np.concatenate([col, action_cov[k].reshape(-1, order="F")]) for k in range(K)], axis=1)
     m1, P1 = initial_state_moments(task, condition)
     return np.concatenate([par.reshape(-1, order="F"), m1, P1.reshape(-1, order="F")])
@@ -136,9 +136,9 @@ def expected_cost(task: Task, controller: LinearGaussianController, condition: i
                   measurement_noise=None) -> float:
     """Return the closed-form ``E[Σ_k Y_k]`` of ``controller`` (acting on ``x̃``) on the exact model of ``task``."""
     nlp = _oracle_nlp(task.horizon, controller.nx, controller.nu)
-    varpi = measurement_variances(task, controller.nx) if measurement_noise is None else \
+    noise = measurement_variances(task, controller.nx) if measurement_noise is None else \
         np.broadcast_to(np.asarray(measurement_noise, float), (controller.nx,))
-    p = _parameters(task, condition, controller.cov, varpi)
+    p = _parameters(task, condition, controller.cov, noise)
     return float(nlp.cost(nlp.pack(controller), p))
 
 
