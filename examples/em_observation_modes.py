@@ -32,8 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def markdown_table(mode: str, records: list[dict], conditions: list[int]) -> str:
     its = sorted({r["iteration"] for r in records})
-    head = "| iteration | " + " | ".join(f"cost c{c}" for c in conditions) + " | mean cost | final distance | Σ tr Σ |"
-    rows = [head, "|" + "---|" * (len(conditions) + 4)]
+    head = ("| iteration | " + " | ".join(f"cost c{c}" for c in conditions) + " | mean cost | "
+            + " | ".join(f"success c{c}" for c in conditions) + " | distance at x_K | Σ tr Σ |")
+    rows = [head, "|" + "---|" * (2 * len(conditions) + 4)]
     for i in its:
         rs = [r for r in records if r["iteration"] == i]
         by_c = {r["condition"]: r for r in rs}
@@ -41,6 +42,7 @@ def markdown_table(mode: str, records: list[dict], conditions: list[int]) -> str
         cells = [f"{by_c[c]['true_cost']:.0f} ± {by_c[c]['true_cost_se']:.0f}" for c in conditions]
         rows.append(
             f"| {i} | " + " | ".join(cells) + f" | {np.mean(costs):.0f} | "
+            + " | ".join(f"{100 * by_c[c].get('success_rate', float('nan')):.0f} %" for c in conditions) + " | "
             f"{np.mean([by_c[c]['final_distance'] for c in conditions]):.2f} | "
             f"{np.mean([by_c[c]['trace_sum'] for c in conditions]):.2f} |"
         )
