@@ -28,6 +28,7 @@ import numpy as np
 
 from emgps_casadi.config import load_task
 from emgps_casadi.controllers import drift_controller
+from emgps_casadi.dynamics import DynamicsSettings
 from emgps_casadi.dynamics.exact import exact_model
 from emgps_casadi.em import EMSettings, EMTrajectoryOptimizer
 from emgps_casadi.envs import PointMass
@@ -71,7 +72,8 @@ def exact_model_part(task, iterations: dict, n_success: int) -> dict:
     return out
 
 
-def real_loop_part(task, iterations: dict, seeds: list[int], out: Path, conditions, eval_rollouts: int) -> dict:
+def real_loop_part(task, iterations: dict, seeds: list[int], out: Path, conditions, eval_rollouts: int,
+                   dynamics=None) -> dict:
     """Return per start the loop records of every seed (each run resumable in its own folder)."""
     env = PointMass(task)
     runs = {}
@@ -82,7 +84,7 @@ def real_loop_part(task, iterations: dict, seeds: list[int], out: Path, conditio
             opt = EMTrajectoryOptimizer(task.make_cost(), settings)
             ctl0 = [starts(task, c)[start] for c in conditions]
             t0 = time.perf_counter()
-            _, records = opt.run(env, ctl0, iterations[start], conditions=conditions,
+            _, records = opt.run(env, ctl0, iterations[start], conditions=conditions, dynamics_settings=dynamics,
                                  out_dir=out / f"{start}_seed{seed}", progress=True)
             rows = [r.__dict__ for r in records]
             runs[start].append(rows)
@@ -132,6 +134,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results/em_optimum")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--skip-exact", action="store_true", help="only the true-system part")
+    ap.add_argument("--exploration-variance", type=float, default=None,
+                    help="exploration floor of the rollouts the dynamics are fitted on (default: DynamicsSettings')")
     ap.add_argument("--quick", action="store_true", help="1 seed, 1 condition, 1 iteration, 20 evaluation rollouts")
     args = ap.parse_args(argv)
     task = load_task(args.task)
@@ -142,7 +146,11 @@ def main(argv=None) -> int:
     else:
         iterations, seeds, conditions, n_eval, n_success = {"lqr": 9, "drift": 15}, list(range(args.seeds)), None, 100, 500
     exact = {} if args.skip_exact else exact_model_part(task, iterations, n_success)
-    runs = real_loop_part(task, iterations, seeds, out, conditions or list(range(len(task.conditions))), n_eval)
+    dynamics = DynamicsSettings.for_task(task)
+    if args.exploration_variance is not None:
+        dynamics = dynamics.replace(exploration_variance=args.exploration_variance)
+    runs = real_loop_part(task, iterations, seeds, out, conditions or list(range(len(task.conditions))), n_eval,
+                          dynamics)
     write_json(out / "results.json", {"exact_model": exact, "true_system": runs, "iterations": iterations})
     (out / "em_optimum.md").write_text(tables(exact, runs, iterations) if exact else tables({"oracle": {
         "expected_cost": float("nan"), "late_gain": float("nan"), "success": float("nan")}}, runs, iterations))
