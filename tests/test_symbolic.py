@@ -113,6 +113,13 @@ def test_full_hessian_fd_and_cov_columns(construction):
     grad = lambda t: as_np(si.loglik_grad(t, *args[1:])[1]).ravel()  # noqa: E731
     assert rel_err(H, central_jacobian(grad, args[0])) < 1e-6
     np.testing.assert_allclose(as_np(si.loglik_hess_cov(*args)), H[:, si.sigma_index], rtol=1e-10, atol=1e-10)
+    # the mean-parameter block the Newton step uses: the same numbers, fewer directions
+    mean = si.mean_index
+    assert mean.size + si.sigma_index.size == si.n_theta
+    Lm, gm, Hm = (as_np(v) for v in si.loglik_hess_mean(*args))
+    np.testing.assert_allclose(Hm, H[np.ix_(mean, mean)], rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(gm.ravel(), as_np(g).ravel(), rtol=1e-12, atol=1e-12)
+    assert float(Lm.ravel()[0]) == pytest.approx(float(as_np(L).ravel()[0]), rel=1e-14)
 
 
 def test_sx_and_mx_constructions_agree():

@@ -216,9 +216,8 @@ class EMTrajectoryOptimizer:
                 log.warning("M-step did not improve the auxiliary function (%s); keeping θ^i", stats["status"])
             theta_m, stats["objective"] = theta_i.copy(), aux0
         newton_info = None
-        H_obs = None
         if newton_rule:
-            theta_m, newton_info, H_obs = self._newton(problem, solver, params, theta_i, theta_m, L, m1, P1, state, events)
+            theta_m, newton_info = self._newton(problem, solver, params, theta_i, theta_m, L, m1, P1, state, events)
         t_m = time.perf_counter() - t0
 
         # -- covariance update (SPEC §7) -----------------------------------------------------------
@@ -267,17 +266,19 @@ class EMTrajectoryOptimizer:
         return new, record
 
     def _newton(self, problem, solver, params, theta_i, theta_em, L, m1, P1, state, events):
-        """Return ``(θ, info, ∇²L(θ^i))``: damped Newton on ``(F, e)`` with the EM step as fallback (SPEC §7b)."""
+        """Return ``(θ, info)``: damped Newton on ``(F, e)`` with the EM step as fallback (SPEC §7b)."""
         s = self.settings
         pm, Y = problem.model, problem.y
         K, p = pm.K, solver.layout.size
         sym = symbolic_inference(K, pm.nx, pm.nu, pm.ny, N=Y.shape[0])
-        index = np.setdiff1d(np.arange(K * p), solver.sigma_index)
+        index = sym.mean_index
+        assert np.array_equal(index, np.setdiff1d(np.arange(K * p), solver.sigma_index))
 
         def grad_hess(theta):
-            out = sym.loglik_hess(*sym.inputs(theta, pm, Y, m1, P1))
+            # the prior acts on Σ only, which is held: it shifts L, not its (F, e) derivatives
+            out = sym.loglik_hess_mean(*sym.inputs(theta, pm, Y, m1, P1))
             return (float(np.asarray(out[0]).ravel()[0]) + solver.log_prior(theta),
-                    np.asarray(out[1]).ravel(), np.asarray(out[2]))
+                    np.asarray(out[1]).ravel()[index], np.asarray(out[2]))
 
         t0 = time.perf_counter()
         res = levenberg_marquardt(theta_i, index, grad_hess, L, state.get("mu", s.newton_damping), s.newton_steps)
@@ -296,7 +297,7 @@ class EMTrajectoryOptimizer:
                 "hessians": res.hessians,
                 "accepted_steps": sum(1 for st in res.steps if st["accepted"]), "tries": len(res.steps),
                 "seconds": time.perf_counter() - t0}
-        return theta, info, res.hessian_at_start
+        return theta, info
 
     def _information_step(self, problem, solver, params, theta_i, theta_m, L0, L, m1, P1, events):
         """Apply ``σ ← clip(𝓘_Σ) σ^i`` on top of the M-step, with the SPEC §7 safeguards.

@@ -51,8 +51,6 @@ class NewtonResult(NamedTuple):
     """The damping to start the next iteration with."""
     steps: list
     """Per attempted step: ``{"mu", "loglik", "rho", "accepted"}``."""
-    hessian_at_start: np.ndarray
-    """``∇²L`` at the starting point (full, [n, n]): the information update reuses it."""
     hessians: int
     """Exact Hessians evaluated."""
 
@@ -73,7 +71,7 @@ def levenberg_marquardt(
     ----------
     theta0 : [n] the start ``θ^i``
     index : [m] the positions of the optimised parameters (``F`` and ``e``)
-    loglik_grad_hess : ``θ -> (L, ∇L [n], ∇²L [n, n])``
+    loglik_grad_hess : ``θ -> (L, ∇L [m], ∇²L [m, m])``, the derivatives in the ``index`` parameters
     loglik : ``θ -> L`` (cheap; used to test candidates)
     mu0 : initial damping, relative to the largest curvature
     max_steps : accepted steps at most (each costs one Hessian)
@@ -82,10 +80,10 @@ def levenberg_marquardt(
     theta = np.array(theta0, dtype=float)
     mu = float(np.clip(mu0, MU_MIN, MU_MAX))
     L, g, H = loglik_grad_hess(theta)
-    H0, n_hess = H, 1
+    n_hess = 1
     log: list[dict] = []
     for step in range(max_steps):
-        gi, Hi = g[index], -H[np.ix_(index, index)]
+        gi, Hi = np.asarray(g, float), -np.asarray(H, float)
         Hi = symmetrise(Hi)
         dg = np.abs(np.diag(Hi))
         D = np.sqrt(np.maximum(dg, 1e-12 * max(dg.max(), 1e-300)))
@@ -117,4 +115,4 @@ def levenberg_marquardt(
             break
         L, g, H = loglik_grad_hess(theta)
         n_hess += 1
-    return NewtonResult(theta=theta, loglik=float(L), mu=mu, steps=log, hessian_at_start=H0, hessians=n_hess)
+    return NewtonResult(theta=theta, loglik=float(L), mu=mu, steps=log, hessians=n_hess)

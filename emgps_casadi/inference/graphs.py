@@ -257,6 +257,32 @@ class SymbolicInference:
         return self._function("loglik_hess_cov", build)
 
     @cached_property
+    def mean_index(self) -> np.ndarray:
+        """Positions of the mean parameters ``vec F_k, e_k`` (all k) in ``θ``: the complement of :attr:`sigma_index`."""
+        return np.setdiff1d(np.arange(self.n_theta), self.sigma_index)
+
+    @cached_property
+    def loglik_hess_mean(self) -> ca.Function:
+        """Function ``(theta, model, Y, m1, P1) -> (L, grad, H_mean)``: the Hessian block of the mean parameters.
+
+        ``H_mean = ∇²_θ L_θ(Y)[mean_index][:, mean_index]`` (forward-over-reverse in the
+        ``F, e`` directions only): what the Newton step of SPEC §7b needs, about 3/4 of the cost
+        of :attr:`loglik_hess` at K = 30.
+        """
+
+        def build():
+            s, L = self._loglik_graph()
+            g = ca.gradient(L, s["theta"])
+            idx = self.mean_index
+            E = np.zeros((self.n_theta, idx.size))
+            E[idx, np.arange(idx.size)] = 1.0
+            H = ca.jtimes(g, s["theta"], ca.DM(E))[idx.tolist(), :]
+            H = 0.5 * (H + H.T)
+            return ca.Function("loglik_hess_mean", *self._loglik_io([L, g, H], ["L", "grad", "H_mean"]))
+
+        return self._function("loglik_hess_mean", build)
+
+    @cached_property
     def loglik_hess(self) -> ca.Function:
         """Function ``(theta, model, Y, m1, P1) -> (L, grad, H)`` with the full dense Hessian [K·p, K·p].
 
