@@ -113,4 +113,4 @@ def test_exact_model_from_the_drift_controller(task, oracle):
     new, hist = EMTrajectoryOptimizer(task.make_cost()).fit(model, drift_controller(task, 0.5), iterations=15)
     _check_against_oracle(task, oracle, new, 0.01, 0.60)
     assert np.all(np.diff(hist.column("trace_sum")) <= 1e-12)  # Σ shrinks to the floor, never grows
-    assert hist[-1].trace_sum == pytest.approx(K * 0 + task.horizon * 2 * 1e-4)
+    assert hist[-1].trace_sum == pytest.approx(task.horizon * 2 * 0.01**2)  # every U_k at chol_floor·I
