@@ -95,6 +95,14 @@ def real_loop_part(task, iterations: dict, seeds: list[int], out: Path, conditio
     return runs
 
 
+def reference_success(task, conditions, n: int) -> dict:
+    """Return per condition the success rates of the exact-model optimum and the noise-blind LQR on ``n`` rollouts."""
+    env = PointMass(task)
+    return {c: {name: float(success(sample_rollouts(env, ref.controller, [c], n, seed=98)).mean())
+                for name, ref in (("oracle", exact_model_optimum(task, c)), ("lqr", noise_blind_lqr(task, c)))}
+            for c in conditions}
+
+
 def tables(exact: dict, runs: dict, iterations: dict) -> str:
     lines = ["## EM on the exact model (no refit), condition [0, 5]", "",
              f"Optimum: expected cost {exact['oracle']['expected_cost']:.2f}, late gain "
@@ -151,11 +159,14 @@ def main(argv=None) -> int:
         dynamics = dynamics.replace(exploration_variance=args.exploration_variance)
     runs = real_loop_part(task, iterations, seeds, out, conditions or list(range(len(task.conditions))), n_eval,
                           dynamics)
-    write_json(out / "results.json", {"exact_model": exact, "true_system": runs, "iterations": iterations})
+    ref_success = reference_success(task, conditions or list(range(len(task.conditions))), n_success)
+    write_json(out / "results.json", {"exact_model": exact, "true_system": runs, "iterations": iterations,
+                                      "reference_success": ref_success})
     (out / "em_optimum.md").write_text(tables(exact, runs, iterations) if exact else tables({"oracle": {
         "expected_cost": float("nan"), "late_gain": float("nan"), "success": float("nan")}}, runs, iterations))
     fig = plot_em_against_references({f"{k} start": v for k, v in runs.items()},
-                                     title=f"{task.name}: EM (newton step) on the true system")
+                                     title=f"{task.name}: EM (newton step) on the true system",
+                                     reference_success=ref_success)
     fig.savefig(out / "em_optimum.png", dpi=100)
     print(f"results in {out}/ (results.json, em_optimum.md, em_optimum.png)")
     return 0

@@ -60,14 +60,15 @@ def plot_em_history(records, title: str = "") -> Figure:
     return fig
 
 
-def plot_em_against_references(runs: dict, title: str = "") -> Figure:
+def plot_em_against_references(runs: dict, title: str = "", reference_success: dict | None = None) -> Figure:
     """Return a figure of cost-to-go and success per EM iteration, with the exact-model yardsticks.
 
     ``runs`` maps a label (e.g. ``"drift start"``) to a list of runs (one per seed), each a list of
     loop-record dicts (``iteration``, ``condition``, ``true_cost``, ``success_rate``, ``reference``).
     Per label and condition the mean over seeds is drawn with the range over seeds shaded; the
-    exact-model optimum and the noise-blind LQR (expected costs; success from the records'
-    ``reference`` if present) are horizontal lines.
+    exact-model optimum and the noise-blind LQR are horizontal lines: their expected costs from
+    the records' ``reference``, their success rates from ``reference_success``
+    (``{condition: {"oracle": rate, "lqr": rate}}``) when given.
     """
     fig = Figure(figsize=(11, 4.4 * max(1, len(runs))), layout="constrained")
     axes = fig.subplots(max(1, len(runs)), 2, squeeze=False)
@@ -88,8 +89,10 @@ def plot_em_against_references(runs: dict, title: str = "") -> Figure:
             if ref:
                 ax_c.axhline(ref["oracle"], color=col, ls="--", lw=1, label=f"optimum c{c} ({ref['oracle']:.1f})")
                 ax_c.axhline(ref["lqr"], color=col, ls=":", lw=1, label=f"noise-blind LQR c{c} ({ref['lqr']:.1f})")
-                if "oracle_success" in ref:
-                    ax_s.axhline(100 * ref["oracle_success"], color=col, ls="--", lw=1)
+            if reference_success and c in reference_success:
+                rs = reference_success[c]
+                ax_s.axhline(100 * rs["oracle"], color=col, ls="--", lw=1, label=f"optimum c{c} ({100 * rs['oracle']:.0f} %)")
+                ax_s.axhline(100 * rs["lqr"], color=col, ls=":", lw=1, label=f"noise-blind LQR c{c} ({100 * rs['lqr']:.0f} %)")
         ax_c.set(xlabel="EM iteration", ylabel="true cost-to-go", title=f"{label}: cost on the true system",
                  yscale="log")
         ax_s.set(xlabel="EM iteration", ylabel="success (%)", title=f"{label}: paper's success test", ylim=(-3, 100))
