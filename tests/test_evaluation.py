@@ -111,3 +111,11 @@ def test_initial_noise_mode_moves_the_noise_into_x1():
     m1, P1 = initial_state_moments(t, 0)
     np.testing.assert_allclose(np.diag(P1), [0.4, 0.4, 0.3, 0.3])
     assert np.all(exact_model(t, 0).measurement_noise == 0.0)
+
+
+def test_oracle_and_lqr_at_a_larger_measurement_noise():
+    # SPEC §10 cross-check at ϖ = 0.5: optimum 257.0 / 225.6, noise-blind LQR about 284.5 / 253.2
+    t = Task().replace(noise__variance=0.5)
+    assert exact_model_optimum(t, 0).expected_cost == pytest.approx(257.0, abs=0.1)
+    assert exact_model_optimum(t, 1).expected_cost == pytest.approx(225.6, abs=0.1)
+    assert noise_blind_lqr(t, 0).expected_cost == pytest.approx(284.2, abs=0.3)
