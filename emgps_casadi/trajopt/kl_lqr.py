@@ -1,0 +1,173 @@
+"""KL-constrained LQR on time-varying linear-Gaussian dynamics (SPEC §8; GPS's ``traj_opt_lqr_python``).
+
+Problem: ``min_p E_p[Σ_k Y_k]`` subject to ``KL(p ‖ p̄) ≤ ε``, with ``p`` and ``p̄`` linear-Gaussian
+controllers on ``x_{k+1} = A_k x_k + B_k u_k + c_k + w_k``, ``w_k ~ N(0, W_k)``. For a dual
+variable ``η`` the Lagrangian divided by ``η`` is ``E_p[Y/η − log p̄(u|x)] − H(p)``: a maximum-entropy
+LQR on the augmented cost
+
+    C̃_k = C_k/η + [[K̄ᵀP̄K̄, −K̄ᵀP̄], [−P̄K̄, P̄]],   c̃_k = c_k/η + [K̄ᵀP̄k̄; −P̄k̄],   P̄ = Σ̄⁻¹,
+
+(``Y_k = ½ yᵀC_k y + c_kᵀ y + const`` with ``y = [x; u]``), whose backward Riccati pass gives
+``F_k = −Quu⁻¹Qux``, ``e_k = −Quu⁻¹qu``, ``Σ_k = Quu⁻¹``. ``η`` is found by bracketing on the
+KL of the new controller from ``p̄`` under the new controller's own state marginals.
+
+Failures the GPS code base is known for are bounded and recorded here, never raised from deep
+inside: a ``Quu`` that is not positive definite raises ``η`` (up to ``ETA_MAX``), and the
+search stops after ``max_iterations`` with its outcome in :attr:`KLLQRResult.status`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from ..controllers import LinearGaussianController
+from ..costs import QuadraticCost
+from ..numerics import symmetrise
+
+ETA_MIN, ETA_MAX = 1e-8, 1e16
+
+
+class KLLQRResult(NamedTuple):
+    """The controller of one KL-constrained LQR solve and how the dual search ended."""
+
+    controller: LinearGaussianController
+    eta: float
+    kl: float
+    """``KL(p ‖ p̄)`` of the returned controller (0 without a previous controller)."""
+    status: str
+    """``"converged"`` (``|KL − ε| < tol·ε``), ``"inactive"`` (the bound holds at ``ETA_MIN``),
+    ``"max-iterations"``, ``"unconstrained"`` (no ``p̄``) or ``"no-pd-solution"`` (``Quu`` stayed
+    indefinite up to ``ETA_MAX``; the previous controller is returned)."""
+    iterations: int
+
+
+def _time_varying(M, K: int, ndim: int) -> np.ndarray:
+    M = np.asarray(M, dtype=float)
+    return np.broadcast_to(M, (K,) + M.shape) if M.ndim == ndim else M
+
+
+def quadratic_cost_terms(cost: QuadraticCost) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``(C, c)`` with ``Y(x, u) = ½ yᵀ C y + cᵀ y + const``, ``y = [x; u]``."""
+    nx, nu = cost.Qx.shape[0], cost.Qu.shape[0]
+    C = np.zeros((nx + nu, nx + nu))
+    C[:nx, :nx], C[nx:, nx:] = 2.0 * cost.Qx, 2.0 * cost.Qu
+    c = -2.0 * np.concatenate([cost.Qx @ cost.x_target, cost.Qu @ cost.u_target])
+    return C, c
+
+
+class _Pass(NamedTuple):
+    F: np.ndarray
+    e: np.ndarray
+    cov: np.ndarray
+
+
+def backward_pass(A, B, c, C, cvec, prev: LinearGaussianController | None, eta: float) -> _Pass | None:
+    """Return the maximum-entropy LQR controller of the augmented cost, or ``None`` if some ``Quu`` is not PD."""
+    K, nx, nu = A.shape[0], A.shape[1], B.shape[2]
+    V, v = np.zeros((nx, nx)), np.zeros(nx)
+    F, e, cov = np.zeros((K, nu, nx)), np.zeros((K, nu)), np.zeros((K, nu, nu))
+    for k in range(K - 1, -1, -1):
+        Ct, ct = C[k] / eta, cvec[k] / eta
+        if prev is not None:
+            P = np.linalg.inv(prev.cov[k])
+            Kb, kb = prev.F[k], prev.e[k]
+            Ct = Ct + np.block([[Kb.T @ P @ Kb, -Kb.T @ P], [-P @ Kb, P]])
+            ct = ct + np.concatenate([Kb.T @ P @ kb, -P @ kb])
+        Fm = np.hstack([A[k], B[k]])
+        Q = Ct + Fm.T @ V @ Fm
+        q = ct + Fm.T @ (v + V @ c[k])
+        Quu, Qux, qu = symmetrise(Q[nx:, nx:]), Q[nx:, :nx], q[nx:]
+        try:
+            L = np.linalg.cholesky(Quu)
+        except np.linalg.LinAlgError:
+            return None
+        solve = lambda M: np.linalg.solve(L.T, np.linalg.solve(L, M))  # noqa: E731
+        F[k], e[k] = -solve(Qux), -solve(qu)
+        cov[k] = symmetrise(solve(np.eye(nu)))
+        V = symmetrise(Q[:nx, :nx] + Qux.T @ F[k])
+        v = q[:nx] + Qux.T @ e[k]
+    return _Pass(F, e, cov)
+
+
+def kl_divergence(A, B, c, W, new: LinearGaussianController, prev: LinearGaussianController, m1, P1) -> float:
+    """Return ``Σ_k E_{x_k ~ p} KL(p(u|x_k) ‖ p̄(u|x_k))`` under ``new``'s state marginals (each term ≥ 0)."""
+    nu = new.nu
+    m, P = np.asarray(m1, float), np.asarray(P1, float)
+    total = 0.0
+    for k in range(new.K):
+        Pbar = np.linalg.inv(prev.cov[k])
+        dF, de = new.F[k] - prev.F[k], new.e[k] - prev.e[k]
+        dmu = dF @ m + de
+        _, logdet_bar = np.linalg.slogdet(prev.cov[k])
+        _, logdet = np.linalg.slogdet(new.cov[k])
+        kl = 0.5 * (np.trace(Pbar @ new.cov[k]) + dmu @ Pbar @ dmu + np.trace(dF.T @ Pbar @ dF @ P)
+                    - nu + logdet_bar - logdet)
+        total += max(kl, 0.0)
+        Acl = A[k] + B[k] @ new.F[k]
+        m = Acl @ m + B[k] @ new.e[k] + c[k]
+        P = symmetrise(Acl @ P @ Acl.T + B[k] @ new.cov[k] @ B[k].T + W[k])
+    return float(total)
+
+
+def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = None,
+           epsilon: float | None = None, eta0: float = 1.0, tol: float = 0.1, max_iterations: int = 50) -> KLLQRResult:
+    """Return the controller minimising the expected cost subject to ``KL(p ‖ prev) ≤ epsilon``.
+
+    Parameters
+    ----------
+    A, B, c, W : dynamics ``[K, nx, nx]``, ``[K, nx, nu]``, ``[K, nx]``, ``[K, nx, nx]`` (or time-invariant)
+    cost : a :class:`QuadraticCost` for every step (the state after the last step carries none,
+        SPEC §1), or its expansion ``(C [K, n, n], c [K, n])`` in ``y = [x; u]``, which may be
+        indefinite (as a cost fitted to samples can be, GPS)
+    m1, P1 : the initial-state moments (for the KL under the new controller's marginals)
+    prev : ``p̄``; ``None`` gives the maximum-entropy LQR (``η = 1``, no constraint)
+    epsilon : the KL bound (total over the horizon); required with ``prev``
+    eta0 : the dual variable to start the search from (GPS: the previous iteration's)
+    tol : stop when ``|KL − ε| < tol·ε``
+    max_iterations : bound on the dual search
+    """
+    A = np.asarray(A, float)
+    K = A.shape[0] if A.ndim == 3 else None
+    if K is None:
+        raise ValueError("A must be time-varying [K, nx, nx]; broadcast a time-invariant A first")
+    B, c, W = _time_varying(B, K, 2), _time_varying(c, K, 1), _time_varying(W, K, 2)
+    C, cvec = quadratic_cost_terms(cost) if isinstance(cost, QuadraticCost) else (np.asarray(cost[0], float),
+                                                                                 np.asarray(cost[1], float))
+    C, cvec = _time_varying(C, K, 2), _time_varying(cvec, K, 1)
+    if prev is None:
+        res = backward_pass(A, B, c, C, cvec, None, 1.0)
+        if res is None:
+            raise ValueError("the cost is not convex in the action (Quu not positive definite) and there is no "
+                             "previous controller to regularise it")
+        return KLLQRResult(LinearGaussianController.from_covariance(*res), 1.0, 0.0, "unconstrained", 1)
+    if epsilon is None or not (np.isfinite(epsilon) and epsilon > 0):
+        raise ValueError(f"epsilon: a positive KL bound is needed with a previous controller, got {epsilon!r}")
+    lo, hi = ETA_MIN, ETA_MAX
+    eta = float(np.clip(eta0, ETA_MIN, ETA_MAX))
+    best = None
+    for it in range(1, max_iterations + 1):
+        res = backward_pass(A, B, c, C, cvec, prev, eta)
+        delta = 1e-4
+        while res is None and eta < ETA_MAX:  # Quu indefinite: more weight on p̄ (GPS: η0 + δ, δ doubling)
+            lo = max(lo, eta)
+            eta = min(ETA_MAX, eta + delta)
+            delta *= 2.0
+            res = backward_pass(A, B, c, C, cvec, prev, eta)
+        if res is None:
+            return KLLQRResult(prev, eta, 0.0, "no-pd-solution", it)
+        new = LinearGaussianController.from_covariance(*res)
+        kl = kl_divergence(A, B, c, W, new, prev, m1, P1)
+        best = KLLQRResult(new, eta, kl, "max-iterations", it)
+        if abs(kl - epsilon) < tol * epsilon:
+            return best._replace(status="converged")
+        if kl < epsilon:
+            if eta <= ETA_MIN * (1 + 1e-12):
+                return best._replace(status="inactive")
+            hi = eta
+            eta = max(np.sqrt(lo * hi), 0.1 * hi)
+        else:
+            lo = eta
+            eta = min(np.sqrt(lo * hi), 10.0 * lo)
+    return best

@@ -1,0 +1,114 @@
+"""KL-constrained LQR (SPEC §8): the unconstrained limit, the bound, and a dual search that terminates."""
+
+import numpy as np
+import pytest
+
+from emgps_casadi.config import Task
+from emgps_casadi.controllers import LinearGaussianController
+from emgps_casadi.costs import QuadraticCost
+from emgps_casadi.envs import exact_linear_dynamics
+from emgps_casadi.trajopt import finite_horizon_lqr
+from emgps_casadi.trajopt.kl_lqr import kl_divergence, kl_lqr, quadratic_cost_terms
+
+
+def point_mass(K=30):
+    task = Task()
+    A, B, c = exact_linear_dynamics(task)
+    W = 1e-4 * np.eye(4)
+    return task, np.broadcast_to(A, (K, 4, 4)), B, c, W, task.make_cost()
+
+
+def random_system(rng, K=8, nx=3, nu=2):
+    A = np.eye(nx) + 0.2 * rng.standard_normal((K, nx, nx))
+    B = rng.standard_normal((K, nx, nu))
+    c = rng.standard_normal((K, nx))
+    W = np.stack([0.1 * np.eye(nx)] * K)
+    cost = QuadraticCost(np.diag(rng.uniform(0.5, 2.0, nx)), 0.3 * np.eye(nu), rng.standard_normal(nx), np.zeros(nu))
+    return A, B, c, W, cost
+
+
+def test_quadratic_cost_terms_reproduce_the_cost():
+    rng = np.random.default_rng(0)
+    *_, cost = random_system(rng)
+    C, cv = quadratic_cost_terms(cost)
+    ys = rng.standard_normal((5, 5))
+    vals = [0.5 * y @ C @ y + cv @ y - cost.Y(y[:3], y[3:]) for y in ys]
+    np.testing.assert_allclose(vals, vals[0], atol=1e-10)  # equal up to the constant
+
+
+@pytest.mark.parametrize("system", ["point mass", "random"])
+def test_without_the_bound_it_is_the_lqr(system):
+    """No previous controller: the gains are those of an independent Riccati recursion (tested against python-control)."""
+    if system == "point mass":
+        task, A, B, c, W, cost = point_mass()
+        m1, P1 = task.initial_moments(0)
+    else:
+        A, B, c, W, cost = random_system(np.random.default_rng(1))
+        m1, P1 = np.zeros(3), np.eye(3)
+    res = kl_lqr(A, B, c, W, cost, m1, P1)
+    ref = finite_horizon_lqr(A, B if B.ndim == 3 else np.broadcast_to(B, (A.shape[0],) + B.shape),
+                             c if c.ndim == 2 else np.broadcast_to(c, (A.shape[0],) + c.shape), cost, A.shape[0])
+    assert res.status == "unconstrained"
+    np.testing.assert_allclose(res.controller.F, ref.F, rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(res.controller.e, ref.e, rtol=1e-8, atol=1e-8)
+
+
+def test_the_kl_of_the_new_controller_meets_the_bound():
+    A, B, c, W, cost = random_system(np.random.default_rng(2))
+    K = A.shape[0]
+    prev = LinearGaussianController.constant(K, 3, 2, variance=1.0)
+    m1, P1 = np.zeros(3), 0.5 * np.eye(3)
+    for eps in (0.5, 2.0, 8.0):
+        res = kl_lqr(A, B, c, W, cost, m1, P1, prev=prev, epsilon=eps)
+        assert res.status == "converged", res.status
+        assert abs(res.kl - eps) < 0.1 * eps
+        # an independent check of the KL: Monte Carlo of log p − log p̄ under the new controller
+        rng = np.random.default_rng(3)
+        n = 40_000
+        x = m1 + rng.standard_normal((n, 3)) @ np.linalg.cholesky(P1).T
+        total = np.zeros(n)
+        new = res.controller
+        for k in range(K):
+            u = x @ new.F[k].T + new.e[k] + rng.standard_normal((n, 2)) @ new.chol[k]
+
+            def logpdf(mean, cov):
+                d = u - mean
+                return -0.5 * (np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov), d) + np.linalg.slogdet(2 * np.pi * cov)[1])
+
+            total += logpdf(x @ new.F[k].T + new.e[k], new.cov[k]) - logpdf(x @ prev.F[k].T + prev.e[k], prev.cov[k])
+            x = x @ A[k].T + u @ B[k].T + c[k] + rng.standard_normal((n, 3)) @ np.linalg.cholesky(W[k]).T
+        assert total.mean() == pytest.approx(res.kl, rel=0.05, abs=0.05)
+    # a larger bound lets the controller move further towards the LQR
+    lqr = kl_lqr(A, B, c, W, cost, m1, P1).controller
+    far = [np.abs(kl_lqr(A, B, c, W, cost, m1, P1, prev=prev, epsilon=eps).controller.e - lqr.e).max() for eps in (0.5, 8.0)]
+    assert far[1] < far[0]
+
+
+def test_a_loose_bound_is_inactive_and_kl_is_zero_for_the_same_controller():
+    A, B, c, W, cost = random_system(np.random.default_rng(4))
+    K = A.shape[0]
+    m1, P1 = np.zeros(3), np.eye(3)
+    lqr = kl_lqr(A, B, c, W, cost, m1, P1).controller
+    assert kl_divergence(A, B, c, W, lqr, lqr, m1, P1) == pytest.approx(0.0, abs=1e-9)
+    prev = LinearGaussianController.constant(K, 3, 2, variance=1.0)
+    res = kl_lqr(A, B, c, W, cost, m1, P1, prev=prev, epsilon=1e6)
+    assert res.status == "inactive" and res.kl < 1e6
+
+
+def test_the_dual_search_terminates_when_quu_is_not_positive_definite():
+    A, B, c, W, _ = random_system(np.random.default_rng(5))
+    K = A.shape[0]
+    m1, P1 = np.zeros(3), np.eye(3)
+    C = np.zeros((5, 5))
+    C[:3, :3], C[3:, 3:] = 2 * np.eye(3), -0.4 * np.eye(2)  # an expansion that rewards large actions
+    concave = (C, np.zeros(5))
+    with pytest.raises(ValueError, match="not convex in the action"):
+        kl_lqr(A, B, c, W, concave, m1, P1)
+    prev = LinearGaussianController.constant(K, 3, 2, variance=0.5)
+    res = kl_lqr(A, B, c, W, concave, m1, P1, prev=prev, epsilon=1.0)
+    assert res.status in ("converged", "max-iterations") and res.iterations <= 50
+    assert np.all(np.linalg.eigvalsh(res.controller.cov) > 0)
+    # a previous controller too broad to regularise it: the search gives up, says so, and keeps p̄
+    broad = LinearGaussianController.constant(K, 3, 2, variance=1e30)
+    res = kl_lqr(A, B, c, W, concave, m1, P1, prev=broad, epsilon=1.0)
+    assert res.status == "no-pd-solution" and res.controller is broad
