@@ -1,0 +1,95 @@
+"""PI²: reward-weighted update of a linear-Gaussian controller from samples (SPEC §8; GPS's ``traj_opt_pi2``).
+
+Only the feed-forward term and the covariance move; the gains ``F_k`` are kept. Per step ``k``,
+the rollouts' costs-to-go ``S_{i,k} = Σ_{τ≥k} Y_{i,τ}`` weight their feed-forward actions
+``f_{i,k} = u_{i,k} − F_k x_{i,k}`` by ``p_i ∝ exp(−S_{i,k}/η_k)``, where the temperature ``η_k``
+minimises the dual of the KL-constrained reward-weighted problem,
+
+    g(η) = η ε + η log (1/N) Σ_i exp(−S_{i,k}/η),     η ≥ η_min,
+
+so the weights' KL from uniform stays about ``ε`` (Chebotar et al. 2017). Then ``e_k = Σ p_i f_{i,k}``
+and ``Σ_k = Σ p_i (f_{i,k} − e_k)(·)ᵀ``; with covariance damping ``c > 0`` the new covariance is a
+scaled copy of the old, ``(tr(Σ_old⁻¹ Σ_k)/nu)^{1/c} Σ_old``, which keeps it from collapsing
+onto a few samples (GPS's known NaN when it does).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+from ..controllers import LinearGaussianController
+from ..numerics import symmetrise
+
+
+class PI2Result(NamedTuple):
+    """The updated controller and the per-step temperatures and weights' effective sample sizes."""
+
+    controller: LinearGaussianController
+    temperatures: np.ndarray
+    """[K] ``η_k``."""
+    effective_samples: np.ndarray
+    """[K] ``1 / Σ p_i²`` of each step's weights (``N`` for uniform weights)."""
+
+
+def temperature(S: np.ndarray, epsilon: float, eta_min: float = 1e-3) -> float:
+    """Return the ``η ≥ eta_min`` minimising ``ηε + η log mean exp(−S/η)`` for costs-to-go ``S`` [N]."""
+    s = np.asarray(S, float) - np.min(S)  # shifted: the dual changes by a constant, the minimiser not
+    scale = max(float(np.std(s)), 1e-12)
+
+    def dual(log_eta):
+        eta = np.exp(log_eta)
+        return eta * epsilon + eta * np.log(np.mean(np.exp(-s / eta)))
+
+    lo, hi = np.log(max(eta_min, 1e-6 * scale)), np.log(1e6 * scale)
+    if hi <= lo:
+        return float(eta_min)
+    res = minimize_scalar(dual, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
+    return float(max(eta_min, np.exp(res.x)))
+
+
+def pi2_update(controller: LinearGaussianController, states: np.ndarray, actions: np.ndarray, costs: np.ndarray,
+               epsilon: float = 1.0, covariance_damping: float = 2.0, eta_min: float = 1e-3) -> PI2Result:
+    """Return the PI² update of ``controller`` from ``N`` of its rollouts.
+
+    Parameters
+    ----------
+    controller : the controller that produced the rollouts (its gains are kept)
+    states : [N, K(+1), nx] the states the controller acted on (measured ones, for a controller on x̃)
+    actions : [N, K, nu]
+    costs : [N, K] per-step costs ``Y_k``
+    epsilon : the KL bound of each step's weights (GPS's ``kl_threshold``)
+    covariance_damping : ``c`` above; 0 takes the weighted sample covariance as it is
+    eta_min : the smallest temperature
+    """
+    X, U, Y = np.asarray(states, float), np.asarray(actions, float), np.asarray(costs, float)
+    N, K = Y.shape
+    if U.shape[:2] != (N, K) or X.shape[0] != N or X.shape[1] < K:
+        raise ValueError(f"states [N, K, nx], actions [N, K, nu] and costs [N, K] disagree: {X.shape}, {U.shape}, {Y.shape}")
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U)) and np.all(np.isfinite(Y))):
+        raise ValueError("PI²: the rollouts contain NaN or infinite values")
+    if N < 2:
+        raise ValueError(f"PI² needs at least 2 rollouts, got {N}")
+    nu = controller.nu
+    S = np.cumsum(Y[:, ::-1], axis=1)[:, ::-1]  # cost-to-go from each step
+    ffw = U - np.einsum("kux,nkx->nku", controller.F, X[:, :K])
+    e = np.empty((K, nu))
+    cov = np.empty((K, nu, nu))
+    etas, ess = np.empty(K), np.empty(K)
+    for k in range(K):
+        eta = temperature(S[:, k], epsilon, eta_min)
+        w = np.exp(-(S[:, k] - S[:, k].min()) / eta)
+        w /= w.sum()
+        e[k] = w @ ffw[:, k]
+        d = ffw[:, k] - e[k]
+        Sk = symmetrise((w[:, None] * d).T @ d)
+        old = controller.cov[k]
+        if covariance_damping > 0:
+            ratio = np.trace(np.linalg.solve(old, Sk)) / nu
+            Sk = max(ratio, 1e-12) ** (1.0 / covariance_damping) * old
+        cov[k] = Sk
+        etas[k], ess[k] = eta, 1.0 / np.sum(w**2)
+    new = LinearGaussianController.from_covariance(controller.F.copy(), e, cov)
+    return PI2Result(new, etas, ess)
