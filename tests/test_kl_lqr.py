@@ -112,3 +112,15 @@ def test_the_dual_search_terminates_when_quu_is_not_positive_definite():
     broad = LinearGaussianController.constant(K, 3, 2, variance=1e30)
     res = kl_lqr(A, B, c, W, concave, m1, P1, prev=broad, epsilon=1.0)
     assert res.status == "no-pd-solution" and res.controller is broad
+
+
+def test_step_multiplier_hand_computed():
+    from emgps_casadi.trajopt.kl_lqr import step_multiplier
+
+    assert step_multiplier(1.0, 0.5, 1.0) == pytest.approx(1.0)  # half the predicted gain: 1/(2·0.5)
+    assert step_multiplier(1.0, 0.9, 1.0) == pytest.approx(5.0)  # better than expected: capped at ×5
+    assert step_multiplier(1.0, -1.0, 1.0) == pytest.approx(0.25)  # worse: 1/(2·2)
+    assert step_multiplier(1.0, 1.0, 4.0, high=10.0) == pytest.approx(10.0)  # pred = act: ×5, capped at high
+    assert step_multiplier(1.0, -100.0, 0.5, low=0.1) == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="finite"):
+        step_multiplier(np.nan, 0.0, 1.0)

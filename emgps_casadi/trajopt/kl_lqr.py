@@ -171,3 +171,17 @@ def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = Non
             lo = eta
             eta = min(np.sqrt(lo * hi), 10.0 * lo)
     return best
+
+
+def step_multiplier(predicted: float, actual: float, multiplier: float, low: float = 0.1, high: float = 10.0) -> float:
+    """Return the next KL-step multiplier from the predicted and actual cost improvements (GPS's ``_set_new_mult``).
+
+    The improvement model is quadratic in the step: the best multiplier given the ratio is
+    ``pred / (2 (pred − act))``, clipped to ``[0.1, 5]`` per iteration and the result to
+    ``[low, high]``. A step that did better than predicted grows the bound up to fivefold; one
+    that made things worse (``act < 0``) shrinks it.
+    """
+    if not (np.isfinite(predicted) and np.isfinite(actual)):
+        raise ValueError(f"step_multiplier: predicted and actual improvements must be finite, got {predicted}, {actual}")
+    new = predicted / (2.0 * max(1e-4, predicted - actual))
+    return float(np.clip(np.clip(new, 0.1, 5.0) * multiplier, low, high))
