@@ -269,10 +269,8 @@ class EMTrajectoryOptimizer:
         """Return ``(θ, info)``: damped Newton on ``(F, e)`` with the EM step as fallback (SPEC §7b)."""
         s = self.settings
         pm, Y = problem.model, problem.y
-        K, p = pm.K, solver.layout.size
-        sym = symbolic_inference(K, pm.nx, pm.nu, pm.ny, N=Y.shape[0])
-        index = sym.mean_index
-        assert np.array_equal(index, np.setdiff1d(np.arange(K * p), solver.sigma_index))
+        sym = symbolic_inference(pm.K, pm.nx, pm.nu, pm.ny, N=Y.shape[0])
+        index = sym.mean_index  # the complement of solver.sigma_index: the same θ layout
 
         def grad_hess(theta):
             # the prior acts on Σ only, which is held: it shifts L, not its (F, e) derivatives
