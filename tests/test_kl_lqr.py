@@ -124,3 +124,32 @@ def test_step_multiplier_hand_computed():
     assert step_multiplier(1.0, -100.0, 0.5, low=0.1) == pytest.approx(0.1)
     with pytest.raises(ValueError, match="finite"):
         step_multiplier(np.nan, 0.0, 1.0)
+
+
+def test_per_step_kl_meets_each_bound_and_sums_to_the_total():
+    from emgps_casadi.trajopt.kl_lqr import kl_lqr_per_step, kl_per_step
+
+    A, B, c, W, cost = random_system(np.random.default_rng(6))
+    K = A.shape[0]
+    prev = LinearGaussianController.constant(K, 3, 2, variance=1.0)
+    m1, P1 = np.zeros(3), 0.5 * np.eye(3)
+    eps = np.linspace(0.05, 0.4, K)
+    res = kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev, eps)
+    assert res.status == "converged", (res.status, res.kl, eps)
+    assert np.all(np.abs(res.kl - eps) < 0.1 * eps)
+    # the per-step KLs add up to the horizon's KL of the same controller (an independent sum)
+    assert res.kl.sum() == pytest.approx(kl_divergence(A, B, c, W, res.controller, prev, m1, P1), rel=1e-10)
+    np.testing.assert_allclose(kl_per_step(A, B, c, W, res.controller, prev, m1, P1), res.kl)
+
+
+def test_per_step_with_loose_bounds_is_the_lqr():
+    from emgps_casadi.trajopt.kl_lqr import kl_lqr_per_step
+
+    A, B, c, W, cost = random_system(np.random.default_rng(7))
+    K = A.shape[0]
+    prev = LinearGaussianController.constant(K, 3, 2, variance=1.0)
+    res = kl_lqr_per_step(A, B, c, W, cost, np.zeros(3), np.eye(3), prev, 1e9, eta0=1e-8)
+    lqr = finite_horizon_lqr(A, B, c, cost, K)
+    assert res.status == "converged"
+    np.testing.assert_allclose(res.controller.F, lqr.F, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(res.controller.e, lqr.e, rtol=1e-5, atol=1e-5)

@@ -33,9 +33,11 @@ class KLLQRResult(NamedTuple):
     """The controller of one KL-constrained LQR solve and how the dual search ended."""
 
     controller: LinearGaussianController
-    eta: float
-    kl: float
-    """``KL(p ‖ p̄)`` of the returned controller (0 without a previous controller)."""
+    eta: float | np.ndarray
+    """The dual variable (one per step [K] from :func:`kl_lqr_per_step`)."""
+    kl: float | np.ndarray
+    """``KL(p ‖ p̄)`` of the returned controller (0 without a previous controller; per step [K]
+    from :func:`kl_lqr_per_step`)."""
     status: str
     """``"converged"`` (``|KL − ε| < tol·ε``), ``"inactive"`` (the bound holds at ``ETA_MIN``),
     ``"max-iterations"``, ``"unconstrained"`` (no ``p̄``) or ``"no-pd-solution"`` (``Quu`` stayed
@@ -185,3 +187,100 @@ def step_multiplier(predicted: float, actual: float, multiplier: float, low: flo
         raise ValueError(f"step_multiplier: predicted and actual improvements must be finite, got {predicted}, {actual}")
     new = predicted / (2.0 * max(1e-4, predicted - actual))
     return float(np.clip(np.clip(new, 0.1, 5.0) * multiplier, low, high))
+
+
+def backward_pass_per_step(A, B, c, C, cvec, prev: LinearGaussianController, eta: np.ndarray) -> _Pass | None:
+    """Return the controller of the per-step problem (one ``η_k`` per step, GPS's ``cons_per_step``), or ``None``.
+
+    The value function stays in cost units: at each step ``p(u|x) ∝ exp(−Q(x, u)/η_k) p̄(u|x)``,
+    so ``Σ_k = (Quu/η_k + P̄_k)⁻¹``, ``F_k = −Σ_k (Qux/η_k − P̄_k F̄_k)``, ``e_k = −Σ_k (qu/η_k − P̄_k ē_k)``,
+    and ``V_k`` is the expected cost-to-go of the new controller.
+    """
+    K, nx, nu = A.shape[0], A.shape[1], B.shape[2]
+    V, v = np.zeros((nx, nx)), np.zeros(nx)
+    F, e, cov = np.zeros((K, nu, nx)), np.zeros((K, nu)), np.zeros((K, nu, nu))
+    for k in range(K - 1, -1, -1):
+        Fm = np.hstack([A[k], B[k]])
+        Q = C[k] + Fm.T @ V @ Fm
+        q = cvec[k] + Fm.T @ (v + V @ c[k])
+        Quu, Qux, qu = symmetrise(Q[nx:, nx:]), Q[nx:, :nx], q[nx:]
+        P = np.linalg.inv(prev.cov[k])
+        M = symmetrise(Quu / eta[k] + P)
+        try:
+            L = np.linalg.cholesky(M)
+        except np.linalg.LinAlgError:
+            return None
+        solve = lambda X: np.linalg.solve(L.T, np.linalg.solve(L, X))  # noqa: E731
+        F[k] = -solve(Qux / eta[k] - P @ prev.F[k])
+        e[k] = -solve(qu / eta[k] - P @ prev.e[k])
+        cov[k] = symmetrise(solve(np.eye(nu)))
+        Fk, ek = F[k], e[k]
+        V = symmetrise(Q[:nx, :nx] + Qux.T @ Fk + Fk.T @ Qux + Fk.T @ Quu @ Fk)
+        v = q[:nx] + Qux.T @ ek + Fk.T @ qu + Fk.T @ Quu @ ek
+    return _Pass(F, e, cov)
+
+
+def kl_per_step(A, B, c, W, new: LinearGaussianController, prev: LinearGaussianController, m1, P1) -> np.ndarray:
+    """Return ``E_{x_k ~ p} KL(p(u|x_k) ‖ p̄(u|x_k))`` per step [K] under ``new``'s state marginals."""
+    out = np.empty(new.K)
+    for k in range(new.K):
+        # the KL of step k alone: the total over a one-step horizon that starts from x_k's marginal
+        m, P = _marginal(A, B, c, W, new, m1, P1, k)
+        one = lambda ctl: LinearGaussianController(ctl.F[k:k + 1], ctl.e[k:k + 1], ctl.chol[k:k + 1])  # noqa: E731
+        out[k] = kl_divergence(A[k:k + 1], B[k:k + 1], c[k:k + 1], W[k:k + 1], one(new), one(prev), m, P)
+    return out
+
+
+def _marginal(A, B, c, W, ctl, m1, P1, k):
+    m, P = np.asarray(m1, float), np.asarray(P1, float)
+    for j in range(k):
+        Acl = A[j] + B[j] @ ctl.F[j]
+        m = Acl @ m + B[j] @ ctl.e[j] + c[j]
+        P = symmetrise(Acl @ P @ Acl.T + B[j] @ ctl.cov[j] @ B[j].T + W[j])
+    return m, P
+
+
+def kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev: LinearGaussianController, epsilon, eta0=1.0,
+                    tol: float = 0.1, max_iterations: int = 50) -> KLLQRResult:
+    """Return the controller with ``KL_k(p ‖ prev) ≤ ε_k`` at every step (PILQR's constraint), each ``η_k`` bracketed.
+
+    ``epsilon`` is a scalar or [K]; the result's ``eta`` and ``kl`` are arrays [K]. The steps'
+    searches run side by side (a step's KL depends on the earlier steps only through its state
+    marginal); ``status`` is ``"converged"`` when every step is within ``tol·ε_k`` or inactive.
+    """
+    A = np.asarray(A, float)
+    K = A.shape[0]
+    B, c, W = _time_varying(B, K, 2), _time_varying(c, K, 1), _time_varying(W, K, 2)
+    C, cvec = quadratic_cost_terms(cost) if isinstance(cost, QuadraticCost) else (np.asarray(cost[0], float),
+                                                                                 np.asarray(cost[1], float))
+    C, cvec = _time_varying(C, K, 2), _time_varying(cvec, K, 1)
+    eps = np.broadcast_to(np.asarray(epsilon, float), (K,)).copy()
+    if not np.all(np.isfinite(eps) & (eps > 0)):
+        raise ValueError(f"epsilon: per-step KL bounds must be positive, got {epsilon!r}")
+    eta = np.broadcast_to(np.clip(np.asarray(eta0, float), ETA_MIN, ETA_MAX), (K,)).copy()
+    lo, hi = np.full(K, ETA_MIN), np.full(K, ETA_MAX)
+    result = None
+    for it in range(1, max_iterations + 1):
+        res = backward_pass_per_step(A, B, c, C, cvec, prev, eta)
+        delta = 1e-4
+        while res is None and np.all(eta < ETA_MAX):
+            lo = np.maximum(lo, eta)
+            eta = np.minimum(ETA_MAX, eta + delta)
+            delta *= 2.0
+            res = backward_pass_per_step(A, B, c, C, cvec, prev, eta)
+        if res is None:
+            return KLLQRResult(prev, eta, np.zeros(K), "no-pd-solution", it)
+        new = LinearGaussianController.from_covariance(*res)
+        kl = kl_per_step(A, B, c, W, new, prev, m1, P1)
+        result = KLLQRResult(new, eta.copy(), kl, "max-iterations", it)
+        inactive = (kl < eps) & (eta <= ETA_MIN * (1 + 1e-12))
+        done = (np.abs(kl - eps) < tol * eps) | inactive
+        if np.all(done):
+            return result._replace(status="converged")
+        small = (kl < eps) & ~done
+        big = (kl >= eps) & ~done
+        hi[small] = eta[small]
+        eta[small] = np.maximum(np.sqrt(lo[small] * hi[small]), 0.1 * hi[small])
+        lo[big] = eta[big]
+        eta[big] = np.minimum(np.sqrt(lo[big] * hi[big]), 10.0 * lo[big])
+    return result
