@@ -50,6 +50,19 @@ def temperature(S: np.ndarray, epsilon: float, eta_min: float = 1e-3) -> float:
     return float(max(eta_min, np.exp(res.x)))
 
 
+def reward_weighted(ffw: np.ndarray, S: np.ndarray, eta: float, old_cov: np.ndarray, covariance_damping: float):
+    """Return ``(e, Σ, weights)``: feed-forward actions ``ffw`` [N, nu] weighted by ``exp(−S/η)``, with damping."""
+    w = np.exp(-(S - S.min()) / eta)
+    w /= w.sum()
+    e = w @ ffw
+    d = ffw - e
+    cov = symmetrise((w[:, None] * d).T @ d)
+    if covariance_damping > 0:
+        ratio = np.trace(np.linalg.solve(old_cov, cov)) / old_cov.shape[0]
+        cov = max(ratio, 1e-12) ** (1.0 / covariance_damping) * old_cov
+    return e, cov, w
+
+
 def pi2_update(controller: LinearGaussianController, states: np.ndarray, actions: np.ndarray, costs: np.ndarray,
                epsilon: float = 1.0, covariance_damping: float = 2.0, eta_min: float = 1e-3) -> PI2Result:
     """Return the PI² update of ``controller`` from ``N`` of its rollouts.
@@ -80,16 +93,7 @@ def pi2_update(controller: LinearGaussianController, states: np.ndarray, actions
     etas, ess = np.empty(K), np.empty(K)
     for k in range(K):
         eta = temperature(S[:, k], epsilon, eta_min)
-        w = np.exp(-(S[:, k] - S[:, k].min()) / eta)
-        w /= w.sum()
-        e[k] = w @ ffw[:, k]
-        d = ffw[:, k] - e[k]
-        Sk = symmetrise((w[:, None] * d).T @ d)
-        old = controller.cov[k]
-        if covariance_damping > 0:
-            ratio = np.trace(np.linalg.solve(old, Sk)) / nu
-            Sk = max(ratio, 1e-12) ** (1.0 / covariance_damping) * old
-        cov[k] = Sk
+        e[k], cov[k], w = reward_weighted(ffw[:, k], S[:, k], eta, controller.cov[k], covariance_damping)
         etas[k], ess[k] = eta, 1.0 / np.sum(w**2)
     new = LinearGaussianController.from_covariance(controller.F.copy(), e, cov)
     return PI2Result(new, etas, ess)

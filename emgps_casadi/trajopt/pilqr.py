@@ -1,0 +1,99 @@
+"""PILQR: per-step KL-constrained LQR on the fitted model, then PI² on the residual cost (SPEC §8).
+
+Chebotar et al. (2017), GPS's ``traj_opt_pilqr``. The LQR step optimises what the fitted
+linear-Gaussian model and the quadratic cost model predict; PI² corrects for what they miss:
+
+1. per-step KL-LQR (:func:`~.kl_lqr.kl_lqr_per_step`) against the controller ``p̄`` that sampled
+   gives ``F_k``, ``e_k^LQR``, ``Σ_k^LQR``;
+2. each rollout's action noise ``η_{i,k} = U_kᵀ⁻¹(u_{i,k} − F̄_k x_{i,k} − ē_k)`` is replayed through
+   ``p̄`` and the model's mean dynamics; the residual cost is the rollout's true cost minus that
+   replay's cost model, ``R_{i,k} = Y_{i,k} − Ŷ_{i,k}``;
+3. the PI² temperature of each step comes from the dual on the *total* costs-to-go, and PI²
+   weights the re-synthesised feed-forward actions ``e_k^LQR + (Σ_k^LQR)^{½ᵀ} η_{i,k}`` by the
+   *residual* costs-to-go at that temperature;
+4. the result keeps the LQR's gains and takes the feed-forward and covariance from PI².
+
+If the model and the cost model are exact, the residual is the same for every rollout, the
+weights are uniform and PILQR returns the KL-LQR step (up to the sample mean of the noise).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from ..controllers import LinearGaussianController
+from ..costs import QuadraticCost
+from .kl_lqr import KLLQRResult, _time_varying, kl_lqr_per_step
+from .pi2 import reward_weighted, temperature
+
+
+class PILQRResult(NamedTuple):
+    """The PILQR controller, its LQR step and the residual it corrected for."""
+
+    controller: LinearGaussianController
+    lqr: KLLQRResult
+    residual: np.ndarray
+    """[N, K] residual costs ``Y − Ŷ`` of the rollouts."""
+    temperatures: np.ndarray
+    """[K] the PI² temperatures (from the total costs-to-go)."""
+
+
+def replayed_costs(A, B, c, prev: LinearGaussianController, states, actions, cost: QuadraticCost, m1=None) -> np.ndarray:
+    """Return ``Ŷ`` [N, K]: each rollout's action noise replayed through ``prev`` and the model's mean dynamics.
+
+    The replay starts from the rollout's own first state (or ``m1``); the process noise is not
+    replayed, so ``Y − Ŷ`` measures what the model does not explain.
+    """
+    X, U = np.asarray(states, float), np.asarray(actions, float)
+    N, K = U.shape[:2]
+    noise = np.empty_like(U)
+    for k in range(K):
+        mean = X[:, k] @ prev.F[k].T + prev.e[k]
+        noise[:, k] = np.linalg.solve(prev.chol[k].T, (U[:, k] - mean).T).T  # u = mean + ηᵀ U_k
+    x = X[:, 0].copy() if m1 is None else np.broadcast_to(np.asarray(m1, float), X[:, 0].shape).copy()
+    out = np.empty((N, K))
+    for k in range(K):
+        u = x @ prev.F[k].T + prev.e[k] + noise[:, k] @ prev.chol[k]
+        out[:, k] = cost.Y(x, u)
+        x = x @ A[k].T + u @ B[k].T + c[k]
+    return out
+
+
+def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController, states, actions, costs,
+                 epsilon, m1, P1, covariance_damping: float = 2.0, eta_min: float = 1e-3) -> PILQRResult:
+    """Return the PILQR update of ``prev`` from its rollouts (see the module docstring).
+
+    Parameters
+    ----------
+    A, B, c, W : the fitted dynamics (time-varying or time-invariant)
+    cost : the quadratic cost model of every step
+    prev : the controller that produced the rollouts
+    states, actions, costs : [N, K+1, nx], [N, K, nu], [N, K] (the states the controller acted on)
+    epsilon : per-step KL bound(s) of the LQR step and of PI²'s weights
+    m1, P1 : initial-state moments for the LQR step's marginals
+    """
+    A = np.asarray(A, float)
+    K = A.shape[0]
+    B, c, W = _time_varying(B, K, 2), _time_varying(c, K, 1), _time_varying(W, K, 2)
+    X, U, Y = np.asarray(states, float), np.asarray(actions, float), np.asarray(costs, float)
+    if Y.shape[1] != K or U.shape[:2] != Y.shape or X.shape[0] != Y.shape[0]:
+        raise ValueError(f"states, actions and costs disagree with K = {K}: {X.shape}, {U.shape}, {Y.shape}")
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U)) and np.all(np.isfinite(Y))):
+        raise ValueError("PILQR: the rollouts contain NaN or infinite values")
+    eps = np.broadcast_to(np.asarray(epsilon, float), (K,))
+    lqr = kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev, eps)
+    q = lqr.controller
+    R = Y - replayed_costs(A, B, c, prev, X, U, cost)
+    S_total = np.cumsum(Y[:, ::-1], axis=1)[:, ::-1]
+    S_res = np.cumsum(R[:, ::-1], axis=1)[:, ::-1]
+    nu = prev.nu
+    e, cov, etas = np.empty((K, nu)), np.empty((K, nu, nu)), np.empty(K)
+    for k in range(K):
+        noise = np.linalg.solve(prev.chol[k].T, (U[:, k] - X[:, k] @ prev.F[k].T - prev.e[k]).T).T
+        ffw = q.e[k] + noise @ q.chol[k]  # the rollouts' noise, re-synthesised around the LQR step
+        etas[k] = temperature(S_total[:, k], eps[k], eta_min)
+        e[k], cov[k], _ = reward_weighted(ffw, S_res[:, k], etas[k], q.cov[k], covariance_damping)
+    new = LinearGaussianController.from_covariance(q.F.copy(), e, cov)
+    return PILQRResult(new, lqr, R, etas)
