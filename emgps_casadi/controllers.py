@@ -27,7 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .config import Task
-from .numerics import symmetrise
+from .numerics import floor_eigenvalues
 
 
 class ControllerThetaLayout(NamedTuple):
@@ -266,6 +266,5 @@ def with_exploration(controller: LinearGaussianController, variance: float) -> L
     """
     if not (np.isfinite(variance) and variance > 0):
         raise ValueError(f"variance must be a positive number, got {variance!r}")
-    w, V = np.linalg.eigh(symmetrise(controller.cov))
-    cov = (V * np.maximum(w, float(variance))[..., None, :]) @ np.swapaxes(V, -1, -2)
-    return LinearGaussianController.from_covariance(controller.F, controller.e, symmetrise(cov))
+    return LinearGaussianController.from_covariance(controller.F, controller.e,
+                                                    floor_eigenvalues(controller.cov, float(variance)))

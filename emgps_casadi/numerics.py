@@ -31,3 +31,21 @@ def sample_gaussian(mean, cov, rng: np.random.Generator, size: int | None = None
     w, V = np.linalg.eigh(symmetrise(np.asarray(cov, dtype=float)))
     shape = w.shape if size is None else (size,) + w.shape
     return mean + (rng.standard_normal(shape) * np.sqrt(np.clip(w, 0.0, None))) @ V.T
+
+
+def floor_eigenvalues(M: np.ndarray, floor: float) -> np.ndarray:
+    """Return the symmetric part of ``M`` with its eigenvalues raised to at least ``floor``.
+
+    Parameters
+    ----------
+    M : array [..., n, n]
+    floor : float
+
+    Returns
+    -------
+    array [..., n, n], symmetric positive definite when ``floor > 0``
+    """
+    M = symmetrise(np.asarray(M, dtype=float))
+    w, V = np.linalg.eigh(M)
+    out = (V * np.maximum(w, floor)[..., None, :]) @ np.swapaxes(V, -1, -2)
+    return symmetrise(out)

@@ -104,9 +104,11 @@ def reference_success(task, conditions, n: int) -> dict:
 
 
 def tables(exact: dict, runs: dict, iterations: dict) -> str:
-    lines = ["## EM on the exact model (no refit), condition [0, 5]", "",
-             f"Optimum: expected cost {exact['oracle']['expected_cost']:.2f}, late gain "
-             f"{exact['oracle']['late_gain']:.3f}, success {exact['oracle']['success']:.0%}.", ""]
+    lines = []
+    if exact:
+        lines += ["## EM on the exact model (no refit), condition [0, 5]", "",
+                  f"Optimum: expected cost {exact['oracle']['expected_cost']:.2f}, late gain "
+                  f"{exact['oracle']['late_gain']:.3f}, success {exact['oracle']['success']:.0%}.", ""]
     for key, rows in exact.items():
         if key == "oracle":
             continue
@@ -162,8 +164,7 @@ def main(argv=None) -> int:
     ref_success = reference_success(task, conditions or list(range(len(task.conditions))), n_success)
     write_json(out / "results.json", {"exact_model": exact, "true_system": runs, "iterations": iterations,
                                       "reference_success": ref_success})
-    (out / "em_optimum.md").write_text(tables(exact, runs, iterations) if exact else tables({"oracle": {
-        "expected_cost": float("nan"), "late_gain": float("nan"), "success": float("nan")}}, runs, iterations))
+    (out / "em_optimum.md").write_text(tables(exact, runs, iterations))
     fig = plot_em_against_references({f"{k} start": v for k, v in runs.items()},
                                      title=f"{task.name}: EM (newton step) on the true system",
                                      reference_success=ref_success)

@@ -9,7 +9,6 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from emgps_casadi.config import Task
 from emgps_casadi.dynamics.exact import exact_model
 from emgps_casadi.em import EMSettings, EMTrajectoryOptimizer
 from emgps_casadi.em.steps import levenberg_marquardt
@@ -17,7 +16,7 @@ from emgps_casadi.envs import PointMass, drift_controller
 from emgps_casadi.inference import symbolic_inference
 from emgps_casadi.metrics import success
 from emgps_casadi.rollouts import sample_rollouts
-from emgps_casadi.trajopt.reference import exact_model_optimum, expected_cost, noise_blind_lqr
+from emgps_casadi.trajopt.reference import expected_cost, noise_blind_lqr
 from random_problems import rand_model
 from test_em import K, NU, NX, NY, random_controller, small_cost
 
@@ -73,16 +72,6 @@ def test_levenberg_marquardt_on_a_quadratic_is_one_newton_step():
     res = levenberg_marquardt(np.zeros(6), np.arange(6), lambda x: (f(x), H @ (x - x_star), H), f, 1e-10, 3)
     np.testing.assert_allclose(res.theta, x_star, atol=1e-8)
     assert res.steps[0]["accepted"] and res.steps[0]["rho"] == pytest.approx(1.0, abs=1e-6)
-
-
-@pytest.fixture(scope="module")
-def task():
-    return Task()
-
-
-@pytest.fixture(scope="module")
-def oracle(task):
-    return exact_model_optimum(task, 0)
 
 
 def _check_against_oracle(task, oracle, ctl, cost_tol, success_min, n=600):

@@ -62,16 +62,6 @@ def test_success_test_validation():
         success(_trajectories([[5.0, 20.0]], [[0.0, 0.0]], K=1))
 
 
-@pytest.fixture(scope="module")
-def task():
-    return Task()
-
-
-@pytest.fixture(scope="module")
-def oracle(task):
-    return exact_model_optimum(task, 0)
-
-
 def test_oracle_matches_spec_figures_and_its_monte_carlo_cost(task, oracle):
     # SPEC §10: 256.5 from [0, 5], gains falling from 4.9 to 0.6, last gain 0 (u_K costs only Qu)
     assert oracle.expected_cost == pytest.approx(256.5, abs=0.1)

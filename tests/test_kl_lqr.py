@@ -137,7 +137,7 @@ def test_per_step_kl_meets_each_bound_and_sums_to_the_total():
     res = kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev, eps)
     assert res.status == "converged", (res.status, res.kl, eps)
     assert np.all(np.abs(res.kl - eps) < 0.1 * eps)
-    # the per-step KLs add up to the horizon's KL of the same controller (an independent sum)
+    # the per-step KLs are the terms of the horizon's KL (checked against Monte Carlo above)
     assert res.kl.sum() == pytest.approx(kl_divergence(A, B, c, W, res.controller, prev, m1, P1), rel=1e-10)
     np.testing.assert_allclose(kl_per_step(A, B, c, W, res.controller, prev, m1, P1), res.kl)
 

@@ -31,14 +31,13 @@ import numpy as np
 
 from ..costs import check_cost_channel
 from ..inference.lgssm import TVLGModel
-from ..numerics import symmetrise
+from ..numerics import floor_eigenvalues, symmetrise
 from ..rollouts import Trajectories
 from .identification import identify
 from .latent import IdentifiedModel, LatentStates, initial_sample_moments, merge_events, smooth_states
 from .posterior import (
     condition_gaussian,
     empirical_moments,
-    floor_eigenvalues,
     joint_from_conditional,
     niw_posterior,
 )

@@ -38,7 +38,7 @@ from .likelihood import (
     theta_lower_bounds,
     unpack_theta,
 )
-from .posterior import floor_eigenvalues
+from ..numerics import floor_eigenvalues
 
 log = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..inference.kalman import kalman_smoother
 from ..inference.lgssm import LGSSM
-from .posterior import floor_eigenvalues
+from ..numerics import floor_eigenvalues
 
 
 class IdentifiedModel(NamedTuple):

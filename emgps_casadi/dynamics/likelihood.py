@@ -29,8 +29,7 @@ import casadi as ca
 import numpy as np
 
 from ..inference import pack_sequences
-from ..numerics import LOG_2PI, symmetrise
-from .posterior import floor_eigenvalues
+from ..numerics import LOG_2PI, floor_eigenvalues, symmetrise
 
 
 class IdentificationLayout(NamedTuple):

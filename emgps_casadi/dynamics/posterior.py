@@ -11,24 +11,6 @@ from scipy import linalg as sla
 from ..numerics import symmetrise
 
 
-def floor_eigenvalues(M: np.ndarray, floor: float) -> np.ndarray:
-    """Return the symmetric part of ``M`` with its eigenvalues raised to at least ``floor``.
-
-    Parameters
-    ----------
-    M : array [..., n, n]
-    floor : float
-
-    Returns
-    -------
-    array [..., n, n], symmetric positive definite when ``floor > 0``
-    """
-    M = symmetrise(np.asarray(M, dtype=float))
-    w, V = np.linalg.eigh(M)
-    out = (V * np.maximum(w, floor)[..., None, :]) @ np.swapaxes(V, -1, -2)
-    return symmetrise(out)
-
-
 def empirical_moments(samples: np.ndarray, extra_cov: np.ndarray | None = None):
     """Return the empirical mean and *biased* covariance of samples, per step.
 

@@ -217,7 +217,7 @@ class EMTrajectoryOptimizer:
             theta_m, stats["objective"] = theta_i.copy(), aux0
         newton_info = None
         if newton_rule:
-            theta_m, newton_info = self._newton(problem, solver, params, theta_i, theta_m, L, m1, P1, state, events)
+            theta_m, newton_info = self._newton(problem, solver, theta_i, theta_m, L, m1, P1, state, events)
         t_m = time.perf_counter() - t0
 
         # -- covariance update (SPEC §7) -----------------------------------------------------------
@@ -227,10 +227,8 @@ class EMTrajectoryOptimizer:
         if newton_rule:
             # Σ_k ← max(floor, sigma_shrink·U_k): the expected cost falls as Σ does, so every
             # unbiased update sends Σ to the floor; the bound keeps exploration for the next fit
-            chol = executed.chol * s.sigma_shrink
-            idx = np.arange(nu)
-            chol[:, idx, idx] = np.maximum(chol[:, idx, idx], s.chol_floor)
-            theta_new = LinearGaussianController.from_theta(theta_m, K, nx, nu).with_params(chol=chol).to_theta()
+            shrunk = self._floored(executed.with_params(chol=executed.chol * s.sigma_shrink))
+            theta_new = LinearGaussianController.from_theta(theta_m, K, nx, nu).with_params(chol=shrunk.chol).to_theta()
         elif s.covariance_update == "information":
             theta_new, accepted, step, eig = self._information_step(problem, solver, params, theta_i, theta_m, L0, L,
                                                                     m1, P1, events)
@@ -265,7 +263,7 @@ class EMTrajectoryOptimizer:
         )
         return new, record
 
-    def _newton(self, problem, solver, params, theta_i, theta_em, L, m1, P1, state, events):
+    def _newton(self, problem, solver, theta_i, theta_em, L, m1, P1, state, events):
         """Return ``(θ, info)``: damped Newton on ``(F, e)`` with the EM step as fallback (SPEC §7b)."""
         s = self.settings
         pm, Y = problem.model, problem.y

@@ -237,6 +237,14 @@ class SymbolicInference:
 
         return self._function("loglik_grad", build)
 
+    def _loglik_hessian_columns(self, index: np.ndarray):
+        """Return ``(L, ∇L, ∇²L[:, index])`` as graphs: forward-over-reverse in the ``index`` directions only."""
+        s, L = self._loglik_graph()
+        g = ca.gradient(L, s["theta"])
+        E = np.zeros((self.n_theta, index.size))
+        E[index, np.arange(index.size)] = 1.0
+        return L, g, ca.jtimes(g, s["theta"], ca.DM(E))
+
     @cached_property
     def loglik_hess_cov(self) -> ca.Function:
         """Function ``(theta, model, Y, m1, P1) -> H_cov``, the Hessian columns of the covariance parameters.
@@ -247,11 +255,7 @@ class SymbolicInference:
         """
 
         def build():
-            s, L = self._loglik_graph()
-            g = ca.gradient(L, s["theta"])
-            E = np.zeros((self.n_theta, self.sigma_index.size))
-            E[self.sigma_index, np.arange(self.sigma_index.size)] = 1.0
-            H = ca.jtimes(g, s["theta"], ca.DM(E))
+            _, _, H = self._loglik_hessian_columns(self.sigma_index)
             return ca.Function("loglik_hess_cov", *self._loglik_io([H], ["H_cov"]))
 
         return self._function("loglik_hess_cov", build)
@@ -271,13 +275,8 @@ class SymbolicInference:
         """
 
         def build():
-            s, L = self._loglik_graph()
-            g = ca.gradient(L, s["theta"])
-            idx = self.mean_index
-            E = np.zeros((self.n_theta, idx.size))
-            E[idx, np.arange(idx.size)] = 1.0
-            H = ca.jtimes(g, s["theta"], ca.DM(E))[idx.tolist(), :]
-            H = 0.5 * (H + H.T)
+            L, g, H = self._loglik_hessian_columns(self.mean_index)
+            H = symmetrise(H[self.mean_index.tolist(), :])
             return ca.Function("loglik_hess_mean", *self._loglik_io([L, g, H], ["L", "grad", "H_mean"]))
 
         return self._function("loglik_hess_mean", build)

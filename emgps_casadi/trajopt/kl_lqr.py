@@ -93,11 +93,11 @@ def backward_pass(A, B, c, C, cvec, prev: LinearGaussianController | None, eta: 
     return _Pass(F, e, cov)
 
 
-def kl_divergence(A, B, c, W, new: LinearGaussianController, prev: LinearGaussianController, m1, P1) -> float:
-    """Return ``Σ_k E_{x_k ~ p} KL(p(u|x_k) ‖ p̄(u|x_k))`` under ``new``'s state marginals (each term ≥ 0)."""
+def kl_per_step(A, B, c, W, new: LinearGaussianController, prev: LinearGaussianController, m1, P1) -> np.ndarray:
+    """Return ``E_{x_k ~ p} KL(p(u|x_k) ‖ p̄(u|x_k))`` per step [K] under ``new``'s state marginals (each ≥ 0)."""
     nu = new.nu
     m, P = np.asarray(m1, float), np.asarray(P1, float)
-    total = 0.0
+    out = np.empty(new.K)
     for k in range(new.K):
         Pbar = np.linalg.inv(prev.cov[k])
         dF, de = new.F[k] - prev.F[k], new.e[k] - prev.e[k]
@@ -106,11 +106,28 @@ def kl_divergence(A, B, c, W, new: LinearGaussianController, prev: LinearGaussia
         _, logdet = np.linalg.slogdet(new.cov[k])
         kl = 0.5 * (np.trace(Pbar @ new.cov[k]) + dmu @ Pbar @ dmu + np.trace(dF.T @ Pbar @ dF @ P)
                     - nu + logdet_bar - logdet)
-        total += max(kl, 0.0)
+        out[k] = max(kl, 0.0)
         Acl = A[k] + B[k] @ new.F[k]
         m = Acl @ m + B[k] @ new.e[k] + c[k]
         P = symmetrise(Acl @ P @ Acl.T + B[k] @ new.cov[k] @ B[k].T + W[k])
-    return float(total)
+    return out
+
+
+def kl_divergence(A, B, c, W, new: LinearGaussianController, prev: LinearGaussianController, m1, P1) -> float:
+    """Return ``Σ_k E_{x_k ~ p} KL(p(u|x_k) ‖ p̄(u|x_k))`` under ``new``'s state marginals."""
+    return float(np.sum(kl_per_step(A, B, c, W, new, prev, m1, P1)))
+
+
+def _problem(A, B, c, W, cost):
+    """Return ``(A, B, c, W, C, c_cost)`` time-major, the cost as its expansion in ``y = [x; u]``."""
+    A = np.asarray(A, float)
+    if A.ndim != 3:
+        raise ValueError("A must be time-varying [K, nx, nx]; broadcast a time-invariant A first")
+    K = A.shape[0]
+    B, c, W = _time_varying(B, K, 2), _time_varying(c, K, 1), _time_varying(W, K, 2)
+    C, cvec = quadratic_cost_terms(cost) if isinstance(cost, QuadraticCost) else (np.asarray(cost[0], float),
+                                                                                 np.asarray(cost[1], float))
+    return A, B, c, W, _time_varying(C, K, 2), _time_varying(cvec, K, 1)
 
 
 def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = None,
@@ -130,14 +147,7 @@ def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = Non
     tol : stop when ``|KL − ε| < tol·ε``
     max_iterations : bound on the dual search
     """
-    A = np.asarray(A, float)
-    K = A.shape[0] if A.ndim == 3 else None
-    if K is None:
-        raise ValueError("A must be time-varying [K, nx, nx]; broadcast a time-invariant A first")
-    B, c, W = _time_varying(B, K, 2), _time_varying(c, K, 1), _time_varying(W, K, 2)
-    C, cvec = quadratic_cost_terms(cost) if isinstance(cost, QuadraticCost) else (np.asarray(cost[0], float),
-                                                                                 np.asarray(cost[1], float))
-    C, cvec = _time_varying(C, K, 2), _time_varying(cvec, K, 1)
+    A, B, c, W, C, cvec = _problem(A, B, c, W, cost)
     if prev is None:
         res = backward_pass(A, B, c, C, cvec, None, 1.0)
         if res is None:
@@ -220,26 +230,6 @@ def backward_pass_per_step(A, B, c, C, cvec, prev: LinearGaussianController, eta
     return _Pass(F, e, cov)
 
 
-def kl_per_step(A, B, c, W, new: LinearGaussianController, prev: LinearGaussianController, m1, P1) -> np.ndarray:
-    """Return ``E_{x_k ~ p} KL(p(u|x_k) ‖ p̄(u|x_k))`` per step [K] under ``new``'s state marginals."""
-    out = np.empty(new.K)
-    for k in range(new.K):
-        # the KL of step k alone: the total over a one-step horizon that starts from x_k's marginal
-        m, P = _marginal(A, B, c, W, new, m1, P1, k)
-        one = lambda ctl: LinearGaussianController(ctl.F[k:k + 1], ctl.e[k:k + 1], ctl.chol[k:k + 1])  # noqa: E731
-        out[k] = kl_divergence(A[k:k + 1], B[k:k + 1], c[k:k + 1], W[k:k + 1], one(new), one(prev), m, P)
-    return out
-
-
-def _marginal(A, B, c, W, ctl, m1, P1, k):
-    m, P = np.asarray(m1, float), np.asarray(P1, float)
-    for j in range(k):
-        Acl = A[j] + B[j] @ ctl.F[j]
-        m = Acl @ m + B[j] @ ctl.e[j] + c[j]
-        P = symmetrise(Acl @ P @ Acl.T + B[j] @ ctl.cov[j] @ B[j].T + W[j])
-    return m, P
-
-
 def kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev: LinearGaussianController, epsilon, eta0=1.0,
                     tol: float = 0.1, max_iterations: int = 50) -> KLLQRResult:
     """Return the controller with ``KL_k(p ‖ prev) ≤ ε_k`` at every step (PILQR's constraint), each ``η_k`` bracketed.
@@ -248,12 +238,8 @@ def kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev: LinearGaussianController, ep
     searches run side by side (a step's KL depends on the earlier steps only through its state
     marginal); ``status`` is ``"converged"`` when every step is within ``tol·ε_k`` or inactive.
     """
-    A = np.asarray(A, float)
+    A, B, c, W, C, cvec = _problem(A, B, c, W, cost)
     K = A.shape[0]
-    B, c, W = _time_varying(B, K, 2), _time_varying(c, K, 1), _time_varying(W, K, 2)
-    C, cvec = quadratic_cost_terms(cost) if isinstance(cost, QuadraticCost) else (np.asarray(cost[0], float),
-                                                                                 np.asarray(cost[1], float))
-    C, cvec = _time_varying(C, K, 2), _time_varying(cvec, K, 1)
     eps = np.broadcast_to(np.asarray(epsilon, float), (K,)).copy()
     if not np.all(np.isfinite(eps) & (eps > 0)):
         raise ValueError(f"epsilon: per-step KL bounds must be positive, got {epsilon!r}")

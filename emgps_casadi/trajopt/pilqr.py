@@ -40,18 +40,24 @@ class PILQRResult(NamedTuple):
     """[K] the PI² temperatures (from the total costs-to-go)."""
 
 
+def action_noise(prev: LinearGaussianController, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Return the standard-normal noise ``η`` [N, K, nu] with ``u_{i,k} = F̄_k x_{i,k} + ē_k + η_{i,k}ᵀ U_k``."""
+    X, U = np.asarray(states, float), np.asarray(actions, float)
+    noise = np.empty_like(U)
+    for k in range(U.shape[1]):
+        noise[:, k] = np.linalg.solve(prev.chol[k].T, (U[:, k] - X[:, k] @ prev.F[k].T - prev.e[k]).T).T
+    return noise
+
+
 def replayed_costs(A, B, c, prev: LinearGaussianController, states, actions, cost: QuadraticCost, m1=None) -> np.ndarray:
     """Return ``Ŷ`` [N, K]: each rollout's action noise replayed through ``prev`` and the model's mean dynamics.
 
     The replay starts from the rollout's own first state (or ``m1``); the process noise is not
     replayed, so ``Y − Ŷ`` measures what the model does not explain.
     """
-    X, U = np.asarray(states, float), np.asarray(actions, float)
-    N, K = U.shape[:2]
-    noise = np.empty_like(U)
-    for k in range(K):
-        mean = X[:, k] @ prev.F[k].T + prev.e[k]
-        noise[:, k] = np.linalg.solve(prev.chol[k].T, (U[:, k] - mean).T).T  # u = mean + ηᵀ U_k
+    X = np.asarray(states, float)
+    noise = action_noise(prev, X, actions)
+    N, K = noise.shape[:2]
     x = X[:, 0].copy() if m1 is None else np.broadcast_to(np.asarray(m1, float), X[:, 0].shape).copy()
     out = np.empty((N, K))
     for k in range(K):
@@ -90,9 +96,9 @@ def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController
     S_res = np.cumsum(R[:, ::-1], axis=1)[:, ::-1]
     nu = prev.nu
     e, cov, etas = np.empty((K, nu)), np.empty((K, nu, nu)), np.empty(K)
+    noise = action_noise(prev, X, U)
     for k in range(K):
-        noise = np.linalg.solve(prev.chol[k].T, (U[:, k] - X[:, k] @ prev.F[k].T - prev.e[k]).T).T
-        ffw = q.e[k] + noise @ q.chol[k]  # the rollouts' noise, re-synthesised around the LQR step
+        ffw = q.e[k] + noise[:, k] @ q.chol[k]  # the rollouts' noise, re-synthesised around the LQR step
         etas[k] = temperature(S_total[:, k], eps[k], eta_min)
         e[k], cov[k], _ = reward_weighted(ffw, S_res[:, k], etas[k], q.cov[k], covariance_damping)
     new = LinearGaussianController.from_covariance(q.F.copy(), e, cov)

@@ -149,13 +149,24 @@ def exact_model_optimum(task: Task, condition: int = 0, action_variance: float =
     ``action_variance`` is the executed exploration ``Σ_k`` (default ``chol_floor²`` of EM, so
     learned controllers are compared at the same noise); ``start`` is IPOPT's initial guess
     (default: the noise-blind LQR). The problem is non-convex in ``F``; from the LQR start IPOPT
-    converges in about 35 iterations on the default task.
+    converges in about 35 iterations on the default task. Solves from the default start are
+    cached per ``(task, condition, action_variance)``: every loop and study asks for the same ones.
     """
+    if start is None:
+        return _optimum_from_lqr(task, int(condition), float(action_variance))
+    return _solve_optimum(task, condition, action_variance, start)
+
+
+@lru_cache(maxsize=64)
+def _optimum_from_lqr(task: Task, condition: int, action_variance: float) -> ReferenceController:
+    return _solve_optimum(task, condition, action_variance, noise_blind_lqr(task, condition, action_variance).controller)
+
+
+def _solve_optimum(task: Task, condition: int, action_variance: float, start: LinearGaussianController):
     nx, nu = len(task.cost.x_target), len(task.cost.u_target)
     K = task.horizon
     chol = _action_chol(K, nu, action_variance)
     nlp = _oracle_nlp(K, nx, nu)
-    start = noise_blind_lqr(task, condition, action_variance).controller if start is None else start
     p = _parameters(task, condition, np.einsum("kji,kjl->kil", chol, chol), measurement_variances(task, nx))
     t0 = time.perf_counter()
     sol = nlp.solver(x0=nlp.pack(start), p=p)
