@@ -1,4 +1,4 @@
-"""The ``emgps`` command line: ``emgps rollout`` and ``emgps em``."""
+"""The ``emgps`` command line: ``emgps rollout``, ``emgps em`` and ``emgps run``."""
 
 from __future__ import annotations
 
@@ -97,6 +97,39 @@ def cmd_em(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    from .config import load_task
+    from .envs import PointMass
+    from .evaluation.learning_curves import plot_gps_history
+    from .gps import GPSSettings, run_gps
+
+    task = load_task(args.task)
+    if args.iterations is not None and args.iterations < 1:
+        raise ValueError(f"--iterations: must be at least 1, got {args.iterations}")
+    chosen = {k: v for k, v in dict(
+        identification=args.identification, rollouts_per_condition=args.rollouts,
+        evaluation_rollouts=args.eval_rollouts, initialisation=args.init, initial_variance=args.variance,
+    ).items() if v is not None}
+    settings = GPSSettings(algorithm=args.algorithm, seed=args.seed, **chosen)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out: {out} exists and is not a folder")
+    conditions = None if args.condition is None else [args.condition]
+    res = run_gps(PointMass(task), settings, iterations=args.iterations, conditions=conditions, out_dir=out,
+                  progress=not args.quiet)
+    fig = plot_gps_history(res.records, title=f"{task.name}: {settings.algorithm} ({settings.identification} fit)")
+    fig.savefig(out / "learning_curve.png", dpi=110)
+    last_it = max(r.iteration for r in res.records)
+    for r in (r for r in res.records if r.iteration == last_it):
+        ref = f" (exact-model optimum {r.reference['oracle']:.1f}, noise-blind LQR {r.reference['lqr']:.1f})" \
+            if r.reference else ""
+        print(f"condition {r.condition} after {last_it} iterations: local controller {r.controller['true_cost']:.1f}, "
+              f"global policy {r.policy['true_cost']:.1f}{ref}; policy success {r.policy['success_rate']:.0%}, "
+              f"final distance {r.policy['final_distance']:.2f}")
+    print(f"results in {out}/ (history.json, controllers.npz, policy.pt, learning_curve.png)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="emgps", description="EM-based Guided Policy Search on the noisy point mass (emgps-casadi)."
@@ -162,6 +195,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/em", help="output folder (default results/em)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_em)
+
+    from .gps.settings import ALGORITHMS, IDENTIFICATIONS, INITIALISATIONS
+
+    p = sub.add_parser(
+        "run",
+        help="run a GPS baseline (GPS:PI, GPS:iLQG, GPS:MD) on a task",
+        description="Run a guided policy search baseline on the true, noisily measured system: every "
+        "iteration samples rollouts, fits the dynamics (GPS-style on the measured states, or noise-aware), "
+        "updates the local controllers (C-step) and trains the neural-network policy (S-step), and measures "
+        "both on fresh rollouts. Writes DIR/history.json, DIR/controllers.npz (what EM starts from), "
+        "DIR/policy.pt and DIR/learning_curve.png; an interrupted run resumes.",
+    )
+    p.add_argument("task", help="task file, e.g. models/pointmass.toml")
+    p.add_argument("--algorithm", choices=ALGORITHMS, required=True,
+                   help="gps-pi: PI²-GPS; gps-ilqg: PILQR-GPS; gps-md: mirror-descent GPS")
+    p.add_argument("--iterations", type=int, default=None, help="iterations (default: the task file's)")
+    p.add_argument("--identification", choices=IDENTIFICATIONS, default=None,
+                   help="dynamics fit: gps (regression on the measured states, default) or noise-aware")
+    p.add_argument("--rollouts", type=int, default=None, help="rollouts per condition and iteration (default: 20, gps-pi 30)")
+    p.add_argument("--eval-rollouts", type=int, default=None, help="fresh rollouts per evaluation (default 50)")
+    p.add_argument("--init", choices=INITIALISATIONS, default=None, help="initial local controller (default: zero for gps-ilqg and gps-md, drift for gps-pi)")
+    p.add_argument("--variance", type=float, default=None, help="initial controller covariance (default: 5 for gps-ilqg and gps-md, 1 for gps-pi)")
+    p.add_argument("--condition", type=int, default=None, help="only this condition (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--out", default="results/gps", help="output folder (default results/gps)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_run)
     return parser
 
 

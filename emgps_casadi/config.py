@@ -104,6 +104,9 @@ class Task:
     name: str = "pointmass"
     horizon: int = 30
     """K, the number of control steps."""
+    iterations: int = 10
+    """Iterations of the learning loops (the GPS baselines, EM-GPS) unless a caller says otherwise
+    (GPS point-mass examples: 10; the paper's EM: I = 9)."""
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     cost: CostConfig = field(default_factory=CostConfig)
@@ -298,11 +301,15 @@ def task_from_dict(data: dict) -> Task:
     horizon = data.get("horizon", Task.horizon)
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
         raise ConfigError(f"horizon: expected a positive integer, got {horizon!r}")
+    iterations = data.get("iterations", Task.iterations)
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+        raise ConfigError(f"iterations: expected a positive integer, got {iterations!r}")
     default = Task()
     conditions = data.get("conditions")
     return Task(
         name=name,
         horizon=horizon,
+        iterations=iterations,
         physics=_physics(data.get("physics", {})),
         noise=_noise(data.get("noise", {})),
         cost=_cost(data.get("cost", {}), Task.nx, Task.nu),

@@ -22,11 +22,12 @@ live here too, next to the class they build.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
 from .config import Task
+from .files import save_npz
 from .numerics import floor_eigenvalues
 
 
@@ -268,3 +269,18 @@ def with_exploration(controller: LinearGaussianController, variance: float) -> L
         raise ValueError(f"variance must be a positive number, got {variance!r}")
     return LinearGaussianController.from_covariance(controller.F, controller.e,
                                                     floor_eigenvalues(controller.cov, float(variance)))
+
+
+def save_controllers(path, controllers: Sequence[LinearGaussianController]) -> None:
+    """Write one controller per condition to ``path`` (npz, atomically): ``F{c}``, ``e{c}``, ``chol{c}``."""
+    arrays = {}
+    for c, ctl in enumerate(controllers):
+        arrays[f"F{c}"], arrays[f"e{c}"], arrays[f"chol{c}"] = ctl.F, ctl.e, ctl.chol
+    save_npz(path, **arrays)
+
+
+def load_controllers(path) -> list[LinearGaussianController]:
+    """Load the controllers written by :func:`save_controllers`."""
+    with np.load(path) as data:
+        n = sum(1 for k in data.files if k.startswith("F"))
+        return [LinearGaussianController(F=data[f"F{c}"], e=data[f"e{c}"], chol=data[f"chol{c}"]) for c in range(n)]

@@ -54,7 +54,24 @@ def test_em_runs_and_resumes(tmp_path, capsys):
     assert [r["iteration"] for r in hist["records"]] == [0, 1, 2]
 
 
-@pytest.mark.parametrize("args", [["--help"], ["rollout", "--help"], ["em", "--help"]])
+def test_run_a_gps_baseline_writes_its_artifacts_and_refuses_bad_input(tmp_path, capsys):
+    out = tmp_path / "md"
+    args = ["run", str(ROOT / "models/pointmass.toml"), "--algorithm", "gps-md", "--iterations", "1",
+            "--rollouts", "4", "--eval-rollouts", "4", "--condition", "0", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    hist = json.loads((out / "history.json").read_text())
+    assert hist["algorithm"] == "gps-md" and [r["iteration"] for r in hist["records"]] == [0, 1]
+    for name in ("controllers.npz", "policy.pt", "policy.json", "learning_curve.png"):
+        assert (out / name).exists(), name
+    assert "global policy" in capsys.readouterr().out
+    assert main(args[:4] + ["--iterations", "0"] + args[6:]) == 2
+    assert "--iterations: must be at least 1" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert main(args[:-3] + ["--out", str(tmp_path / "file"), "--quiet"]) == 2
+    assert "--out" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args", [["--help"], ["rollout", "--help"], ["em", "--help"], ["run", "--help"]])
 def test_help(args):
     res = subprocess.run([sys.executable, "-m", "emgps_casadi.cli", *args], capture_output=True, text=True)
     assert res.returncode == 0 and "usage: emgps" in res.stdout

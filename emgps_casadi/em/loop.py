@@ -20,9 +20,9 @@ from typing import Sequence
 
 import numpy as np
 
-from ..controllers import LinearGaussianController, with_exploration
+from ..controllers import LinearGaussianController, load_controllers, save_controllers, with_exploration
 from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values
-from ..files import save_npz, write_json
+from ..files import write_json
 from ..metrics import SuccessTest, summarize
 from ..rollouts import Trajectories, sample_rollouts
 from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
@@ -70,20 +70,6 @@ def reference_costs(task, conditions) -> dict[int, dict] | None:
         return None
     return {c: {"oracle": exact_model_optimum(task, c).expected_cost, "lqr": noise_blind_lqr(task, c).expected_cost}
             for c in conditions}
-
-
-def _save_controllers(path: Path, controllers: Sequence[LinearGaussianController]) -> None:
-    arrays = {}
-    for c, ctl in enumerate(controllers):
-        arrays[f"F{c}"], arrays[f"e{c}"], arrays[f"chol{c}"] = ctl.F, ctl.e, ctl.chol
-    save_npz(path, **arrays)
-
-
-def load_controllers(path) -> list[LinearGaussianController]:
-    """Load the controllers written by :func:`run_em_loop` (``controllers.npz``)."""
-    with np.load(path) as data:
-        n = sum(1 for k in data.files if k.startswith("F"))
-        return [LinearGaussianController(F=data[f"F{c}"], e=data[f"e{c}"], chol=data[f"chol{c}"]) for c in range(n)]
 
 
 def run_em_loop(
@@ -147,7 +133,7 @@ def run_em_loop(
                 for i in range(max(0, start - dyn.buffer_length), start):
                     fitters[j].fit(Trajectories.load(out / f"rollouts_it{i:02d}_c{c}.npz"))
     if out is not None and start == 0:
-        _save_controllers(out / "controllers_it00.npz", controllers)
+        save_controllers(out / "controllers_it00.npz", controllers)
     root = np.random.SeedSequence(s.seed)
     seeds = root.generate_state(4 * (iterations + 1) * len(conditions)).reshape(iterations + 1, len(conditions), 4)
 
@@ -199,8 +185,8 @@ def run_em_loop(
             if out is not None:
                 traj.save(out / f"rollouts_it{i:02d}_c{c}.npz")
         if out is not None:
-            _save_controllers(out / f"controllers_it{i + 1:02d}.npz", controllers)
-            _save_controllers(out / "controllers.npz", controllers)
+            save_controllers(out / f"controllers_it{i + 1:02d}.npz", controllers)
+            save_controllers(out / "controllers.npz", controllers)
             write_json(out / "history.json", {"completed_iterations": i + 1, "records": [r.__dict__ for r in records]})
     if not any(r.iteration == iterations for r in records):
         final_records(iterations)

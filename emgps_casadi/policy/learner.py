@@ -133,6 +133,18 @@ class PolicyLearner:
             )
         return X, M, P, k, c, w
 
+    def warm_start(self, policy: GaussianMLPPolicy) -> "PolicyLearner":
+        """Continue from a trained ``policy`` (e.g. one loaded to resume a run): the next fit starts from it.
+
+        Its input standardisation stays as saved; pairs accumulated before are not restored.
+        """
+        if policy.horizon != self.horizon:
+            raise ValueError(f"policy has horizon {policy.horizon}, the learner {self.horizon}")
+        self.policy_ = policy
+        self._generator = torch.Generator().manual_seed(self.settings.seed + 1)
+        self.history_ = []
+        return self
+
     # -- fitting ---------------------------------------------------------------------------------
     def fit(
         self,

@@ -8,7 +8,8 @@ linear-Gaussian model and the quadratic cost model predict; PI² corrects for wh
 2. each rollout's action noise ``η_{i,k} = U_kᵀ⁻¹(u_{i,k} − F̄_k x_{i,k} − ē_k)`` is replayed through
    ``p̄`` and the model's mean dynamics; the residual cost is the rollout's true cost minus that
    replay's cost model, ``R_{i,k} = Y_{i,k} − Ŷ_{i,k}``;
-3. the PI² temperature of each step comes from the dual on the *total* costs-to-go, and PI²
+3. the PI² temperature of each step comes from the dual on the *total* costs-to-go (with PI²'s
+   own KL bound), and PI²
    weights the re-synthesised feed-forward actions ``e_k^LQR + (Σ_k^LQR)^{½ᵀ} η_{i,k}`` by the
    *residual* costs-to-go at that temperature;
 4. the result keeps the LQR's gains and takes the feed-forward and covariance from PI².
@@ -68,7 +69,9 @@ def replayed_costs(A, B, c, prev: LinearGaussianController, states, actions, cos
 
 
 def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController, states, actions, costs,
-                 epsilon, m1, P1, covariance_damping: float = 2.0, eta_min: float = 1e-3) -> PILQRResult:
+                 epsilon, m1, P1, covariance_damping: float = 2.0, eta_min: float = 1e-3,
+                 kl_reference: LinearGaussianController | None = None, eta0=1.0,
+                 pi2_epsilon: float = 1.0) -> PILQRResult:
     """Return the PILQR update of ``prev`` from its rollouts (see the module docstring).
 
     Parameters
@@ -77,8 +80,14 @@ def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController
     cost : the quadratic cost model of every step
     prev : the controller that produced the rollouts
     states, actions, costs : [N, K+1, nx], [N, K, nu], [N, K] (the states the controller acted on)
-    epsilon : per-step KL bound(s) of the LQR step and of PI²'s weights
+    epsilon : per-step KL bound(s) of the LQR step
     m1, P1 : initial-state moments for the LQR step's marginals
+    kl_reference : the controller the LQR step's KL is measured against (default ``prev``; the
+        global policy's linearisation in PILQR-GPS, GPS's ``algorithm_mdgps_pilqr``)
+    eta0 : the per-step dual variables to start the LQR step's search from (the previous ones)
+    pi2_epsilon : the KL bound of PI²'s weights, which sets its temperatures (GPS's PI² ``kl_threshold``,
+        1 by default). It is not the LQR step's bound: that one grows with the step multiplier, and
+        once it reaches ``log N`` the weights may sit on one rollout and the covariance collapses.
     """
     A = np.asarray(A, float)
     K = A.shape[0]
@@ -89,7 +98,7 @@ def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController
     if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U)) and np.all(np.isfinite(Y))):
         raise ValueError("PILQR: the rollouts contain NaN or infinite values")
     eps = np.broadcast_to(np.asarray(epsilon, float), (K,))
-    lqr = kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev, eps)
+    lqr = kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev if kl_reference is None else kl_reference, eps, eta0=eta0)
     q = lqr.controller
     R = Y - replayed_costs(A, B, c, prev, X, U, cost)
     S_total = np.cumsum(Y[:, ::-1], axis=1)[:, ::-1]
@@ -99,7 +108,7 @@ def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController
     noise = action_noise(prev, X, U)
     for k in range(K):
         ffw = q.e[k] + noise[:, k] @ q.chol[k]  # the rollouts' noise, re-synthesised around the LQR step
-        etas[k] = temperature(S_total[:, k], eps[k], eta_min)
+        etas[k] = temperature(S_total[:, k], pi2_epsilon, eta_min)
         e[k], cov[k], _ = reward_weighted(ffw, S_res[:, k], etas[k], q.cov[k], covariance_damping)
     new = LinearGaussianController.from_covariance(q.F.copy(), e, cov)
     return PILQRResult(new, lqr, R, etas)

@@ -1,0 +1,257 @@
+"""The GPS loop shared by the three baselines: sample → fit dynamics → C-step → S-step (SPEC §8–9).
+
+Each iteration, for every condition: ``S`` rollouts of the local controller (GPS:PI: of the
+global policy from iteration 1 on), a dynamics fit (the model-based two), the policy's
+linearisation on the samples' states (the two that constrain against it), and the algorithm's
+C-step; then one S-step trains the global policy on the new local controllers' actions at all
+the samples (GPS; at iteration 0 the policy first imitates the initial controllers). After
+every iteration the local controllers and the global policy are evaluated on fresh rollouts
+of the true system (SPEC §10): true cost-to-go, the paper's success test, the distance at the
+tested state, beside the exact-model optimum and the noise-blind LQR.
+
+Every agent here acts on the measured states (SPEC §1). With ``out_dir`` each iteration is
+checkpointed atomically (``history.json``, ``controllers.npz``, ``policy.pt``, ``state.npz``, the
+rollouts), and an interrupted run resumes after its last completed iteration; a folder that
+holds a run with other settings is refused, naming the first setting that differs.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from ..config import Task, to_dict
+from ..controllers import LinearGaussianController, drift_controller, save_controllers
+from ..dynamics import DynamicsFitter, DynamicsSettings
+from ..em.loop import evaluate_controller, reference_costs
+from ..files import write_json
+from ..policy import GaussianMLPPolicy, PolicyLearner, targets_from_controllers
+from ..policy.targets import PolicyTargets
+from ..rollouts import Trajectories, sample_rollouts
+from . import mdgps, pigps, pilqr_gps
+from .linearize import linearize_policy
+from .settings import GPSSettings
+from .state import load_states, save_states
+
+ALGORITHM_MODULES = {"gps-pi": pigps, "gps-ilqg": pilqr_gps, "gps-md": mdgps}
+
+
+@dataclass
+class GPSRecord:
+    """One condition after one iteration of a GPS baseline (iteration 0: before any update)."""
+
+    iteration: int
+    condition: int
+    controller: dict
+    """The local controller's true cost-to-go (mean, s.e.), success rate and distance on fresh rollouts."""
+    policy: dict | None
+    """The same for the global policy (``None`` at iteration 0, before it is trained)."""
+    trace_sum: float
+    """``Σ_k tr Σ_k`` of the local controller."""
+    cstep: dict = field(default_factory=dict)
+    """What the C-step did: the KL bound and the KL reached, ``η``, the step multiplier(s), its status."""
+    events: list = field(default_factory=list)
+    """Every numerical event of the iteration (a KL-LQR search that ended without converging, …), one line each."""
+    fit_report: dict | None = None
+    reference: dict | None = None
+    """Expected costs of the exact-model optimum and the noise-blind LQR from this condition."""
+    seconds: dict = field(default_factory=dict)
+
+
+class GPSResult(NamedTuple):
+    """What :func:`run_gps` returns."""
+
+    controllers: list[LinearGaussianController]
+    """The final local controllers, one per condition (what EM starts from)."""
+    policy: GaussianMLPPolicy
+    records: list[GPSRecord]
+    policy_fits: list[dict]
+    """One entry per S-step: pairs, epochs, objective, seconds."""
+
+
+def dynamics_settings_for(task: Task, settings: GPSSettings) -> DynamicsSettings:
+    """Return the dynamics fit of the baseline: GPS's regression on the measured states, or the noise-aware one."""
+    dyn = DynamicsSettings.for_task(task)
+    return dyn.replace(method="naive") if settings.identification == "gps" else dyn
+
+
+def initial_controller(task: Task, settings: GPSSettings) -> LinearGaussianController:
+    """Return the initial local controller of the settings' ``initialisation`` and ``initial_variance``."""
+    ctl = drift_controller(task, float(settings.resolved("initial_variance")))
+    return ctl if settings.resolved("initialisation") == "drift" else ctl.with_params(e=np.zeros_like(ctl.e))
+
+
+def _check_resume(saved: dict, config: dict) -> None:
+    for key, value in config.items():
+        if saved.get(key) != value:
+            if isinstance(value, dict) and isinstance(saved.get(key), dict):
+                differing = sorted(k for k in set(value) | set(saved[key]) if value.get(k) != saved[key].get(k))
+                key = f"{key}.{differing[0]}"
+            raise ValueError(f"the output folder holds a run with a different {key}; resume with the same "
+                             "settings or choose another output folder")
+
+
+def _policy_targets(samples: dict[int, Trajectories], controllers: dict[int, LinearGaussianController]) -> PolicyTargets:
+    return PolicyTargets.concatenate([targets_from_controllers(samples[c], {c: controllers[c]}) for c in samples])
+
+
+def run_gps(
+    env,
+    settings: GPSSettings | None = None,
+    iterations: int | None = None,
+    conditions: Sequence[int] | None = None,
+    controller0=None,
+    dynamics_settings: DynamicsSettings | None = None,
+    out_dir=None,
+    progress: bool = False,
+) -> GPSResult:
+    """Run a GPS baseline on ``env`` (see the module docstring).
+
+    Parameters
+    ----------
+    env : PointMass (the true, noisily measured system), or a Task to build one of
+    settings : GPSSettings (its ``algorithm`` picks GPS:PI, GPS:iLQG or GPS:MD)
+    iterations : number of iterations (default: the task's ``iterations``)
+    conditions : condition indices (default: all of the task's)
+    controller0 : initial local controller(s) (default: :func:`initial_controller`)
+    dynamics_settings : overrides the fit of :func:`dynamics_settings_for`
+    out_dir : checkpoint folder (resumable)
+    progress : show a progress bar
+    """
+    from ..envs import PointMass
+
+    s = GPSSettings() if settings is None else settings
+    if isinstance(env, Task):
+        env = PointMass(env)
+    task = env.unwrapped.task
+    K = task.horizon
+    iterations = task.iterations if iterations is None else int(iterations)
+    if iterations < 1:
+        raise ValueError(f"iterations: must be at least 1, got {iterations}")
+    conditions = list(range(len(task.conditions))) if conditions is None else [int(c) for c in conditions]
+    if not conditions or any(not 0 <= c < len(task.conditions) for c in conditions):
+        raise ValueError(f"conditions: {conditions} is not a non-empty subset of the task's {len(task.conditions)}")
+    algo = ALGORITHM_MODULES[s.algorithm]
+    dyn = dynamics_settings_for(task, s) if dynamics_settings is None else dynamics_settings
+    if controller0 is None:
+        controller0 = initial_controller(task, s)
+    ctl0 = [controller0] * len(conditions) if isinstance(controller0, LinearGaussianController) else list(controller0)
+    if len(ctl0) != len(conditions):
+        raise ValueError(f"controller0: {len(ctl0)} controllers for {len(conditions)} conditions")
+    states = [algo.initial_state(c, K) for c in ctl0]
+    learner = PolicyLearner(K, s.policy)
+    fitters = [DynamicsFitter(dyn) for _ in conditions] if algo.MODEL_BASED else None
+    cost = env.unwrapped.cost
+    records: list[GPSRecord] = []
+    policy_fits: list[dict] = []
+    config = {"algorithm": s.algorithm, "settings": s.to_dict(), "dynamics": dyn.to_dict() if algo.MODEL_BASED else None,
+              "task": to_dict(task), "conditions": conditions}
+
+    out = None if out_dir is None else Path(out_dir)
+    start = 0
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        if (out / "history.json").exists():
+            saved = json.loads((out / "history.json").read_text())
+            _check_resume(saved, config)
+            start = saved["completed_iterations"]
+            if start > iterations:
+                raise ValueError(f"the output folder already holds {start} iterations, more than the {iterations} "
+                                 "asked for; ask for at least as many or choose another output folder")
+            records = [GPSRecord(**r) for r in saved["records"]]
+            policy_fits = saved["policy_fits"]
+            states = load_states(out / "state.npz")
+            if start > 0:
+                learner.warm_start(GaussianMLPPolicy.load(out / "policy.pt"))
+            for j, c in enumerate(conditions if fitters else []):
+                for i in range(max(0, start - dyn.buffer_length), start):
+                    fitters[j].fit(Trajectories.load(out / f"rollouts_it{i:02d}_c{c}.npz"))
+
+    root = np.random.SeedSequence(s.seed)
+    seeds = root.generate_state(4 * (iterations + 1) * len(conditions)).reshape(iterations + 1, len(conditions), 4)
+    refs = reference_costs(task, conditions) or {}
+
+    def evaluate(i, infos=None, events=None, reports=None, seconds=None):
+        for j, c in enumerate(conditions):
+            t0 = time.perf_counter()
+            ctl = states[j].controller
+            ev_c = evaluate_controller(env, ctl, c, s.evaluation_rollouts, int(seeds[i, j, 2]))
+            ev_p = (None if not hasattr(learner, "policy_")
+                    else evaluate_controller(env, learner.policy_, c, s.evaluation_rollouts, int(seeds[i, j, 3])))
+            sec = dict(seconds[j]) if seconds else {}
+            sec["evaluation"] = time.perf_counter() - t0
+            records.append(GPSRecord(i, c, ev_c, ev_p, float(np.sum(ctl.chol**2)),
+                                     cstep=infos[j] if infos else {}, events=events[j] if events else [],
+                                     fit_report=reports[j] if reports else None, reference=refs.get(c), seconds=sec))
+
+    def checkpoint(i):
+        if out is None:
+            return
+        save_controllers(out / "controllers.npz", [st.controller for st in states])
+        save_controllers(out / f"controllers_it{i:02d}.npz", [st.controller for st in states])
+        save_states(out / "state.npz", states)
+        if hasattr(learner, "policy_"):
+            learner.policy_.save(out / "policy.pt")
+        write_json(out / "history.json", {**config, "iterations": iterations, "completed_iterations": i,
+                                          "records": [r.__dict__ for r in records], "policy_fits": policy_fits})
+
+    if start == 0 and not records:
+        evaluate(0)
+        checkpoint(0)
+
+    steps = range(start, iterations)
+    if progress:
+        from tqdm.auto import tqdm
+
+        steps = tqdm(steps, desc=s.algorithm, initial=start, total=iterations)
+    for i in steps:
+        samples, models, reports, seconds = {}, {}, [None] * len(conditions), [{} for _ in conditions]
+        for j, c in enumerate(conditions):
+            # GPS:PI samples the global policy once it exists (GPS's sample_on_policy)
+            sampler = learner.policy_ if algo.ON_POLICY and hasattr(learner, "policy_") else states[j].controller
+            t0 = time.perf_counter()
+            samples[c] = sample_rollouts(env, sampler, [c], int(s.resolved("rollouts_per_condition")),
+                                         seed=int(seeds[i, j, 0]))
+            seconds[j]["sampling"] = time.perf_counter() - t0
+            if fitters:
+                t0 = time.perf_counter()
+                fitted = fitters[j].fit(samples[c])
+                models[c], reports[j] = fitted.model_, getattr(fitted, "report_", None)
+                seconds[j]["fit"] = time.perf_counter() - t0
+            if out is not None:
+                samples[c].save(out / f"rollouts_it{i:02d}_c{c}.npz")
+        if not hasattr(learner, "policy_"):
+            # iteration 0: the policy first imitates the initial controllers (GPS)
+            t0 = time.perf_counter()
+            learner.fit(*_policy_targets(samples, {c: st.controller for c, st in zip(conditions, states)}))
+            policy_fits.append({"iteration": i, "stage": "imitation", **learner.history_[-1]._asdict()})
+            for sec in seconds:
+                sec["imitation"] = (time.perf_counter() - t0) / len(conditions)
+        infos, events = [], []
+        for j, c in enumerate(conditions):
+            t0 = time.perf_counter()
+            lin = None
+            if algo.NEEDS_LINEARIZATION:
+                policy = learner.policy_
+                lin = linearize_policy(policy.mean, samples[c].observations[:, :K], policy.cov, s.linearization_ridge)
+            states[j], info = algo.c_step(states[j], samples[c], s, model=models.get(c), linearization=lin,
+                                          cost=cost, iteration=i)
+            ev = []
+            if info.get("status") not in (None, "converged", "inactive", "pi2"):
+                ev.append(f"kl-lqr: the η search ended with status {info['status']!r}")
+            infos.append(info)
+            events.append(ev)
+            seconds[j]["cstep"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        learner.fit(*_policy_targets(samples, {c: st.controller for c, st in zip(conditions, states)}))
+        policy_fits.append({"iteration": i, "stage": "s-step", **learner.history_[-1]._asdict()})
+        for sec in seconds:
+            sec["sstep"] = (time.perf_counter() - t0) / len(conditions)
+        evaluate(i + 1, infos, events, reports, seconds)
+        checkpoint(i + 1)
+    return GPSResult([st.controller for st in states], learner.policy_, records, policy_fits)

@@ -1,0 +1,125 @@
+"""The GPS baselines' loop (SPEC §8): step rules, checkpoints, resume, and learning on the point mass."""
+
+import json
+
+import numpy as np
+import pytest
+
+from emgps_casadi.config import Task
+from emgps_casadi.controllers import LinearGaussianController, load_controllers
+from emgps_casadi.dynamics.exact import exact_model
+from emgps_casadi.gps import ConditionState, GPSSettings, load_states, run_gps, save_states
+from emgps_casadi.gps.step_rules import laplace_step_multiplier, residual_step_multipliers
+from emgps_casadi.trajopt import finite_horizon_lqr
+from emgps_casadi.envs import exact_linear_dynamics
+
+
+def small_task(noise=0.3, horizon=12):
+    return Task(horizon=horizon).replace(noise__variance=noise)
+
+
+def test_residual_rule_hand_computed():
+    # cost-to-go of |Y| from each step: [21, 11, 1]; of |R|: [1, 1, 0.5] -> ratios 0.048, 0.091, 0.5
+    Y = np.array([[10.0, 10.0, 1.0]])
+    R = np.array([[0.0, -0.5, 0.5]])
+    mult = residual_step_multipliers(R, Y, np.ones(3), low=np.full(3, 0.1), high=np.full(3, 1.5))
+    np.testing.assert_allclose(mult, [1.5, 1.0, 0.5])  # doubled (clipped at 1.5), kept, halved
+    low = residual_step_multipliers(R, Y, np.full(3, 0.15), low=np.full(3, 0.1), high=np.full(3, 9.0))
+    np.testing.assert_allclose(low, [0.3, 0.15, 0.1])  # halved to 0.075, clipped at 0.1
+
+
+def test_laplace_rule_grows_the_step_when_the_policy_delivers_what_was_promised():
+    task = small_task(noise=0.0)
+    model = exact_model(task, 0)
+    A, B, c = exact_linear_dynamics(task)
+    cost = task.make_cost()
+    lqr = finite_horizon_lqr(A, B, c, cost, task.horizon, variance=0.1)
+    weak = lqr.with_params(e=lqr.e + 1.0)
+    previous = {"model": model, "linearization": weak, "controller": lqr}
+    # the new policy linearisation is the promised controller: actual = predicted, multiplier x5 (clipped to high)
+    mult, predicted, actual = laplace_step_multiplier(cost, previous, lqr, model, 1.0, 0.01, 3.0)
+    assert predicted > 0 and actual == pytest.approx(predicted)
+    assert mult == 3.0
+    # the policy did not move at all: no actual gain, the multiplier halves
+    mult, predicted, actual = laplace_step_multiplier(cost, previous, weak, model, 1.0, 0.01, 3.0)
+    assert actual == pytest.approx(0.0, abs=1e-9) and mult == pytest.approx(0.5)
+
+
+def test_states_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    K, nx, nu = 4, 4, 2
+
+    def ctl():
+        return LinearGaussianController(rng.standard_normal((K, nu, nx)), rng.standard_normal((K, nu)),
+                                        np.broadcast_to(np.eye(nu), (K, nu, nu)).copy())
+
+    model = exact_model(small_task(horizon=K), 0)
+    states = [ConditionState(ctl(), np.ones(K), np.full(K, 2.0)),
+              ConditionState(ctl(), np.array(3.0), np.array(0.5), {"model": model, "linearization": ctl(),
+                                                                    "controller": ctl()})]
+    save_states(tmp_path / "s.npz", states)
+    back = load_states(tmp_path / "s.npz")
+    assert back[0].previous is None
+    np.testing.assert_array_equal(back[1].previous["model"].Ad, model.Ad)
+    np.testing.assert_array_equal(back[1].previous["linearization"].F, states[1].previous["linearization"].F)
+    for a, b in zip(states, back):
+        np.testing.assert_array_equal(a.controller.e, b.controller.e)
+        np.testing.assert_array_equal(a.step_mult, b.step_mult)
+
+
+FAST = dict(rollouts_per_condition=4, evaluation_rollouts=4)
+
+
+@pytest.mark.parametrize("algorithm", ["gps-pi", "gps-ilqg", "gps-md"])
+def test_each_algorithm_runs_checkpoints_and_resumes_to_the_same_result(tmp_path, algorithm):
+    task = small_task()
+    settings = GPSSettings(algorithm=algorithm, **FAST)
+    whole = run_gps(task, settings, iterations=2, conditions=[0], out_dir=tmp_path / "whole")
+    run_gps(task, settings, iterations=1, conditions=[0], out_dir=tmp_path / "split")
+    split = run_gps(task, settings, iterations=2, conditions=[0], out_dir=tmp_path / "split")
+    np.testing.assert_allclose(split.controllers[0].e, whole.controllers[0].e, rtol=1e-6, atol=1e-8)
+    hist = json.loads((tmp_path / "split" / "history.json").read_text())
+    assert hist["completed_iterations"] == 2 and hist["algorithm"] == algorithm
+    assert [r["iteration"] for r in hist["records"]] == [0, 1, 2]
+    assert hist["records"][0]["policy"] is None and hist["records"][2]["policy"]["true_cost"] > 0
+    np.testing.assert_array_equal(load_controllers(tmp_path / "split" / "controllers.npz")[0].e,
+                                  split.controllers[0].e)
+    assert (tmp_path / "split" / "policy.pt").exists()
+
+
+def test_a_folder_with_other_settings_is_refused(tmp_path):
+    task = small_task()
+    run_gps(task, GPSSettings(algorithm="gps-md", **FAST), iterations=1, conditions=[0], out_dir=tmp_path)
+    with pytest.raises(ValueError, match="settings.kl_step"):
+        run_gps(task, GPSSettings(algorithm="gps-md", kl_step=0.5, **FAST), iterations=2, conditions=[0],
+                out_dir=tmp_path)
+    with pytest.raises(ValueError, match="more than the 0|at least 1"):
+        run_gps(task, GPSSettings(algorithm="gps-md", **FAST), iterations=0, conditions=[0], out_dir=tmp_path)
+
+
+def test_settings_reject_unknown_options():
+    with pytest.raises(ValueError, match="algorithm: unknown option 'gps-badmm'"):
+        GPSSettings(algorithm="gps-badmm")
+    with pytest.raises(ValueError, match="kl_stepp: unknown GPS setting"):
+        GPSSettings().replace(kl_stepp=1.0)
+    s = GPSSettings(algorithm="gps-ilqg", kl_step=0.7)
+    assert GPSSettings.from_dict(json.loads(json.dumps(s.to_dict()))) == s
+
+
+def test_md_gps_learns_the_noise_free_point_mass():
+    # the implementation check behind the noisy study: with exact measurements the GPS-style fit
+    # is unbiased, and the global policy must come close to the LQR optimum from the zero start
+    task = Task().replace(noise__variance=0.0)
+    A, B, c = exact_linear_dynamics(task)
+    lqr = finite_horizon_lqr(A, B, c, task.make_cost(), task.horizon, variance=1e-4)
+    settings = GPSSettings(algorithm="gps-md", initialisation="zero", initial_variance=5.0, kl_step=1.0,
+                           rollouts_per_condition=10, evaluation_rollouts=20)
+    res = run_gps(task, settings, iterations=5, conditions=[0])
+    first, last = res.records[0], res.records[-1]
+    from emgps_casadi.em import evaluate_controller
+    from emgps_casadi.envs import PointMass
+
+    optimum = evaluate_controller(PointMass(task), lqr, 0, 20, 0)["true_cost"]
+    assert first.controller["true_cost"] > 10 * optimum
+    assert last.policy["true_cost"] < 2.0 * optimum, (last.policy, optimum)
+    assert last.policy["final_distance"] < 1.0
