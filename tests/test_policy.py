@@ -425,3 +425,120 @@ def test_fit_rejects_changed_dimensions_and_bad_weights():
         learner.fit(X, M, P, k, sample_weight=-np.ones(10))
     with pytest.raises(ValueError, match="condition_index"):
         learner.fit(X, M, P, k, condition_index=np.zeros(3, dtype=int))
+
+
+# -- the optional step input k/K (SPEC §9) ---------------------------------------------------------
+def falling_gain_targets(K=30, n=20, seed=0):
+    """Pairs μ_k = -g_k x̃ with gains falling 4.9 → 1.5 (step 10) → 0.6, x̃ ~ N(0, I) at every step."""
+    gains = np.interp(np.arange(K), [0, 10, K - 1], [4.9, 1.5, 0.6])
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(K * n, 2))
+    k = np.repeat(np.arange(K), n)
+    return X, -gains[k, None] * X, np.tile(np.eye(2), (K * n, 1, 1)), k
+
+
+def test_step_input_fits_step_dependent_gains_that_a_plain_policy_cannot():
+    K = 30
+    X, M, P, k = falling_gain_targets(K)
+    plain = PolicyLearner(K, PolicySettings(**QUICK)).fit(X, M, P, k)
+    timed = PolicyLearner(K, PolicySettings(step_input=True, **QUICK)).fit(X, M, P, k)
+    assert not plain.policy_.step_input and timed.policy_.step_input
+    # x̃ has the same law at every step, so the best μ^L(x̃) is the average gain: its loss stays large
+    assert timed.data_loss_ < 0.1 * plain.data_loss_
+    assert timed.data_loss_ == pytest.approx(precision_weighted_loss(timed.policy_, X, M, P, step_index=k))
+    # the standardisation covers the k/K column too
+    np.testing.assert_allclose(timed.policy_.input_mean.numpy(), np.c_[X, k / K].mean(0))
+    # a later fit trains on the accumulated pairs with their own steps
+    X2, M2, P2, k2 = falling_gain_targets(K, n=5, seed=1)
+    timed.fit(X2, M2, P2, k2)
+    assert timed.n_samples_ == len(X) + len(X2)
+    np.testing.assert_array_equal(timed.training_step_index(), np.r_[k, k2])
+    assert timed.training_data()[0].shape == (len(X) + len(X2), 2)
+    assert timed.data_loss_ < 0.1 * plain.data_loss_
+    np.testing.assert_allclose(timed.predict(X2, k2), timed.policy_.mean(X2, k2))
+    with pytest.raises(ValueError, match="pass k"):
+        timed.predict(X2)
+    # warm starts must agree on the input
+    with pytest.raises(ValueError, match="step_input"):
+        PolicyLearner(K, PolicySettings(**QUICK)).warm_start(timed.policy_)
+    with pytest.raises(ValueError, match="step_input"):
+        PolicyLearner(K, PolicySettings(step_input=True)).warm_start(plain.policy_)
+    assert PolicyLearner(K, PolicySettings(step_input=True)).warm_start(timed.policy_).policy_ is timed.policy_
+    s = PolicySettings(step_input=True, seed=3)
+    assert PolicySettings.from_dict(json.loads(json.dumps(s.to_dict()))) == s
+    with pytest.raises(ValueError, match="step_input"):
+        PolicySettings(step_input="yes")
+
+
+def test_step_input_features_mean_and_act_shapes():
+    K = 10
+    pol = GaussianMLPPolicy(nx=4, nu=2, horizon=K, step_input=True)
+    lin = [m for m in pol.network if isinstance(m, torch.nn.Linear)]
+    assert lin[0].in_features == 5 and pol.nx == 4 and pol.n_inputs == 5
+    assert pol.input_mean.shape == (5,) and pol.input_scale.shape == (5,)
+    obs = np.random.default_rng(0).normal(size=(7, 3, 4))
+    z = pol.features(obs, 4)
+    assert z.shape == (7, 3, 5)
+    np.testing.assert_array_equal(z[..., :4], obs)
+    np.testing.assert_allclose(z[..., 4], 0.4)
+    z = pol.features(obs, np.arange(3))  # broadcasts against obs.shape[:-1] = (7, 3)
+    np.testing.assert_allclose(z[0, :, 4], np.arange(3) / K)
+    assert pol.mean(obs, np.arange(3)).shape == (7, 3, 2)
+    assert pol.mean(obs[0, 0], 9).shape == (2,)
+    assert not np.allclose(pol.mean(obs[0, 0], 0), pol.mean(obs[0, 0], 9))
+    rng1, rng2 = np.random.default_rng(1), np.random.default_rng(1)
+    a = pol.act(3, obs[0, 0], rng1)
+    assert a.shape == (2,)
+    np.testing.assert_allclose(
+        a, pol.mean(obs[0, 0], 3) + rng2.standard_normal(2) * np.sqrt(pol.variance[3].numpy())
+    )
+    with pytest.raises(ValueError, match="this policy takes the step index k as an input; pass k"):
+        pol.mean(obs)
+    with pytest.raises(ValueError, match="step_index"):
+        precision_weighted_loss(pol, obs[0], np.zeros((3, 2)), np.tile(np.eye(2), (3, 1, 1)))
+    for bad in (K, -1, 1.5, np.arange(4)):
+        with pytest.raises(ValueError, match="k "):
+            pol.features(obs, bad)
+    with pytest.raises(ValueError, match="obs"):
+        pol.features(obs[..., :3], 0)
+    with pytest.raises(ValueError, match="inputs"):
+        pol.freeze_standardisation(obs)  # wants network inputs, nx + 1 entries
+    # a plain policy takes k and ignores it
+    plain = GaussianMLPPolicy(nx=4, nu=2, horizon=K)
+    np.testing.assert_array_equal(plain.features(obs, 3), obs)
+    np.testing.assert_array_equal(plain.mean(obs, 3), plain.mean(obs))
+
+
+def test_step_input_policy_save_load_round_trip(tmp_path):
+    K = 30
+    X, M, P, k = falling_gain_targets(K, n=4)
+    pol = PolicyLearner(K, PolicySettings(step_input=True, hidden_sizes=(8,), epochs=2)).fit(X, M, P, k).policy_
+    path = tmp_path / "policy.pt"
+    pol.save(path)
+    assert json.loads((tmp_path / "policy.json").read_text())["step_input"] is True
+    back = GaussianMLPPolicy.load(path)
+    assert back.step_input and back.standardisation_frozen
+    for key, val in pol.state_dict().items():
+        assert torch.equal(val, back.state_dict()[key]), key
+    np.testing.assert_array_equal(back.mean(X, k), pol.mean(X, k))
+    r1, r2 = np.random.default_rng(5), np.random.default_rng(5)
+    np.testing.assert_array_equal(pol(7, X[0], r1), back(7, X[0], r2))
+
+
+def test_metadata_without_step_input_loads_as_a_plain_policy(tmp_path):
+    X, M, P, k = small_targets(n=40)
+    pol = PolicyLearner(5, PolicySettings(hidden_sizes=(6,), epochs=2)).fit(X, M, P, k).policy_
+    path = tmp_path / "old.pt"
+    pol.save(path)
+    meta_path = tmp_path / "old.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["step_input"]  # as written before the option existed
+    meta_path.write_text(json.dumps(meta))
+    back = GaussianMLPPolicy.load(path)
+    assert not back.step_input and back.n_inputs == 3
+    np.testing.assert_array_equal(back.mean(X), pol.mean(X))
+    # and a step-input policy cannot be loaded into a plain one's tensors by mistake
+    meta["step_input"] = True
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(ValueError):
+        GaussianMLPPolicy.load(path)

@@ -90,6 +90,8 @@ class PolicyLearner:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
         self.horizon = int(horizon)
         self.settings = PolicySettings() if settings is None else settings
+        # One (states, step_index, means, weighted precisions) per fit: raw observations and
+        # steps, so every fit rebuilds the network inputs with the policy's own features().
         self._data: list[tuple[np.ndarray, ...]] = []
 
     # -- validation ------------------------------------------------------------------------------
@@ -137,9 +139,15 @@ class PolicyLearner:
         """Continue from a trained ``policy`` (e.g. one loaded to resume a run): the next fit starts from it.
 
         Its input standardisation stays as saved; pairs accumulated before are not restored.
+        Its ``step_input`` must match the settings'.
         """
         if policy.horizon != self.horizon:
             raise ValueError(f"policy has horizon {policy.horizon}, the learner {self.horizon}")
+        if policy.step_input != self.settings.step_input:
+            raise ValueError(
+                f"policy has step_input={policy.step_input}, the learner's settings step_input="
+                f"{self.settings.step_input}"
+            )
         self.policy_ = policy
         self._generator = torch.Generator().manual_seed(self.settings.seed + 1)
         self.history_ = []
@@ -160,13 +168,15 @@ class PolicyLearner:
         Parameters
         ----------
         states : array [N, nx]
-            Network inputs ``x_k`` (the measured states; see :func:`targets_from_controllers`).
+            Policy inputs ``x_k`` (the measured states; see :func:`targets_from_controllers`).
+            With ``settings.step_input`` the network trains on ``policy.features(states, step_index)``.
         target_means : array [N, nu]
             ``μ_k = F_k x_k + e_k`` of the local controller that produced the sample.
         target_precisions : array [N, nu, nu]
             ``Σ̂_k⁻¹`` of that controller, symmetric positive definite.
         step_index : int array [N]
-            Step ``k`` of each sample, in ``[0, horizon)``.
+            Step ``k`` of each sample, in ``[0, horizon)``: selects ``Σ^L_k``, and is a network
+            input when ``settings.step_input``.
         condition_index : int array [N], optional
             Condition of each sample; makes ``Σ^L_k`` the ``1/C`` average of eq. 22 exactly.
         sample_weight : array [N], optional
@@ -197,11 +207,12 @@ class PolicyLearner:
                 init=s.init,
                 seed=s.seed,
                 initial_variance=s.initial_variance,
+                step_input=s.step_input,
             )
             # The minibatch order has its own stream, so it never touches torch's global RNG.
             self._generator = torch.Generator().manual_seed(s.seed + 1)
             self.history_: list[FitRecord] = []
-        self.policy_.freeze_standardisation(X)
+        self.policy_.freeze_standardisation(self.policy_.features(X, k))
 
         # Σ^L_k from this iteration's controllers (SPEC §9 eq. 22).
         var, has = policy_variance_from_precisions(P, k, self.horizon, c, s.covariance_rule)
@@ -210,11 +221,12 @@ class PolicyLearner:
         self.policy_.set_variance(new_var)
 
         if s.accumulate:
-            self._data.append((X, M, P * w[:, None, None]))
+            self._data.append((X, k, M, P * w[:, None, None]))
         else:
-            self._data = [(X, M, P * w[:, None, None])]
-        Xa, Ma, Pa = (np.concatenate(parts) for parts in zip(*self._data))
-        data = tuple(torch.as_tensor(a, dtype=DTYPE) for a in (Xa, Ma, Pa))
+            self._data = [(X, k, M, P * w[:, None, None])]
+        Xa, ka, Ma, Pa = (np.concatenate(parts) for parts in zip(*self._data))
+        Za = self.policy_.features(Xa, ka)
+        data = tuple(torch.as_tensor(a, dtype=DTYPE) for a in (Za, Ma, Pa))
 
         threads = torch.get_num_threads()
         if s.num_threads is not None:
@@ -233,7 +245,7 @@ class PolicyLearner:
         self.time_history_ = np.asarray(clock) - clock[0]
         self.n_epochs_ = len(history) - 1
         self.n_samples_ = len(Xa)
-        self.data_loss_ = precision_weighted_loss(self.policy_, Xa, Ma, Pa)
+        self.data_loss_ = precision_weighted_loss(self.policy_, Xa, Ma, Pa, step_index=ka)
         self.objective_ = float(history[-1])
         self.history_.append(
             FitRecord(
@@ -247,17 +259,31 @@ class PolicyLearner:
         return self
 
     # -- use -------------------------------------------------------------------------------------
-    def predict(self, states: np.ndarray) -> np.ndarray:
-        """Return the policy mean ``μ^L(states)``, ``[..., nx] → [..., nu]``."""
+    def predict(self, states: np.ndarray, step_index=None) -> np.ndarray:
+        """Return the policy mean ``μ^L(states)``, ``[..., nx] → [..., nu]``.
+
+        ``step_index`` (broadcastable to ``states.shape[:-1]``) is required when
+        ``settings.step_input`` and ignored otherwise.
+        """
         if not hasattr(self, "policy_"):
             raise RuntimeError("PolicyLearner is not fitted yet; call fit first")
-        return self.policy_.mean(states)
+        return self.policy_.mean(states, step_index)
 
     def training_data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Return the pairs the next fit trains on (besides its own): ``(states, means, weighted precisions)``."""
+        """Return the pairs the next fit trains on (besides its own): ``(states, means, weighted precisions)``.
+
+        ``states`` are observations ``[N, nx]``; their steps are :meth:`training_step_index`.
+        """
         if not self._data:
             raise RuntimeError("PolicyLearner has no data yet; call fit first")
-        return tuple(np.concatenate(parts) for parts in zip(*self._data))
+        X, _, M, P = (np.concatenate(parts) for parts in zip(*self._data))
+        return X, M, P
+
+    def training_step_index(self) -> np.ndarray:
+        """Return the step ``k`` of each pair of :meth:`training_data`, int [N]."""
+        if not self._data:
+            raise RuntimeError("PolicyLearner has no data yet; call fit first")
+        return np.concatenate([part[1] for part in self._data])
 
     def reset_data(self) -> None:
         """Forget the accumulated pairs (the policy and its frozen standardisation stay)."""

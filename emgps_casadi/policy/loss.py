@@ -29,12 +29,17 @@ def precision_weighted_loss(
     target_means: np.ndarray,
     target_precisions: np.ndarray,
     sample_weight: np.ndarray | None = None,
+    step_index: np.ndarray | None = None,
 ) -> float:
     """Return the data term ``1/(2N) Σ_n w_n (μ^L(x_n) - μ_n)ᵀ Σ̂_n⁻¹ (μ^L(x_n) - μ_n)``.
 
-    This is the mean term of the paper's KL (§4.3), without the weight decay.
+    This is the mean term of the paper's KL (§4.3), without the weight decay. ``states`` are
+    observations ``[N, nx]``; ``step_index [N]`` is required for a policy with ``step_input``
+    (it becomes part of the network input, :meth:`GaussianMLPPolicy.features`) and ignored otherwise.
     """
-    X = torch.as_tensor(np.asarray(states, float), dtype=DTYPE)
+    if policy.step_input and step_index is None:
+        raise ValueError("step_index is required: this policy takes the step index k as an input")
+    X = torch.as_tensor(policy.features(states, step_index), dtype=DTYPE)
     M = torch.as_tensor(np.asarray(target_means, float), dtype=DTYPE)
     P = torch.as_tensor(np.asarray(target_precisions, float), dtype=DTYPE)
     with torch.no_grad():

@@ -2,8 +2,11 @@
 
 SPEC §9, paper §4.3 (Problem II). The mean network is GPS's: fully connected, 2 hidden layers of
 42 ReLU units, linear output, with the input standardised by statistics computed on the first fit
-and frozen afterwards (cbfinn/gps ``policy_opt``). The mean does not depend on the
-step ``k``; the covariance does (SPEC eq. 22 gives one ``Σ^L_k`` per step).
+and frozen afterwards (cbfinn/gps ``policy_opt``). By default the mean does not depend on the
+step ``k``; the covariance does (SPEC eq. 22 gives one ``Σ^L_k`` per step). With
+``step_input=True`` the network also receives ``k / K`` as an extra input,
+``μ^L(x̃, k/K)``: a time-invariant map of ``x̃`` cannot reproduce the falling gains of the
+local controllers (SPEC §9), so this option lets the mean vary with the step as well.
 
 The policy is a plain callable ``policy(k, obs, rng) -> action``, so it drops into
 :func:`emgps_casadi.rollouts.sample_rollouts` like a :class:`LinearGaussianController`. It is not
@@ -99,7 +102,7 @@ class GaussianMLPPolicy:
     Parameters
     ----------
     nx : int
-        Input (observation) dimension.
+        Observation dimension (the network input has ``nx + 1`` entries when ``step_input``).
     nu : int
         Action dimension.
     horizon : int
@@ -114,13 +117,19 @@ class GaussianMLPPolicy:
         Seed of the weight initialisation.
     initial_variance : float
         ``Σ^L_k = initial_variance · I`` until a fit sets it (GPS's ``init_var = 0.1``).
+    step_input : bool
+        Append ``k / horizon`` to the observation as a network input (see :meth:`features`);
+        :meth:`mean` then needs the step ``k``.
 
     Attributes
     ----------
     network : torch.nn.Sequential
-        The mean network, acting on standardised inputs.
-    input_mean, input_scale : torch.Tensor [nx]
-        Standardisation ``(x - input_mean) * input_scale``; identity until :meth:`freeze_standardisation`.
+        The mean network, acting on standardised network inputs.
+    n_inputs : int
+        Network input dimension: ``nx + 1`` when ``step_input``, else ``nx``.
+    input_mean, input_scale : torch.Tensor [n_inputs]
+        Standardisation ``(z - input_mean) * input_scale`` of the network inputs ``z``; identity
+        until :meth:`freeze_standardisation`.
     variance : torch.Tensor [K, nu]
         Diagonal of ``Σ^L_k``.
     """
@@ -135,30 +144,42 @@ class GaussianMLPPolicy:
         init: str = "torch",
         seed: int = 0,
         initial_variance: float = 0.1,
+        step_input: bool = False,
     ):
         for name, val in (("nx", nx), ("nu", nu), ("horizon", horizon)):
             if int(val) != val or val < 1:
                 raise ValueError(f"{name} must be a positive integer, got {val!r}")
         if not initial_variance > 0:
             raise ValueError(f"initial_variance must be positive, got {initial_variance!r}")
+        if not isinstance(step_input, (bool, np.bool_)):
+            raise ValueError(f"step_input must be a bool, got {step_input!r}")
         self.nx, self.nu, self.horizon = int(nx), int(nu), int(horizon)
+        self.step_input = bool(step_input)
+        self.n_inputs = self.nx + int(self.step_input)
         self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
         self.activation = _check_activation(activation)
         self.init = _check_init(init)
         self.seed = int(seed)
         gen = torch.Generator().manual_seed(self.seed)
-        self.network = build_mlp(nx, nu, self.hidden_sizes, activation, init, gen)
-        self.input_mean = torch.zeros(self.nx, dtype=DTYPE)
-        self.input_scale = torch.ones(self.nx, dtype=DTYPE)
+        self.network = build_mlp(self.n_inputs, nu, self.hidden_sizes, activation, init, gen)
+        self.input_mean = torch.zeros(self.n_inputs, dtype=DTYPE)
+        self.input_scale = torch.ones(self.n_inputs, dtype=DTYPE)
         self.standardisation_frozen = False
         self.variance = torch.full((self.horizon, self.nu), float(initial_variance), dtype=DTYPE)
 
     # -- standardisation (GPS: computed on the first update only, then frozen) -----------------
-    def freeze_standardisation(self, states: np.ndarray) -> None:
-        """Set the input standardisation from ``states [N, nx]`` and freeze it (no-op if frozen)."""
+    def freeze_standardisation(self, inputs: np.ndarray) -> None:
+        """Set the input standardisation from network inputs ``[N, n_inputs]`` and freeze it (no-op if frozen).
+
+        ``inputs`` are what :meth:`features` returns; with ``step_input`` the ``k / K`` column is
+        standardised like the others (GPS's rule, over whatever steps the first fit holds).
+        """
         if self.standardisation_frozen:
             return
-        x = np.asarray(states, dtype=float).reshape(-1, self.nx)
+        x = np.asarray(inputs, dtype=float)
+        if x.shape[-1:] != (self.n_inputs,):
+            raise ValueError(f"inputs must end in dimension n_inputs = {self.n_inputs}, got shape {x.shape}")
+        x = x.reshape(-1, self.n_inputs)
         self.input_mean = torch.as_tensor(x.mean(axis=0), dtype=DTYPE).clone()
         self.input_scale = torch.as_tensor(1.0 / np.maximum(x.std(axis=0), STD_FLOOR), dtype=DTYPE).clone()
         self.standardisation_frozen = True
@@ -180,23 +201,66 @@ class GaussianMLPPolicy:
         return v[:, :, None] * np.eye(self.nu)
 
     # -- mean and sampling ------------------------------------------------------------------------
-    def mean_tensor(self, x: torch.Tensor) -> torch.Tensor:
-        """Return ``μ^L(x)`` for a float64 tensor ``x [..., nx]``, differentiably (used in training)."""
-        return self.network((x - self.input_mean) * self.input_scale)
+    def features(self, obs: np.ndarray, k=None) -> np.ndarray:
+        """Return the network input for observations ``obs [..., nx]`` at steps ``k``.
 
-    def mean(self, obs: np.ndarray) -> np.ndarray:
-        """Return the mean action ``μ^L(obs)``; ``obs [..., nx]`` → ``[..., nu]``."""
+        Parameters
+        ----------
+        obs : array [..., nx]
+            Measured states ``x̃``.
+        k : int or int array, optional
+            Step index, broadcastable to ``obs.shape[:-1]``, in ``[0, horizon)``. Required when
+            ``step_input``; ignored otherwise.
+
+        Returns
+        -------
+        array [..., n_inputs]
+            ``[obs, k / horizon]`` when ``step_input``; ``obs`` unchanged otherwise.
+        """
         x = np.asarray(obs, dtype=float)
         if x.shape[-1:] != (self.nx,):
             raise ValueError(f"obs must end in dimension nx = {self.nx}, got shape {x.shape}")
+        if not self.step_input:
+            return x
+        if k is None:
+            raise ValueError("this policy takes the step index k as an input; pass k")
+        kk = np.asarray(k)
+        if kk.dtype == bool or not (
+            np.issubdtype(kk.dtype, np.integer)
+            or (np.issubdtype(kk.dtype, np.floating) and np.all(np.isfinite(kk)) and np.all(kk == np.round(kk)))
+        ):
+            raise ValueError(f"k must hold integers, got {k!r}")
+        try:
+            kk = np.broadcast_to(kk.astype(int), x.shape[:-1])
+        except ValueError:
+            raise ValueError(f"k with shape {kk.shape} does not broadcast to obs.shape[:-1] = {x.shape[:-1]}") from None
+        if kk.size and (kk.min() < 0 or kk.max() >= self.horizon):
+            raise ValueError(f"k must lie in [0, {self.horizon}), got values in [{kk.min()}, {kk.max()}]")
+        # k/K in [0, 1): the same scale whatever the horizon (SPEC §9, step-input option).
+        return np.concatenate([x, (kk / self.horizon)[..., None]], axis=-1)
+
+    def mean_tensor(self, x: torch.Tensor) -> torch.Tensor:
+        """Return ``μ^L`` for a float64 tensor of network inputs ``x [..., n_inputs]``, differentiably.
+
+        ``x`` is already featurised (:meth:`features`); the training code calls this.
+        """
+        return self.network((x - self.input_mean) * self.input_scale)
+
+    def mean(self, obs: np.ndarray, k=None) -> np.ndarray:
+        """Return the mean action ``μ^L(obs[, k/K])``; ``obs [..., nx]`` → ``[..., nu]``.
+
+        ``k`` (int or int array broadcastable to ``obs.shape[:-1]``) is required when
+        ``step_input`` and ignored otherwise.
+        """
+        z = self.features(obs, k)
         with torch.no_grad():
-            return self.mean_tensor(torch.as_tensor(x, dtype=DTYPE)).numpy()
+            return self.mean_tensor(torch.as_tensor(z, dtype=DTYPE)).numpy()
 
     def act(self, k: int, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Return an action sampled from ``N(μ^L(obs), Σ^L_k)``."""
+        """Return an action sampled from ``N(μ^L(obs[, k/K]), Σ^L_k)``."""
         if not 0 <= k < self.horizon:
             raise ValueError(f"k must lie in [0, {self.horizon}), got {k}")
-        mu = self.mean(obs)
+        mu = self.mean(obs, k)
         return mu + rng.standard_normal(mu.shape) * np.sqrt(self.variance[k].numpy())
 
     def __call__(self, k: int, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -219,6 +283,7 @@ class GaussianMLPPolicy:
             "activation": self.activation,
             "init": self.init,
             "seed": self.seed,
+            "step_input": self.step_input,
         }
 
     def state_dict(self) -> dict[str, torch.Tensor]:
@@ -241,6 +306,11 @@ class GaussianMLPPolicy:
         extra = set(state) - own - {f"network.{k}" for k in net}
         if extra:
             raise ValueError(f"state dict has unexpected keys {sorted(extra)}")
+        for key in ("input_mean", "input_scale"):
+            if tuple(state[key].shape) != (self.n_inputs,):
+                raise ValueError(
+                    f"state dict {key} has shape {tuple(state[key].shape)}, the policy has {self.n_inputs} network inputs"
+                )
         self.network.load_state_dict(net, strict=True)
         self.input_mean = state["input_mean"].to(DTYPE).clone()
         self.input_scale = state["input_scale"].to(DTYPE).clone()
@@ -284,6 +354,8 @@ class GaussianMLPPolicy:
             activation=meta["activation"],
             init=meta["init"],
             seed=meta["seed"],
+            # Files written before the step-input option have no key: they are plain policies.
+            step_input=bool(meta.get("step_input", False)),
         )
         policy.load_state_dict(torch.load(path, weights_only=True))
         return policy
@@ -291,5 +363,5 @@ class GaussianMLPPolicy:
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(nx={self.nx}, nu={self.nu}, horizon={self.horizon}, "
-            f"hidden_sizes={self.hidden_sizes}, activation={self.activation!r})"
+            f"hidden_sizes={self.hidden_sizes}, activation={self.activation!r}, step_input={self.step_input})"
         )

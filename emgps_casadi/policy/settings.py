@@ -23,6 +23,10 @@ class PolicySettings:
     """Hidden activation (:data:`~emgps_casadi.policy.network.ACTIVATIONS`)."""
     init: str = "torch"
     """Weight initialisation: ``"torch"`` (default uniform) or ``"gps"`` (``N(0, 0.01²)``, zero biases)."""
+    step_input: bool = False
+    """Give the network the step index ``k / K`` as an extra input, ``μ^L(x̃, k/K)``, so that the
+    mean can follow the local controllers' time-varying gains (SPEC §9); ``False`` is GPS's
+    time-invariant ``μ^L(x̃)``."""
     schedule: str = "default"
     """Name of the training schedule: ``"default"`` (full-batch L-BFGS, early stopping), ``"paper"``
     (Adam, 4000 × 50 × 25), ``"lbfgs"`` (the same as ``"default"``), ``"adam-full-batch"``."""
@@ -63,6 +67,8 @@ class PolicySettings:
             raise ValueError(f"hidden_sizes must be a non-empty tuple of positive ints, got {self.hidden_sizes}")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
+        if not isinstance(self.step_input, bool):
+            raise ValueError(f"step_input must be a bool, got {self.step_input!r}")
         if self.init not in INITIALISATIONS:
             raise ValueError(f"init must be one of {INITIALISATIONS}, got {self.init!r}")
         if self.optimizer is not None and self.optimizer not in OPTIMIZERS:

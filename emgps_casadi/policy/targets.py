@@ -15,7 +15,7 @@ class PolicyTargets(NamedTuple):
 
     Attributes
     ----------
-    states : [N·K, nx]   network inputs
+    states : [N·K, nx]   policy inputs ``x_k`` (the network appends ``k/K`` itself when it has ``step_input``)
     means : [N·K, nu]   target means ``μ_k = F_k x_k + e_k`` of the local controller
     precisions : [N·K, nu, nu]   ``Σ̂_k⁻¹`` of the local controller
     step_index : int [N·K]   ``k``
