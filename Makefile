@@ -1,11 +1,12 @@
 # The README's two commands: `make demo` (the main job) and `make test` (the test suite).
+# `make demo` runs the reproduction study in its quick mode (`emgps reproduce --quick`).
 # Both create .venv if it is missing and install the package with its test extras; pip
 # takes the pins in constraints.txt (torch: the CPU build).
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
-DEMO_OUT ?= results/demo
+DEMO_OUT ?= results/reproduce-quick
 
 .PHONY: install demo test bench clean
 
@@ -20,7 +21,7 @@ $(STAMP): setup.cfg pyproject.toml constraints.txt | $(BIN)/python
 install: $(STAMP)
 
 demo: install
-	$(BIN)/emgps rollout models/pointmass.toml --controller lqr --n 10 --seed 0 --out $(DEMO_OUT)
+	$(BIN)/emgps reproduce --quick --out $(DEMO_OUT)
 
 test: install
 	$(BIN)/python -m pytest --nbmake tests notebooks

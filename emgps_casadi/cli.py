@@ -1,8 +1,9 @@
-"""The ``emgps`` command line: ``emgps rollout``, ``emgps em`` and ``emgps run``."""
+"""The ``emgps`` command line: ``emgps rollout``, ``emgps em``, ``emgps run`` and ``emgps evaluate``."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -97,37 +98,157 @@ def cmd_em(args) -> int:
     return 0
 
 
-def cmd_run(args) -> int:
-    from .config import load_task
-    from .envs import PointMass
-    from .evaluation.learning_curves import plot_gps_history
-    from .gps import GPSSettings, run_gps
+def _gps_settings(args, algorithm: str):
+    from .gps import GPSSettings
 
-    task = load_task(args.task)
-    if args.iterations is not None and args.iterations < 1:
-        raise ValueError(f"--iterations: must be at least 1, got {args.iterations}")
     chosen = {k: v for k, v in dict(
         identification=args.identification, rollouts_per_condition=args.rollouts,
         evaluation_rollouts=args.eval_rollouts, initialisation=args.init, initial_variance=args.variance,
     ).items() if v is not None}
-    settings = GPSSettings(algorithm=args.algorithm, seed=args.seed, **chosen)
+    return GPSSettings(algorithm=algorithm, seed=args.seed, **chosen)
+
+
+def _baseline_controllers(source: Path, baseline: str, conditions):
+    """Return the final local controllers of the baseline run in ``source`` (``--from``), checked."""
+    import json
+
+    from .controllers import load_controllers
+
+    hist_path = source / "history.json"
+    if not hist_path.is_file() or not (source / "controllers.npz").is_file():
+        raise ValueError(f"--from: {source} holds no finished baseline run (history.json, controllers.npz)")
+    hist = json.loads(hist_path.read_text())
+    if hist.get("algorithm") != baseline:
+        raise ValueError(f"--from: {source} holds a {hist.get('algorithm')!r} run; this variant starts from {baseline!r}")
+    if hist.get("completed_iterations") != hist.get("iterations"):
+        raise ValueError(f"--from: the run in {source} stopped after {hist.get('completed_iterations')} of "
+                         f"{hist.get('iterations')} iterations; finish it first")
+    saved = hist["conditions"]
+    wanted = saved if conditions is None else conditions
+    missing = sorted(set(wanted) - set(saved))
+    if missing:
+        raise ValueError(f"--condition: the run in {source} has no condition {missing[0]}")
+    ctls = load_controllers(source / "controllers.npz")
+    return [ctls[saved.index(c)] for c in wanted], wanted
+
+
+def cmd_run(args) -> int:
+    from .config import load_task
+    from .em import EMSettings
+    from .envs import PointMass
+    from .evaluation.learning_curves import emgps_rows, plot_gps_history
+    from .gps import EMGPS_ALGORITHMS, EMGPSSettings, run_emgps, run_gps
+
+    task = load_task(args.task)
+    if args.iterations is not None and args.iterations < 1:
+        raise ValueError(f"--iterations: must be at least 1, got {args.iterations}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out: {out} exists and is not a folder")
     conditions = None if args.condition is None else [args.condition]
-    res = run_gps(PointMass(task), settings, iterations=args.iterations, conditions=conditions, out_dir=out,
-                  progress=not args.quiet)
-    fig = plot_gps_history(res.records, title=f"{task.name}: {settings.algorithm} ({settings.identification} fit)")
+    env = PointMass(task)
+    if args.algorithm not in EMGPS_ALGORITHMS:
+        if args.from_dir is not None:
+            raise ValueError("--from: only the EM-GPS variants (emgps-*) start from a saved baseline")
+        settings = _gps_settings(args, args.algorithm)
+        res = run_gps(env, settings, iterations=args.iterations, conditions=conditions, out_dir=out,
+                      progress=not args.quiet)
+        rows, label = res.records, f"{settings.algorithm} ({settings.identification} fit)"
+    else:
+        baseline = EMGPS_ALGORITHMS[args.algorithm]
+        if args.from_dir is None:
+            base = run_gps(env, _gps_settings(args, baseline), iterations=args.iterations, conditions=conditions,
+                           out_dir=out / "baseline", progress=not args.quiet)
+            controllers0 = base.controllers
+        else:
+            controllers0, conditions = _baseline_controllers(Path(args.from_dir), baseline, conditions)
+        sizes = {k: v for k, v in dict(rollouts_per_condition=args.rollouts,
+                                       evaluation_rollouts=args.eval_rollouts).items() if v is not None}
+        em = (EMSettings.paper if args.step_rule == "paper" else EMSettings)(**sizes)
+        policy = dataclasses.replace(EMGPSSettings().policy, step_input=args.step_input)
+        settings = EMGPSSettings(em=em, policy=policy, seed=args.seed,
+                                 **({"evaluation_rollouts": args.eval_rollouts} if args.eval_rollouts else {}))
+        res = run_emgps(env, controllers0, settings, iterations=args.em_iterations or args.iterations,
+                        conditions=conditions, out_dir=out, progress=not args.quiet)
+        rows = emgps_rows(res.em_records, res.policy_records)
+        label = f"{args.algorithm} (EM {em.step_rule} step from {baseline})"
+    fig = plot_gps_history(rows, title=f"{task.name}: {label}")
     fig.savefig(out / "learning_curve.png", dpi=110)
-    last_it = max(r.iteration for r in res.records)
-    for r in (r for r in res.records if r.iteration == last_it):
-        ref = f" (exact-model optimum {r.reference['oracle']:.1f}, noise-blind LQR {r.reference['lqr']:.1f})" \
-            if r.reference else ""
-        print(f"condition {r.condition} after {last_it} iterations: local controller {r.controller['true_cost']:.1f}, "
-              f"global policy {r.policy['true_cost']:.1f}{ref}; policy success {r.policy['success_rate']:.0%}, "
-              f"final distance {r.policy['final_distance']:.2f}")
+    rows = [r if isinstance(r, dict) else r.__dict__ for r in rows]
+    last_it = max(r["iteration"] for r in rows)
+    for r in (r for r in rows if r["iteration"] == last_it and r["policy"]):
+        ref = r["reference"]
+        ref_s = f" (exact-model optimum {ref['oracle']:.1f}, noise-blind LQR {ref['lqr']:.1f})" if ref else ""
+        print(f"condition {r['condition']} after {last_it} iterations: local controller "
+              f"{r['controller']['true_cost']:.1f}, global policy {r['policy']['true_cost']:.1f}{ref_s}; policy "
+              f"success {r['policy']['success_rate']:.0%}, final distance {r['policy']['final_distance']:.2f}")
     print(f"results in {out}/ (history.json, controllers.npz, policy.pt, learning_curve.png)")
     return 0
+
+
+def cmd_evaluate(args) -> int:
+    import json
+
+    from .config import task_from_dict
+    from .evaluation import evaluate_policy, make_test_set, reference_evaluations
+    from .policy import GaussianMLPPolicy
+
+    run = Path(args.run_dir)
+    hist_path = run / "history.json"
+    if not hist_path.is_file() or not (run / "policy.pt").is_file():
+        raise ValueError(f"RUN_DIR: {run} holds no finished run with a policy (history.json, policy.pt)")
+    for flag, value, low in (("--n-dists", args.n_dists, 1), ("--n-rollouts", args.n_rollouts, 2)):
+        if value < low:
+            raise ValueError(f"{flag}: must be at least {low}, got {value}")
+    if args.test_spread < 0:
+        raise ValueError(f"--test-spread: must be non-negative, got {args.test_spread}")
+    if args.noise is not None and args.noise < 0:
+        raise ValueError(f"--noise: must be a non-negative variance, got {args.noise}")
+    hist = json.loads(hist_path.read_text())
+    task = task_from_dict(hist["task"])
+    if args.noise is not None:
+        task = task.replace(noise__variance=args.noise)
+    policy = GaussianMLPPolicy.load(run / "policy.pt")
+    test_set = make_test_set(task, args.n_dists, args.test_spread, args.test_seed)
+    ev = evaluate_policy(task, policy, test_set, args.n_rollouts, seed=args.test_seed)
+    refs = reference_evaluations(task, test_set, args.n_rollouts, seed=args.test_seed)
+    result = {"run": str(run), "algorithm": hist.get("algorithm"), "noise_variance": task.noise.variance,
+              "test_set": test_set.to_dict(), "n_rollouts": args.n_rollouts, "policy": ev.summary(),
+              "reference": {name: r.summary() for name, r in refs.items()}}
+    out = Path(args.out) if args.out else run / "evaluation.json"
+    write_json(out, result)
+    for name, summ in (("global policy", result["policy"]), ("exact-model optimum", result["reference"]["oracle"]),
+                       ("noise-blind LQR", result["reference"]["lqr"])):
+        print(f"{name:>20}: success {summ['success']}/{summ['n_experiments']}, cost median {summ['cost_median']:.1f} "
+              f"[{summ['cost_q1']:.1f}, {summ['cost_q3']:.1f}], final distance {summ['final_distance_mean']:.2f}")
+    print(f"written to {out}")
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    from .study import StudyConfig, reproduce
+
+    if args.seeds is not None and args.seeds < 1:
+        raise ValueError(f"--seeds: must be at least 1, got {args.seeds}")
+    if args.jobs is not None and args.jobs < 1:
+        raise ValueError(f"--jobs: must be at least 1, got {args.jobs}")
+    config = StudyConfig.quick() if args.quick else StudyConfig()
+    if args.seeds is not None:
+        config = config.replace(seeds=tuple(range(args.seeds)))
+    out = Path(args.out if args.out else ("results/reproduce-quick" if args.quick else "results/reproduce"))
+    mode = "quick" if args.quick else "full"
+    print(f"EM-GPS reproduction study ({mode}): {len(config.variants)} variants × {len(config.seeds)} seeds into {out}/",
+          flush=True)
+    summary = reproduce(out, config, jobs=args.jobs, progress=not args.quiet)
+    rows = summary["variants"]
+    for name, r in rows.items():
+        if r.get("failed"):
+            print(f"{name:>26}: failed (see {out}/runs/)")
+            continue
+        print(f"{name:>26}: success {r['success']['mean']:.1f}/{r['success']['n_experiments']}, cost median "
+              f"{r['cost_median']:.1f}, final distance {r['final_distance_mean']:.2f}")
+    print(f"report in {out}/report.md (summary.json, figures) after {summary['seconds']['total'] / 60:.1f} min")
+    return 1 if summary["failed_cells"] else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -196,6 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_em)
 
+    from .gps.emgps import EMGPS_ALGORITHMS
     from .gps.settings import ALGORITHMS, IDENTIFICATIONS, INITIALISATIONS
 
     p = sub.add_parser(
@@ -208,8 +330,15 @@ def build_parser() -> argparse.ArgumentParser:
         "DIR/policy.pt and DIR/learning_curve.png; an interrupted run resumes.",
     )
     p.add_argument("task", help="task file, e.g. models/pointmass.toml")
-    p.add_argument("--algorithm", choices=ALGORITHMS, required=True,
-                   help="gps-pi: PI²-GPS; gps-ilqg: PILQR-GPS; gps-md: mirror-descent GPS")
+    p.add_argument("--algorithm", choices=ALGORITHMS + tuple(EMGPS_ALGORITHMS), required=True,
+                   help="gps-pi: PI²-GPS; gps-ilqg: PILQR-GPS; gps-md: mirror-descent GPS; emgps-pi|ilqg|md: "
+                        "EM-GPS from that baseline's local controllers (run first into DIR/baseline, or --from)")
+    p.add_argument("--from", dest="from_dir", default=None,
+                   help="EM-GPS only: start from the finished baseline run in this folder")
+    p.add_argument("--em-iterations", type=int, default=None, help="EM-GPS only: EM iterations (default --iterations)")
+    p.add_argument("--step-rule", choices=("newton", "paper"), default="newton",
+                   help="EM-GPS only: EM's step rule (default newton; paper: the paper's iteration)")
+    p.add_argument("--step-input", action="store_true", help="EM-GPS only: the global policy also sees k/K")
     p.add_argument("--iterations", type=int, default=None, help="iterations (default: the task file's)")
     p.add_argument("--identification", choices=IDENTIFICATIONS, default=None,
                    help="dynamics fit: gps (regression on the measured states, default) or noise-aware")
@@ -222,6 +351,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/gps", help="output folder (default results/gps)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser(
+        "evaluate",
+        help="evaluate a run's global policy on held-out initial-state distributions (SPEC §10)",
+        description="Run the learned policy N(μ^L(x̃), Σ^L_k) of RUN_DIR on test initial-state distributions "
+        "drawn around the training starts, on the true noisy system, beside the exact-model optimum and the "
+        "noise-blind LQR on the same test set; writes the aggregates to JSON.",
+    )
+    p.add_argument("run_dir", help="a folder written by emgps run")
+    p.add_argument("--n-dists", type=int, default=10, help="test initial-state distributions (default 10)")
+    p.add_argument("--n-rollouts", type=int, default=10, help="rollouts per distribution (default 10)")
+    p.add_argument("--test-seed", type=int, default=1000, help="seed of the test set and its rollouts (default 1000)")
+    p.add_argument("--test-spread", type=float, default=0.5, help="std of the test starts around the training ones")
+    p.add_argument("--noise", type=float, default=None, help="measurement-noise variance (default: the run's task)")
+    p.add_argument("--out", default=None, help="output JSON (default RUN_DIR/evaluation.json)")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser(
+        "reproduce",
+        help="run the paper's study: three GPS baselines, EM-GPS from each, and the departures",
+        description="Run every variant of the reproduction study (GPS:PI/iLQG/MD, EM-GPS from each, and the "
+        "rows that measure this implementation's departures from the paper) on the same seeds, evaluate "
+        "their policies on the same held-out test set beside the exact-model optimum and the noise-blind "
+        "LQR, and write DIR/summary.json, DIR/report.md and the figures. Finished cells are kept on a re-run.",
+    )
+    p.add_argument("--quick", action="store_true", help="a small study (1 seed, 3 iterations, small test set)")
+    p.add_argument("--seeds", type=int, default=None, help="number of training seeds (default 3; quick: 1)")
+    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: the cores, at most 4)")
+    p.add_argument("--out", default=None, help="output folder (default results/reproduce[-quick])")
+    p.add_argument("--quiet", action="store_true", help="no line per finished cell")
+    p.set_defaults(func=cmd_reproduce)
     return parser
 
 

@@ -49,3 +49,15 @@ def plot_gps_history(records, title: str = "") -> Figure:
         fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def emgps_rows(em_records, policy_records) -> list[dict]:
+    """Return EM-GPS's history as rows of :func:`plot_gps_history`: EM's local controllers beside the global policy."""
+    policy = {(p["iteration"], p["condition"]): p for p in policy_records}
+    rows = []
+    for r in em_records:
+        r = r if isinstance(r, dict) else r.__dict__
+        ctl = {k: r[k] for k in ("true_cost", "true_cost_se", "final_distance", "success_rate")}
+        rows.append({"iteration": r["iteration"], "condition": r["condition"], "controller": ctl,
+                     "policy": policy.get((r["iteration"], r["condition"])), "reference": r["reference"]})
+    return rows

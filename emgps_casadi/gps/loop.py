@@ -237,8 +237,9 @@ def run_gps(
             t0 = time.perf_counter()
             lin = None
             if algo.NEEDS_LINEARIZATION:
-                policy = learner.policy_
-                lin = linearize_policy(policy.mean, samples[c].observations[:, :K], policy.cov, s.linearization_ridge)
+                policy, X = learner.policy_, samples[c].observations[:, :K]
+                steps = np.tile(np.arange(K), X.shape[0])  # linearize_policy's rows are (n, k), k fastest
+                lin = linearize_policy(lambda x: policy.mean(x, steps), X, policy.cov, s.linearization_ridge)
             states[j], info = algo.c_step(states[j], samples[c], s, model=models.get(c), linearization=lin,
                                           cost=cost, iteration=i)
             ev = []

@@ -1,0 +1,176 @@
+"""EM-GPS (Problem II, SPEC §9): EM on the local controllers a baseline hands over, and the guided step.
+
+From a baseline's final local controllers ``θ^{0,c}``, ``I`` iterations of the real EM loop per
+condition (sample, refit the dynamics with the true states latent, E-step, M-step, covariance
+update: :func:`~emgps_casadi.em.loop.run_em_loop` with EM's default step rule), then after every
+EM iteration one fit of the global policy on the guiding samples of all iterations so far
+(accumulated, precision-weighted; ``Σ^L`` by eq. 22 from the latest controllers). This gives
+EM-GPS:PI, EM-GPS:iLQG and EM-GPS:MD from GPS:PI, GPS:iLQG and GPS:MD.
+
+**[fill]** The pairs of iteration ``i`` are the measured states of its rollouts labelled by
+``θ^{i+1}``, the controller EM made from them (GPS's S-step labels its samples by the new local
+controller too). SPEC §9 labels them by ``θ^i``, which would leave the last EM step out of the
+policy. The rollouts are the explorer's (``θ^i`` with its covariance raised to the dynamics
+fit's exploration variance), whose states cover a little more than ``θ^i``'s own.
+
+The global policy sees ``x̃`` only, as in the paper, unless ``PolicySettings.step_input`` gives
+it ``k / K`` as well. After every iteration it is measured on fresh rollouts of the true system
+beside the local controllers (the EM loop's own evaluation), so the study can show what the
+policy keeps of what EM gained.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from ..config import Task, to_dict
+from ..controllers import LinearGaussianController, load_controllers, save_controllers
+from ..dynamics import DynamicsSettings
+from ..em import EMSettings, EMTrajectoryOptimizer, evaluate_controller
+from ..em.loop import LoopRecord
+from ..files import write_json
+from ..policy import GaussianMLPPolicy, PolicyLearner, PolicySettings, targets_from_controllers
+from ..policy.targets import PolicyTargets
+from ..rollouts import Trajectories
+
+EMGPS_ALGORITHMS = {"emgps-pi": "gps-pi", "emgps-ilqg": "gps-ilqg", "emgps-md": "gps-md"}
+"""Each EM-GPS variant and the baseline whose controllers it starts from."""
+
+
+def _guided_policy() -> PolicySettings:
+    # SPEC §9: the pairs of every EM iteration are kept, Σ^L by eq. 22; one thread: the network is tiny
+    return PolicySettings(accumulate=True, covariance_rule="paper", num_threads=1)
+
+
+@dataclass(frozen=True)
+class EMGPSSettings:
+    """Settings of :func:`run_emgps`."""
+
+    em: EMSettings = field(default_factory=EMSettings)
+    """EM's settings (default: the Newton-accelerated step, SPEC §7b; :meth:`EMSettings.paper`
+    for the paper's iteration). Its ``seed`` is replaced by :attr:`seed`."""
+    dynamics_method: str = "latent-ipopt"
+    """EM's identification (SPEC §2.5: the true states latent)."""
+    policy: PolicySettings = field(default_factory=_guided_policy)
+    evaluation_rollouts: int = 50
+    """Fresh rollouts per condition that measure the global policy after every EM iteration."""
+    seed: int = 0
+
+    def __post_init__(self):
+        if not isinstance(self.em, EMSettings) or not isinstance(self.policy, PolicySettings):
+            raise ValueError("em and policy must be EMSettings and PolicySettings")
+        if isinstance(self.evaluation_rollouts, bool) or int(self.evaluation_rollouts) != self.evaluation_rollouts \
+                or self.evaluation_rollouts < 2:
+            raise ValueError(f"evaluation_rollouts: expected an integer of at least 2, got {self.evaluation_rollouts!r}")
+
+    def to_dict(self) -> dict:
+        return {"em": self.em.to_dict(), "dynamics_method": self.dynamics_method, "policy": self.policy.to_dict(),
+                "evaluation_rollouts": self.evaluation_rollouts, "seed": self.seed}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "EMGPSSettings":
+        d = dict(d)
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"{unknown[0]}: unknown EM-GPS setting")
+        if isinstance(d.get("em"), dict):
+            d["em"] = EMSettings.from_dict(d["em"])
+        if isinstance(d.get("policy"), dict):
+            d["policy"] = PolicySettings.from_dict(d["policy"])
+        return cls(**d)
+
+
+class EMGPSResult(NamedTuple):
+    controllers: list[LinearGaussianController]
+    """The local controllers after the last EM iteration, one per condition."""
+    policy: GaussianMLPPolicy
+    em_records: list[LoopRecord]
+    """The EM loop's records (the local controllers' true cost, success, log-likelihoods per iteration)."""
+    policy_records: list[dict]
+    """Per EM iteration and condition: the global policy's true cost, success and distance, and its fit."""
+
+
+def policy_pairs(samples: dict[int, Trajectories], controllers: dict[int, LinearGaussianController]) -> PolicyTargets:
+    """Return the pairs of one iteration: each condition's rollouts labelled by that condition's controller."""
+    return PolicyTargets.concatenate([targets_from_controllers(samples[c], {c: controllers[c]}) for c in samples])
+
+
+def run_emgps(
+    env,
+    controllers0,
+    settings: EMGPSSettings | None = None,
+    iterations: int | None = None,
+    conditions: Sequence[int] | None = None,
+    out_dir=None,
+    progress: bool = False,
+) -> EMGPSResult:
+    """Run EM-GPS on ``env`` from ``controllers0`` (see the module docstring).
+
+    Parameters
+    ----------
+    env : PointMass (the true, noisily measured system), or a Task to build one of
+    controllers0 : the baseline's final local controller(s), one per condition
+    settings : EMGPSSettings
+    iterations : EM iterations ``I`` (default: the task's ``iterations``)
+    conditions : condition indices (default: all of the task's)
+    out_dir : folder for ``history.json``, ``controllers.npz``, ``policy.pt`` and the EM loop's
+        files (``em/``, resumable); a temporary folder when ``None``
+    """
+    from ..envs import PointMass
+
+    s = EMGPSSettings() if settings is None else settings
+    if isinstance(env, Task):
+        env = PointMass(env)
+    task = env.unwrapped.task
+    iterations = task.iterations if iterations is None else int(iterations)
+    if iterations < 1:
+        raise ValueError(f"iterations: must be at least 1, got {iterations}")
+    conditions = list(range(len(task.conditions))) if conditions is None else [int(c) for c in conditions]
+    dyn = DynamicsSettings.for_task(task, method=s.dynamics_method)
+    em_settings = s.em.replace(seed=s.seed)
+    optimizer = EMTrajectoryOptimizer(env.unwrapped.cost, em_settings, cost_channel=dyn.cost_channel)
+    scratch = tempfile.TemporaryDirectory() if out_dir is None else None
+    out = Path(scratch.name if scratch else out_dir)
+    em_dir = out / "em"
+    try:
+        t0 = time.perf_counter()
+        controllers, em_records = optimizer.run(env, controllers0, iterations, dynamics_settings=dyn,
+                                                conditions=conditions, out_dir=em_dir, progress=progress)
+        em_seconds = time.perf_counter() - t0
+        # the guided step, once per EM iteration, on the pairs of every iteration so far (SPEC §9)
+        learner = PolicyLearner(task.horizon, s.policy)
+        seeds = np.random.SeedSequence([s.seed, 1]).generate_state(iterations * len(conditions))
+        policy_records = []
+        steps = range(iterations)
+        if progress:
+            from tqdm.auto import tqdm
+
+            steps = tqdm(steps, desc="EM-GPS policy")
+        for i in steps:
+            labels = load_controllers(em_dir / f"controllers_it{i + 1:02d}.npz")
+            samples = {c: Trajectories.load(em_dir / f"rollouts_it{i:02d}_c{c}.npz") for c in conditions}
+            learner.fit(*policy_pairs(samples, dict(zip(conditions, labels))))
+            fit = learner.history_[-1]._asdict()
+            for j, c in enumerate(conditions):
+                ev = evaluate_controller(env, learner.policy_, c, s.evaluation_rollouts,
+                                         int(seeds[i * len(conditions) + j]))
+                policy_records.append({"iteration": i + 1, "condition": c, **ev,
+                                       "learning_samples": int(fit["n_samples"]), "fit": fit})
+        if scratch is None:
+            save_controllers(out / "controllers.npz", controllers)
+            learner.policy_.save(out / "policy.pt")
+            write_json(out / "history.json", {
+                "algorithm": "emgps", "settings": s.to_dict(), "task": to_dict(task), "conditions": conditions,
+                "iterations": iterations, "completed_iterations": iterations, "em_seconds": em_seconds,
+                "em_records": [r.__dict__ for r in em_records], "policy_records": policy_records})
+        return EMGPSResult(controllers, learner.policy_, em_records, policy_records)
+    finally:
+        if scratch is not None:
+            scratch.cleanup()

@@ -1,0 +1,75 @@
+"""The reproduction study's parameters: the paper's (full) and a quick setting for demos and tests."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from .variants import PAPER_VARIANTS, VARIANTS, variant
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """Everything that decides a study's numbers (stored in ``summary.json`` beside them)."""
+
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Training seeds; every variant runs on each (the EM-GPS rows from that seed's baseline)."""
+    variants: tuple[str, ...] = tuple(v.name for v in VARIANTS)
+    baseline_iterations: int = 10
+    """Iterations of the GPS baselines (the task file's ``iterations``; GPS point-mass examples: 10)."""
+    em_iterations: int = 9
+    """EM iterations of EM-GPS (paper: I = 9)."""
+    baseline_rollouts: int | None = None
+    """Rollouts per condition and iteration of the baselines (``None``: each algorithm's default)."""
+    em_rollouts: int = 10
+    """Rollouts per condition and EM iteration (paper: S = 10)."""
+    evaluation_rollouts: int = 50
+    """Fresh rollouts per condition of the per-iteration learning curves."""
+    n_dists: int = 10
+    """Test initial-state distributions (paper: 10 ...)"""
+    n_rollouts: int = 10
+    """... with 10 rollouts each: 100 test experiments."""
+    test_seed: int = 1000
+    """Seed of the test set and of its rollouts: the same for every variant and training seed."""
+    test_spread: float = 0.5
+    """Standard deviation of the test starts' positions around the training starts (SPEC §10 [fill])."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
+        object.__setattr__(self, "variants", tuple(self.variants))
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds: need distinct seeds, got {self.seeds}")
+        for name in self.variants:
+            v = variant(name)
+            if v.is_emgps and v.start_from not in self.variants:
+                raise ValueError(f"variants: {name!r} starts from {v.start_from!r}, which is not in the study")
+        for name in ("baseline_iterations", "em_iterations", "em_rollouts", "n_dists"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be at least 1, got {getattr(self, name)}")
+        for name in ("evaluation_rollouts", "n_rollouts"):
+            if getattr(self, name) < 2:
+                raise ValueError(f"{name}: must be at least 2, got {getattr(self, name)}")
+        if self.test_spread < 0:
+            raise ValueError(f"test_spread: must be non-negative, got {self.test_spread}")
+
+    @classmethod
+    def quick(cls, **changes) -> "StudyConfig":
+        """A small study for demos (about 3 minutes on 2 cores): one seed, the six paper rows and two
+        departures, short runs and a small test set. Its numbers show the pipeline, not the result.
+
+        The baselines get 6 iterations: EM-GPS from a baseline that is still far from the target
+        makes large EM steps whose gains vary from step to step, which a policy of ``x̃`` alone
+        cannot follow (measured: from 3-iteration baselines its closed loop diverged).
+        """
+        base = dict(seeds=(0,), variants=PAPER_VARIANTS + ("GPS:MD/noise-aware fit", "EM-GPS:MD/paper step"),
+                    baseline_iterations=6, em_iterations=2, baseline_rollouts=10, em_rollouts=8,
+                    evaluation_rollouts=10, n_dists=4, n_rollouts=5)
+        return cls(**{**base, **changes})
+
+    def replace(self, **changes) -> "StudyConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["seeds"], d["variants"] = list(self.seeds), list(self.variants)
+        return d

@@ -1,0 +1,211 @@
+"""The reproduction study (SPEC §10): every variant on the same seeds and the same test set, one summary.
+
+:func:`reproduce` runs the cells (:mod:`.cells`) — the baselines first, then the EM-GPS rows from
+their controllers — in a process pool, evaluates the exact-model optimum and the noise-blind LQR
+on the same test set, and writes ``OUT/summary.json``, the figures and ``OUT/report.md``.
+Finished cells are kept: a re-run (or a run with more seeds) only computes what is missing; a
+folder that holds a study with another configuration is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+import traceback
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from ..config import Task, load_task, to_dict
+from ..evaluation import make_test_set, reference_evaluations
+from ..evaluation.protocol import Evaluation
+from ..files import write_json
+from .cells import cell_folder, run_cell
+from .config import StudyConfig
+from .report import write_figures, write_report
+from .variants import variant
+
+DEFAULT_TASK = Path(__file__).resolve().parents[2] / "models" / "pointmass.toml"
+PACKAGES = ("emgps-casadi", "numpy", "scipy", "casadi", "torch", "scikit-learn", "pymunk", "gymnasium", "matplotlib")
+
+
+def package_versions() -> dict:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def git_revision() -> str | None:
+    """Return the source tree's git revision (``None`` outside a git checkout)."""
+    try:
+        res = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+                             text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return res.stdout.strip() or None if res.returncode == 0 else None
+
+
+def _cell_job(args):
+    task_dict, name, seed, config_dict, out = args
+    from ..config import task_from_dict
+
+    # one BLAS/torch thread per worker: the algebra is small, and threads fight on 2 cores
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        cfg = dict(config_dict)
+        cfg["seeds"], cfg["variants"] = tuple(cfg["seeds"]), tuple(cfg["variants"])
+        return name, seed, run_cell(task_from_dict(task_dict), name, seed, StudyConfig(**cfg), Path(out)), None
+    except Exception:  # a failed cell is reported in the summary; the other cells go on
+        return name, seed, None, traceback.format_exc()
+
+
+def _confidence_interval(values) -> list | None:
+    values = np.asarray(values, float)
+    if values.size < 2:
+        return None
+    half = stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / np.sqrt(values.size)
+    return [float(values.mean() - half), float(values.mean() + half)]
+
+
+def aggregate(results: dict, references: dict, config: StudyConfig) -> dict:
+    """Return the per-variant rows of ``summary.json`` from the cells' results (see :func:`reproduce`)."""
+    rows = {}
+    for name in config.variants:
+        cells = [results[name][s] for s in config.seeds if results.get(name, {}).get(s)]
+        if not cells:
+            rows[name] = {"failed": True}
+            continue
+        evs = [Evaluation.from_dict(c["policy"]) for c in cells]
+        counts = [int(e.success.sum()) for e in evs]
+        n = evs[0].n_experiments
+        costs = np.concatenate([e.cost_to_go for e in evs])
+        q1, med, q3 = np.percentile(costs, [25, 50, 75])
+        row = {
+            "success": {"mean": float(np.mean(counts)), "per_seed": counts, "n_experiments": n,
+                        "ci95": _confidence_interval(counts)},
+            "success_rate": float(np.mean(counts) / n),
+            "cost_median": float(med), "cost_q1": float(q1), "cost_q3": float(q3),
+            "cost_mean": float(costs.mean()),
+            "action_var": float(np.mean([e.summary()["action_var"] for e in evs])),
+            "final_distance_mean": float(np.mean([e.final_distance.mean() for e in evs])),
+            "learning_samples": int(np.mean([c["learning_samples"] for c in cells])),
+            "local_controllers": {"success": float(np.mean([c["local"]["success"] for c in cells])),
+                                  "cost_median": float(np.median([c["local"]["cost_median"] for c in cells]))},
+            "learning_curve": [[p["learning_samples"], [c["learning_curve"][i]["success_rate"] for c in cells]]
+                               for i, p in enumerate(cells[0]["learning_curve"])],
+            "train_seconds": float(np.mean([c["train_seconds"] for c in cells])),
+            "seeds": [c["seed"] for c in cells],
+            "measures": variant(name).measures,
+        }
+        if variant(name).is_emgps:
+            row["loglik"] = {str(c["seed"]): c["loglik"] for c in cells}
+            row["theorem1"] = {str(c["seed"]): c["theorem1"] for c in cells}
+        rows[name] = row
+    for name, ev in references.items():
+        s = ev.summary()
+        rows[name] = {"success": {"mean": float(s["success"]), "per_seed": [s["success"]],
+                                  "n_experiments": s["n_experiments"], "ci95": None},
+                      "success_rate": s["success_rate"], "cost_median": s["cost_median"], "cost_q1": s["cost_q1"],
+                      "cost_q3": s["cost_q3"], "cost_mean": s["cost_mean"], "action_var": s["action_var"],
+                      "final_distance_mean": s["final_distance_mean"], "learning_samples": 0,
+                      "measures": {"exact-model optimum": "the best time-varying feedback on x̃ (exact model)",
+                                   "noise-blind LQR": "exact-model LQR that ignores the measurement noise"}[name]}
+    return rows
+
+
+def reproduce(out, config: StudyConfig | None = None, task: Task | None = None, jobs: int | None = None,
+              progress: bool = False) -> dict:
+    """Run the study into ``out`` and return ``summary.json``'s content.
+
+    Parameters
+    ----------
+    out : output folder (resumable)
+    config : StudyConfig (default: the full study)
+    task : the task (default ``models/pointmass.toml``)
+    jobs : worker processes (default: the machine's cores, at most 4)
+    progress : print one line per finished cell
+    """
+    config = StudyConfig() if config is None else config
+    task = load_task(DEFAULT_TASK) if task is None else task
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out: {out} exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"config": {k: v for k, v in config.to_dict().items() if k not in ("seeds", "variants")},
+            "task": to_dict(task)}
+    meta_path = out / "study.json"
+    if meta_path.exists():
+        saved = json.loads(meta_path.read_text())
+        for key in ("config", "task"):
+            diff = sorted(k for k in set(saved[key]) | set(meta[key]) if saved[key].get(k) != meta[key].get(k))
+            if diff:
+                raise ValueError(f"--out: {out} holds a study with a different {key}.{diff[0]}; use another folder")
+    write_json(meta_path, meta)
+    t_start = time.perf_counter()
+    test_set = make_test_set(task, config.n_dists, config.test_spread, config.test_seed)
+    write_json(out / "test_set.json", test_set.to_dict())
+    jobs = max(1, min(4, os.cpu_count() or 1)) if jobs is None else int(jobs)
+    results: dict = {}
+    failures = []
+    stages = [[v for v in config.variants if not variant(v).is_emgps], [v for v in config.variants if variant(v).is_emgps]]
+    for names in stages:
+        todo = [(to_dict(task), name, seed, config.to_dict(), str(out)) for name in names for seed in config.seeds]
+        if not todo:
+            continue
+        if jobs > 1 and len(todo) > 1:
+            # spawn: fresh workers, no torch or CasADi state forked from the parent
+            with ProcessPoolExecutor(min(jobs, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
+                finished = pool.map(_cell_job, todo)
+                finished = list(_report(finished, progress))
+        else:
+            finished = list(_report(map(_cell_job, todo), progress))
+        for name, seed, result, error in finished:
+            if error is None:
+                results.setdefault(name, {})[seed] = result
+            else:
+                failures.append({"variant": name, "seed": seed, "error": error.strip().splitlines()[-1]})
+                (cell_folder(out, name, seed)).mkdir(parents=True, exist_ok=True)
+                (cell_folder(out, name, seed) / "error.txt").write_text(error)
+    t0 = time.perf_counter()
+    refs = reference_evaluations(task, test_set, config.n_rollouts, seed=config.test_seed)
+    references = {"exact-model optimum": refs["oracle"], "noise-blind LQR": refs["lqr"]}
+    ref_seconds = time.perf_counter() - t0
+    summary = {
+        "variants": aggregate(results, references, config),
+        "failed_cells": failures,
+        "config": config.to_dict(),
+        "task": to_dict(task),
+        "test_set": test_set.to_dict(),
+        "versions": package_versions(),
+        "git_revision": git_revision(),
+        "seconds": {"total": time.perf_counter() - t_start, "references": ref_seconds},
+    }
+    write_json(out / "summary.json", summary)
+    figures = write_figures(out, summary, config, references)
+    write_report(out, summary, figures)
+    return summary
+
+
+def _report(finished, progress: bool):
+    for item in finished:
+        if progress:
+            name, seed, result, error = item
+            state = "failed: " + error.strip().splitlines()[-1] if error else \
+                f"policy success {result['policy']['summary']['success']}/{result['policy']['summary']['n_experiments']}"
+            print(f"  {name} (seed {seed}): {state}", flush=True)
+        yield item

@@ -1,0 +1,116 @@
+"""The reproduction study (SPEC §10): the summary's schema, reproducibility, resume, and EM-GPS end to end."""
+
+import json
+
+import numpy as np
+import pytest
+
+from emgps_casadi.cli import main
+from emgps_casadi.config import Task
+from emgps_casadi.study import StudyConfig, reproduce
+from emgps_casadi.study.cells import cell_folder
+from emgps_casadi.study.reproduce import aggregate
+from emgps_casadi.evaluation.protocol import Evaluation
+
+TINY = dict(baseline_iterations=1, em_iterations=1, baseline_rollouts=4, em_rollouts=4, evaluation_rollouts=4,
+            n_dists=2, n_rollouts=3)
+
+
+def tiny_task():
+    return Task(horizon=10)
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    config = StudyConfig(seeds=(0,), variants=("GPS:MD", "EM-GPS:MD"), **TINY)
+    return out, config, reproduce(out, config, task=tiny_task(), jobs=1)
+
+
+def test_the_summary_has_the_documented_schema(tiny_study):
+    out, config, summary = tiny_study
+    assert not summary["failed_cells"]
+    rows = summary["variants"]
+    assert set(rows) == {"GPS:MD", "EM-GPS:MD", "exact-model optimum", "noise-blind LQR"}
+    for name, row in rows.items():
+        for key in ("success", "cost_median", "cost_q1", "cost_q3", "action_var", "final_distance_mean",
+                    "learning_samples"):
+            assert key in row, (name, key)
+        assert set(row["success"]) == {"mean", "per_seed", "n_experiments", "ci95"}
+        assert row["success"]["n_experiments"] == 6
+        assert row["cost_q1"] <= row["cost_median"] <= row["cost_q3"]
+    em = rows["EM-GPS:MD"]
+    assert set(em["loglik"]["0"]) == {"0", "1"} and len(em["loglik"]["0"]["0"]) == 1
+    assert set(em["theorem1"]["0"]) >= {"lhs", "rhs", "holds"}
+    # EM-GPS's rollouts come on top of its baseline's
+    assert em["learning_samples"] == rows["GPS:MD"]["learning_samples"] + 2 * 4
+    for key in ("config", "task", "test_set", "versions", "git_revision", "seconds"):
+        assert key in summary
+    assert summary["versions"]["numpy"] == np.__version__
+    report = (out / "report.md").read_text()
+    assert "| EM-GPS:MD |" in report and "Theorem 1" in report
+    for fig in ("cost_boxplots.png", "success.png", "sample_efficiency.png"):
+        assert (out / fig).stat().st_size > 5_000
+
+
+def test_aggregates_are_recomputed_from_the_cells(tiny_study):
+    # the row's numbers follow from the cell's per-experiment data (an independent recomputation)
+    out, config, summary = tiny_study
+    cell = json.loads((cell_folder(out, "GPS:MD", 0) / "evaluation.json").read_text())
+    ev = Evaluation.from_dict(cell["policy"])
+    row = summary["variants"]["GPS:MD"]
+    assert row["success"]["per_seed"] == [int(np.sum(cell["policy"]["success"]))]
+    assert row["cost_median"] == pytest.approx(float(np.median(cell["policy"]["cost_to_go"])))
+    assert row["final_distance_mean"] == pytest.approx(float(np.mean(ev.final_distance)))
+    again = aggregate({"GPS:MD": {0: cell}}, {}, config.replace(variants=("GPS:MD",)))
+    assert again["GPS:MD"]["cost_q3"] == pytest.approx(row["cost_q3"])
+
+
+def test_a_rerun_keeps_the_finished_cells_and_refuses_another_configuration(tiny_study):
+    out, config, summary = tiny_study
+    stamp = (cell_folder(out, "EM-GPS:MD", 0) / "evaluation.json").stat().st_mtime_ns
+    again = reproduce(out, config, task=tiny_task(), jobs=1)
+    assert (cell_folder(out, "EM-GPS:MD", 0) / "evaluation.json").stat().st_mtime_ns == stamp
+    assert again["variants"]["EM-GPS:MD"]["cost_median"] == summary["variants"]["EM-GPS:MD"]["cost_median"]
+    with pytest.raises(ValueError, match="config.em_iterations"):
+        reproduce(out, config.replace(em_iterations=2), task=tiny_task(), jobs=1)
+
+
+def test_the_same_seed_gives_the_same_summary(tmp_path):
+    config = StudyConfig(seeds=(3,), variants=("GPS:MD",), **TINY)
+    a = reproduce(tmp_path / "a", config, task=tiny_task(), jobs=1)["variants"]
+    b = reproduce(tmp_path / "b", config, task=tiny_task(), jobs=1)["variants"]
+    for rows in (a, b):
+        for row in rows.values():
+            row.pop("train_seconds", None)
+    assert a == b
+
+
+def test_config_checks():
+    with pytest.raises(ValueError, match="starts from 'GPS:MD'"):
+        StudyConfig(variants=("EM-GPS:MD",))
+    with pytest.raises(ValueError, match="unknown study variant"):
+        StudyConfig(variants=("GPS:XX",))
+    with pytest.raises(ValueError, match="seeds"):
+        StudyConfig(seeds=())
+
+
+def test_emgps_from_a_saved_baseline_and_its_evaluation_by_the_cli(tiny_study, tmp_path, capsys):
+    out, _, _ = tiny_study
+    base = cell_folder(out, "GPS:MD", 0)
+    task_file = tmp_path / "task.toml"
+    task_file.write_text("horizon = 10\n")
+    args = ["run", str(task_file), "--algorithm", "emgps-md", "--from", str(base), "--iterations", "1",
+            "--rollouts", "4", "--out", str(tmp_path / "em"), "--quiet"]
+    assert main(args) == 0
+    assert "global policy" in capsys.readouterr().out
+    hist = json.loads((tmp_path / "em" / "history.json").read_text())
+    assert hist["algorithm"] == "emgps" and [p["iteration"] for p in hist["policy_records"]] == [1, 1]
+    assert main(["run", str(task_file), "--algorithm", "emgps-pi", "--from", str(base), "--out",
+                 str(tmp_path / "x"), "--quiet"]) == 2
+    assert "holds a 'gps-md' run" in capsys.readouterr().err
+    assert main(["evaluate", str(tmp_path / "em"), "--n-dists", "2", "--n-rollouts", "2"]) == 0
+    res = json.loads((tmp_path / "em" / "evaluation.json").read_text())
+    assert res["policy"]["n_experiments"] == 4 and set(res["reference"]) == {"oracle", "lqr"}
+    assert main(["evaluate", str(tmp_path / "nothing")]) == 2
+    assert "RUN_DIR" in capsys.readouterr().err
