@@ -12,7 +12,8 @@ from emgps_casadi.study.cells import cell_folder
 from emgps_casadi.study.reproduce import aggregate
 from emgps_casadi.evaluation.protocol import Evaluation
 
-TINY = dict(baseline_iterations=1, em_iterations=1, baseline_rollouts=4, em_rollouts=4, evaluation_rollouts=4,
+# the baselines keep their algorithm's rollout count (None), as in the full study
+TINY = dict(baseline_iterations=1, em_iterations=1, baseline_rollouts=None, em_rollouts=4, evaluation_rollouts=4,
             n_dists=2, n_rollouts=3)
 
 
@@ -43,6 +44,7 @@ def test_the_summary_has_the_documented_schema(tiny_study):
     assert set(em["loglik"]["0"]) == {"0", "1"} and len(em["loglik"]["0"]["0"]) == 1
     assert set(em["theorem1"]["0"]) >= {"lhs", "rhs", "holds"}
     # EM-GPS's rollouts come on top of its baseline's
+    assert rows["GPS:MD"]["learning_samples"] == 1 * 2 * 20  # iterations × conditions × GPS:MD's default
     assert em["learning_samples"] == rows["GPS:MD"]["learning_samples"] + 2 * 4
     for key in ("config", "task", "test_set", "versions", "git_revision", "seconds"):
         assert key in summary

@@ -33,7 +33,7 @@ def cell_folder(out: Path, name: str, seed: int) -> Path:
 def _learning_curve_baseline(history: dict) -> list[dict]:
     """Per iteration ≥ 1: the global policy's mean success and cost over the conditions, and the rollouts used so far."""
     per_it = {}
-    rollouts = history["settings"]["rollouts_per_condition"]
+    rollouts = GPSSettings.from_dict(history["settings"]).resolved("rollouts_per_condition")
     for r in history["records"]:
         if r["policy"]:
             per_it.setdefault(r["iteration"], []).append(r["policy"])
