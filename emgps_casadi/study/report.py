@@ -30,6 +30,9 @@ def _evaluations_of_first_seed(out: Path, summary: dict) -> dict:
     return evs
 
 
+evaluations_of_first_seed = _evaluations_of_first_seed
+
+
 def write_figures(out, summary: dict, config, references: dict) -> list[str]:
     """Write the study's PNGs into ``out`` and return their file names."""
     out = Path(out)
