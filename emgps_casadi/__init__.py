@@ -10,7 +10,7 @@ Importing the package registers the gymnasium environment ``emgps/PointMass-v0``
 neither casadi nor torch (the stages that need them import them).
 """
 
-from .config import Task, load_task
+from .config import ConfigError, Task, UsageError, load_task
 from .controllers import LinearGaussianController, theta_step_layout
 from .costs import QuadraticCost
 from .envs import ENV_ID, PointMass
@@ -19,12 +19,14 @@ from .rollouts import Trajectories, sample_rollouts
 __version__ = "0.1.0"
 
 __all__ = [
+    "ConfigError",
     "ENV_ID",
     "LinearGaussianController",
     "PointMass",
     "QuadraticCost",
     "Task",
     "Trajectories",
+    "UsageError",
     "load_task",
     "sample_rollouts",
     "theta_step_layout",

@@ -4,13 +4,96 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import dis
+import os
+import re
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__
+from .config import UsageError
 from .files import write_json
+
+_PACKAGE = Path(__file__).resolve().parent
+
+EM_FLAGS = {
+    "iterations": "--iterations", "rollouts_per_condition": "--rollouts", "evaluation_rollouts": "--eval-rollouts",
+    "temperature": "--temperature", "inner_iterations": "--inner-iterations", "newton_steps": "--newton-steps",
+    "step_rule": "--step-rule", "mode": "--mode", "covariance_update": "--covariance-update", "latent": "--latent",
+    "noise_aware": "--noise-aware", "seed": "--seed", "method": "--dynamics", "conditions": "--condition",
+    "initial_controllers": "--start, --variance", "task": "TASK",
+}
+"""The ``emgps em`` flag of each setting, so that a setting's message names what the user typed."""
+
+GPS_FLAGS = {
+    "rollouts_per_condition": "--rollouts", "evaluation_rollouts": "--eval-rollouts", "initial_variance": "--variance",
+    "identification": "--identification", "initialisation": "--init", "seed": "--seed",
+}
+"""The same for the settings of ``emgps run``."""
+
+
+def _is_user_error(err: BaseException) -> bool:
+    """Whether ``err`` is input the user can fix: printed in one line rather than with a traceback."""
+    if isinstance(err, UsageError):
+        return True
+    # A plain ValueError counts when a `raise` statement of this package raised it: the setting
+    # checks of the modules that raise ValueError name what is wrong. NumPy's never count:
+    # LinAlgError is a ValueError subclass, and a broadcast error comes from an operator or from
+    # NumPy's own code, not from one of our raise statements.
+    tb = err.__traceback__
+    if type(err) is not ValueError or tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    code = tb.tb_frame.f_code
+    if not Path(code.co_filename).resolve().is_relative_to(_PACKAGE):
+        return False
+    return any(ins.offset == tb.tb_lasti and ins.opname == "RAISE_VARARGS" for ins in dis.get_instructions(code))
+
+
+def _flagged(err: BaseException, flags: dict) -> UsageError:
+    """Return ``err`` as a UsageError that names the flag the user typed.
+
+    A leading ``setting:`` becomes the flag; a resumed run's ``a different settings.temperature``
+    gets the flag beside it.
+    """
+    message = str(err)
+    name, sep, rest = message.partition(":")
+    if sep and name in flags:
+        return UsageError(f"{flags[name]}:{rest}")
+    match = re.search(r"a different ([\w.]+);", message)
+    if match:
+        key = match.group(1)
+        section, _, field = key.partition(".")
+        flag = flags.get(key) or (flags.get(field) if section in ("settings", "dynamics") else flags.get(section))
+        if flag:
+            message = message.replace(f"a different {key};", f"a different {key} ({flag});", 1)
+    return UsageError(message)
+
+
+def _check_at_least(flag: str, value, low: int) -> None:
+    if value is not None and value < low:
+        raise UsageError(f"{flag}: must be at least {low}, got {value}")
+
+
+def _check_positive(flag: str, value) -> None:
+    if value is not None and not (np.isfinite(value) and value > 0):
+        raise UsageError(f"{flag}: must be a positive number, got {value}")
+
+
+def _output_folder(out: Path) -> Path:
+    """Return ``out`` (``--out``), created and checked writable before any work is done."""
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UsageError(f"--out: cannot create the folder {out} ({err.strerror or err})") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise UsageError(f"--out: the folder {out} is not writable")
+    return out
 
 
 def cmd_rollout(args) -> int:
@@ -63,26 +146,43 @@ def cmd_em(args) -> int:
     from .trajopt import finite_horizon_lqr
 
     task = load_task(args.task)
-    env = PointMass(task)
-    if args.start == "drift":
-        controller0 = drift_controller(task, variance=args.variance)
-    else:
-        A, B, c = exact_linear_dynamics(task)
-        controller0 = finite_horizon_lqr(A, B, c, env.cost, task.horizon, variance=args.variance)
+    # every flag is checked before any work, each message naming the flag
+    _check_at_least("--iterations", args.iterations, 1)
+    _check_at_least("--rollouts", args.rollouts, 1)
+    _check_at_least("--eval-rollouts", args.eval_rollouts, 2)  # the true cost's standard error needs two
+    _check_positive("--variance", args.variance)
+    _check_positive("--temperature", args.temperature)
+    _check_at_least("--seed", args.seed, 0)
+    n_conditions = len(task.conditions)
+    if args.condition is not None and not 0 <= args.condition < n_conditions:
+        raise UsageError(f"--condition: the task has {n_conditions} conditions (0 to {n_conditions - 1}), "
+                         f"got {args.condition}")
     preset = EMSettings.paper if args.step_rule == "paper" else EMSettings
     chosen = {k: v for k, v in dict(
         mode=args.mode, covariance_update=args.covariance_update, temperature=args.temperature,
         noise_aware=args.noise_aware, latent=args.latent, inner_iterations=args.inner_iterations,
         newton_steps=args.newton_steps,
     ).items() if v is not None}
-    settings = preset(rollouts_per_condition=args.rollouts, evaluation_rollouts=args.eval_rollouts, seed=args.seed,
-                      **chosen)
+    try:
+        settings = preset(rollouts_per_condition=args.rollouts, evaluation_rollouts=args.eval_rollouts,
+                          seed=args.seed, **chosen)
+    except UsageError as err:
+        raise _flagged(err, EM_FLAGS) from None
+    out = _output_folder(Path(args.out))
+    env = PointMass(task)
+    if args.start == "drift":
+        controller0 = drift_controller(task, variance=args.variance)
+    else:
+        A, B, c = exact_linear_dynamics(task)
+        controller0 = finite_horizon_lqr(A, B, c, env.cost, task.horizon, variance=args.variance)
     dynamics = DynamicsSettings.for_task(task, method=args.dynamics)
     opt = EMTrajectoryOptimizer(env.cost, settings, cost_channel=dynamics.cost_channel)
-    out = Path(args.out)
     conditions = None if args.condition is None else [args.condition]
-    _, records = opt.run(env, controller0, args.iterations, dynamics_settings=dynamics,
-                         conditions=conditions, out_dir=out, progress=not args.quiet)
+    try:
+        _, records = opt.run(env, controller0, args.iterations, dynamics_settings=dynamics,
+                             conditions=conditions, out_dir=out, progress=not args.quiet)
+    except UsageError as err:
+        raise _flagged(err, EM_FLAGS) from None
     fig = plot_em_history(records, title=f"{task.name}: EM, {settings.step_rule} step, mode {settings.mode}")
     fig.savefig(out / "em_history.png", dpi=110)
     first = np.mean([r.true_cost for r in records if r.iteration == 0])
@@ -105,7 +205,12 @@ def _gps_settings(args, algorithm: str):
         identification=args.identification, rollouts_per_condition=args.rollouts,
         evaluation_rollouts=args.eval_rollouts, initialisation=args.init, initial_variance=args.variance,
     ).items() if v is not None}
-    return GPSSettings(algorithm=algorithm, seed=args.seed, **chosen)
+    try:
+        return GPSSettings(algorithm=algorithm, seed=args.seed, **chosen)
+    except ValueError as err:
+        if not _is_user_error(err):
+            raise
+        raise _flagged(err, GPS_FLAGS) from None
 
 
 def _baseline_controllers(source: Path, baseline: str, conditions):
@@ -142,6 +247,10 @@ def cmd_run(args) -> int:
     task = load_task(args.task)
     if args.iterations is not None and args.iterations < 1:
         raise ValueError(f"--iterations: must be at least 1, got {args.iterations}")
+    # the settings' own checks name their fields (rollouts_per_condition); these name the flags
+    _check_at_least("--rollouts", args.rollouts, 2)
+    _check_at_least("--eval-rollouts", args.eval_rollouts, 2)
+    _check_positive("--variance", args.variance)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out: {out} exists and is not a folder")
@@ -386,15 +495,29 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run the ``emgps`` command line; return its exit status.
+
+    Input the user can fix (:func:`_is_user_error`: a :class:`~emgps_casadi.config.UsageError`,
+    or a setting's ``ValueError``) is one line ``emgps COMMAND: error: MESSAGE`` on stderr and
+    status 2; a controller that diverged is one line and status 1. Everything else (a bug, a
+    singular matrix, a solver failure) keeps its traceback.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
-    from .config import ConfigError
+
+    def error(message, status):
+        print(f"emgps {args.command}: error: {' '.join(str(message).split())}", file=sys.stderr)
+        return status
 
     try:
         return args.func(args)
-    except (ConfigError, ValueError) as err:
-        print(f"emgps {args.command}: error: {err}", file=sys.stderr)
-        return 2
+    except FloatingPointError as err:
+        # a run-time failure, not bad input: the controller produced a non-finite action
+        return error(f"the controller diverged: {err}", 1)
+    except ValueError as err:
+        if not _is_user_error(err):
+            raise
+        return error(err, 2)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -3,7 +3,8 @@
 A task file holds the physics, the measurement noise, the horizon, the cost and the training
 conditions. :func:`load_task` validates everything and raises :class:`ConfigError` with a
 one-line message naming the offending key (``cost.Qx: must be symmetric positive
-semidefinite``), so a typo never becomes a silent default.
+semidefinite``), so a typo never becomes a silent default. :class:`UsageError`, its base, is
+what every user-facing check of the package raises.
 """
 
 from __future__ import annotations
@@ -25,7 +26,17 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 
-class ConfigError(ValueError):
+class UsageError(ValueError):
+    """Input the user can fix: a flag, a setting, a task file or an output folder.
+
+    The message is one line that starts with what the user typed (``--iterations: must be at
+    least 1, got 0``, ``temperature: must be a positive number``, ``results/em/history.json:
+    missing key 'records'``); the ``emgps`` command prints it without a traceback. Errors that
+    signal a bug or a numerical failure are never of this type.
+    """
+
+
+class ConfigError(UsageError):
     """An invalid task file or setting; the message names the key."""
 
 

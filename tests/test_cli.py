@@ -1,6 +1,8 @@
 """End-to-end: the `emgps` console script."""
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -75,3 +77,217 @@ def test_run_a_gps_baseline_writes_its_artifacts_and_refuses_bad_input(tmp_path,
 def test_help(args):
     res = subprocess.run([sys.executable, "-m", "emgps_casadi.cli", *args], capture_output=True, text=True)
     assert res.returncode == 0 and "usage: emgps" in res.stdout
+
+
+# -- bad input gets one clear line ---------------------------------------------------------------
+
+
+def short_task(tmp_path):
+    path = tmp_path / "short.toml"
+    path.write_text("horizon = 10\n")
+    return path
+
+
+def em_args(task, out, *extra, iterations="1"):
+    return ["em", str(task), "--iterations", iterations, "--rollouts", "4", "--eval-rollouts", "4",
+            "--condition", "0", "--out", str(out), "--quiet", *extra]
+
+
+def one_line_error(capsys, command="em"):
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.count("\n") == 1 and err.startswith(f"emgps {command}: error: "), err
+    return err
+
+
+@pytest.mark.parametrize("flag, value, message", [
+    ("--iterations", "-1", "--iterations: must be at least 1, got -1"),
+    ("--iterations", "0", "--iterations: must be at least 1, got 0"),
+    ("--rollouts", "0", "--rollouts: must be at least 1, got 0"),
+    ("--eval-rollouts", "1", "--eval-rollouts: must be at least 2, got 1"),
+    ("--variance", "-1", "--variance: must be a positive number, got -1"),
+    ("--temperature", "0", "--temperature: must be a positive number, got 0"),
+    ("--newton-steps", "0", "--newton-steps: must be an integer >= 1, got 0"),
+    ("--condition", "2", "--condition: the task has 2 conditions (0 to 1), got 2"),
+])
+def test_em_refuses_an_impossible_flag_by_its_name(tmp_path, capsys, flag, value, message):
+    out = tmp_path / "em"
+    assert main(em_args(short_task(tmp_path), out, flag, value)) == 2
+    assert message in one_line_error(capsys)
+    assert not out.exists()  # refused before any work
+
+
+def test_em_refuses_an_out_that_is_a_file(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    assert main(em_args(short_task(tmp_path), tmp_path / "file")) == 2
+    assert f"--out: {tmp_path / 'file'} exists and is not a folder" in one_line_error(capsys)
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root can write anywhere")
+def test_em_refuses_an_out_it_cannot_create(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    try:
+        assert main(em_args(short_task(tmp_path), locked / "em")) == 2
+    finally:
+        locked.chmod(0o755)
+    assert f"--out: cannot create the folder {locked / 'em'}" in one_line_error(capsys)
+
+
+def test_em_refuses_an_out_it_cannot_write(tmp_path, capsys, monkeypatch):
+    # as root can write anywhere, the folder's permission is what os.access reports
+    out = tmp_path / "em"
+    out.mkdir()
+    monkeypatch.setattr(os, "access", lambda path, mode: Path(path) != out)
+    assert main(em_args(short_task(tmp_path), out)) == 2
+    assert f"--out: the folder {out} is not writable" in one_line_error(capsys)
+
+
+@pytest.fixture(scope="module")
+def em_run(tmp_path_factory):
+    """A finished two-iteration ``emgps em`` run on the short task: ``(task file, its folder)``."""
+    root = tmp_path_factory.mktemp("em_run")
+    task = short_task(root)
+    assert main(em_args(task, root / "em", iterations="2")) == 0
+    return task, root / "em"
+
+
+def copy_run(em_run, tmp_path):
+    task, out = em_run
+    shutil.copytree(out, tmp_path / "em")
+    return task, tmp_path / "em"
+
+
+@pytest.mark.parametrize("change, named", [
+    (["--condition", "1"], "a different conditions (--condition);"),
+    (["--temperature", "0.1"], "a different settings.temperature (--temperature);"),
+    (["--variance", "0.4"], "a different initial_controllers (--start, --variance);"),
+    (["--start", "lqr"], "a different initial_controllers (--start, --variance);"),
+    (["--dynamics", "naive"], "a different dynamics.method (--dynamics);"),
+    (["--seed", "1"], "a different settings.seed (--seed);"),
+])
+def test_em_refuses_to_resume_with_other_settings(em_run, tmp_path, capsys, change, named):
+    task, out = copy_run(em_run, tmp_path)
+    args = em_args(task, out, iterations="3")
+    if change[0] == "--condition":
+        args[args.index("--condition") + 1] = change[1]
+    else:
+        args += change
+    before = (out / "history.json").read_text()
+    assert main(args) == 2
+    err = one_line_error(capsys)
+    assert f"the output folder holds a run with {named} resume with the same settings or choose another" in err
+    assert (out / "history.json").read_text() == before
+
+
+def test_em_refuses_to_resume_with_another_task(em_run, tmp_path, capsys):
+    _, out = copy_run(em_run, tmp_path)
+    other = tmp_path / "other.toml"
+    other.write_text("horizon = 10\n[noise]\nvariance = 0.2\n")
+    assert main(em_args(other, out, iterations="3")) == 2
+    assert "a different task.noise (TASK);" in one_line_error(capsys)
+
+
+def test_em_refuses_fewer_iterations_than_the_folder_holds(em_run, tmp_path, capsys):
+    task, out = copy_run(em_run, tmp_path)
+    assert main(em_args(task, out, iterations="1")) == 2
+    assert ("--iterations: the output folder already holds 2 iterations, more than the 1 asked for"
+            in one_line_error(capsys))
+
+
+def test_em_history_stores_the_configuration(em_run):
+    from emgps_casadi.config import load_task, to_dict
+
+    task, out = em_run
+    hist = json.loads((out / "history.json").read_text())
+    assert hist["conditions"] == [0] and hist["task"] == to_dict(load_task(task))
+    assert hist["settings"]["rollouts_per_condition"] == 4 and hist["dynamics"]["method"] == "latent-ipopt"
+    assert len(hist["initial_controllers"]) == 16 and hist["iterations"] == hist["completed_iterations"] == 2
+
+
+@pytest.mark.parametrize("damage, named", [
+    (lambda h: h.pop("records"), "missing key 'records'"),
+    (lambda h: h.pop("conditions"), "missing key 'conditions'"),
+    (lambda h: h.pop("completed_iterations"), "missing key 'completed_iterations'"),
+    (lambda h: h["records"][1].pop("true_cost"), "records[1]: missing key 'true_cost'"),
+    (None, "not valid JSON"),
+])
+def test_em_damaged_history_is_one_line_naming_the_file_and_key(em_run, tmp_path, capsys, damage, named):
+    task, out = copy_run(em_run, tmp_path)
+    path = out / "history.json"
+    if damage is None:
+        path.write_text(path.read_text()[:-20])
+    else:
+        hist = json.loads(path.read_text())
+        damage(hist)
+        path.write_text(json.dumps(hist))
+    assert main(em_args(task, out, iterations="3")) == 2
+    assert f"{path}: {named}" in one_line_error(capsys)
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+def test_em_diverging_controller_is_one_line_with_status_1(tmp_path, capsys, monkeypatch):
+    from emgps_casadi.em import EMTrajectoryOptimizer
+
+    fit = EMTrajectoryOptimizer.fit
+
+    def diverging(self, *args, **kwargs):
+        new, hist = fit(self, *args, **kwargs)
+        return new.with_params(F=np.full_like(new.F, 1e308)), hist  # finite gains, non-finite actions
+
+    monkeypatch.setattr(EMTrajectoryOptimizer, "fit", diverging)
+    out = tmp_path / "em"
+    assert main(em_args(short_task(tmp_path), out)) == 1
+    err = one_line_error(capsys)
+    assert "the controller diverged: policy returned a non-finite action at step 0 (condition 0) at iteration 1" in err
+    assert f"{out} holds the 1 completed iterations" in err
+    assert json.loads((out / "history.json").read_text())["completed_iterations"] == 1
+
+
+def test_internal_errors_keep_their_traceback(tmp_path, monkeypatch):
+    import emgps_casadi.envs as envs
+    from emgps_casadi.cli import _is_user_error
+    from emgps_casadi.gps import GPSSettings
+
+    task = short_task(tmp_path)
+
+    def singular(task, variance):
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    monkeypatch.setattr(envs, "drift_controller", singular)
+    with pytest.raises(np.linalg.LinAlgError):
+        main(em_args(task, tmp_path / "a"))
+
+    def broadcast(task, variance):  # a shape bug inside the package's own arithmetic
+        return task.make_cost().Y(np.zeros((2, 3, 4)), np.zeros((5, 2)))
+
+    monkeypatch.setattr(envs, "drift_controller", broadcast)
+    with pytest.raises(ValueError, match="broadcast"):
+        main(em_args(task, tmp_path / "b"))
+
+    def missing(task, variance):
+        return {}["F"]
+
+    monkeypatch.setattr(envs, "drift_controller", missing)
+    with pytest.raises(KeyError):
+        main(em_args(task, tmp_path / "c"))
+
+    # a setting's own check (a plain ValueError raised by the package) is the user's
+    with pytest.raises(ValueError) as caught:
+        GPSSettings(rollouts_per_condition=1)
+    assert _is_user_error(caught.value)
+
+
+@pytest.mark.parametrize("flag, value, message", [
+    ("--rollouts", "1", "--rollouts: must be at least 2, got 1"),
+    ("--eval-rollouts", "1", "--eval-rollouts: must be at least 2, got 1"),
+    ("--variance", "0", "--variance: must be a positive number, got 0"),
+    ("--variance", "-1", "--variance: must be a positive number, got -1"),
+])
+def test_run_refuses_an_impossible_flag_by_its_name(tmp_path, capsys, flag, value, message):
+    out = tmp_path / "gps"
+    args = ["run", str(short_task(tmp_path)), "--algorithm", "gps-md", "--iterations", "1", "--condition", "0",
+            "--out", str(out), "--quiet", flag, value]
+    assert main(args) == 2
+    assert message in one_line_error(capsys, "run")
+    assert not out.exists()

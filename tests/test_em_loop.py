@@ -76,3 +76,118 @@ def test_loop_rejects_mismatched_settings(env):
         opt.run(env, weak_controller(30), 1, dynamics_settings=DynamicsSettings(measurement_noise=0.3, cost_channel="exp"))
     with pytest.raises(ValueError, match="2 conditions"):
         opt.run(env, [weak_controller(30)] * 3, 1)
+
+
+def test_loop_refuses_to_resume_another_configuration_or_fewer_iterations(env, tmp_path):
+    from emgps_casadi.config import UsageError
+
+    opt = EMTrajectoryOptimizer(env.cost, quick_settings())
+    short = PointMass(Task(horizon=10))
+    opt.run(short, weak_controller(10), iterations=1, conditions=[0], out_dir=tmp_path)
+    before = (tmp_path / "history.json").read_text()
+    with pytest.raises(UsageError, match="a different conditions;"):
+        opt.run(short, [weak_controller(10)] * 2, iterations=2, out_dir=tmp_path)
+    with pytest.raises(UsageError, match="a different settings.temperature;"):
+        EMTrajectoryOptimizer(env.cost, quick_settings(temperature=0.5)).run(
+            short, weak_controller(10), iterations=2, conditions=[0], out_dir=tmp_path)
+    with pytest.raises(UsageError, match="a different initial_controllers;"):
+        opt.run(short, weak_controller(10).with_params(e=np.zeros((10, 2))), iterations=2, conditions=[0],
+                out_dir=tmp_path)
+    assert (tmp_path / "history.json").read_text() == before
+    hist = json.loads(before)
+    hist["completed_iterations"] = 3  # as a longer run would leave it
+    (tmp_path / "history.json").write_text(json.dumps(hist))
+    with pytest.raises(UsageError, match="already holds 3 iterations, more than the 2 asked for"):
+        opt.run(short, weak_controller(10), iterations=2, conditions=[0], out_dir=tmp_path)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(iterations=0), "iterations: must be an integer of at least 1, got 0"),
+    (dict(iterations=-1), "iterations: must be an integer of at least 1, got -1"),
+    (dict(conditions=[2]), r"conditions: \[2\] is not a non-empty list"),
+    (dict(conditions=[]), r"conditions: \[\] is not a non-empty list"),
+    (dict(conditions=[0, 0]), r"conditions: \[0, 0\] is not a non-empty list of distinct"),
+    (dict(controller0=LinearGaussianController.constant(10, 4, 2)), r"controller0: \(K, nx, nu\) = \(10, 4, 2\)"),
+])
+def test_loop_names_an_impossible_argument(env, kwargs, match):
+    from emgps_casadi.config import UsageError
+
+    opt = EMTrajectoryOptimizer(env.cost, quick_settings())
+    args = dict(controller0=weak_controller(30), iterations=1, conditions=[0]) | kwargs
+    with pytest.raises(UsageError, match=match):
+        opt.run(env, args.pop("controller0"), **args)
+
+
+@pytest.mark.parametrize("changes, match", [
+    (dict(evaluation_rollouts=1), "evaluation_rollouts: must be an integer >= 2, got 1"),
+    (dict(rollouts_per_condition=0), "rollouts_per_condition: must be an integer >= 1, got 0"),
+    (dict(temperature=0.0), "temperature: must be a positive number, got 0.0"),
+    (dict(seed=-1), "seed: must be a non-negative integer or None, got -1"),
+    (dict(iw_prior_dof="1"), "iw_prior_dof: must be a non-negative number"),
+    (dict(nonsense=1), "nonsense: unknown EM setting"),
+])
+def test_settings_name_an_impossible_value(changes, match):
+    from emgps_casadi import UsageError
+
+    with pytest.raises(UsageError, match=match):
+        EMSettings().replace(**changes)
+    assert issubclass(UsageError, ValueError)
+
+
+def test_an_ipopt_error_in_the_mstep_says_where(monkeypatch):
+    """CasADi raises when the solver call itself breaks: the loop re-raises it with where it happened."""
+    from emgps_casadi.em import optimizer
+
+    def broken(**kwargs):
+        raise RuntimeError("Error in Function::call for 'mstep' [IpoptInterface]")
+
+    def mstep_solver(*args):
+        solver = real(*args)  # the cached one, its IPOPT call broken for this test only
+        monkeypatch.setattr(solver, "solver", broken)
+        return solver
+
+    real = optimizer.mstep_solver
+    monkeypatch.setattr(optimizer, "mstep_solver", mstep_solver)
+    settings = quick_settings(rollouts_per_condition=4, evaluation_rollouts=4)
+    short = PointMass(Task(horizon=10))
+    opt = EMTrajectoryOptimizer(short.cost, settings)
+    with pytest.raises(RuntimeError, match=r"at iteration 0, condition 0: M-step \(IPOPT\) failed at K=10: Error in") as caught:
+        opt.run(short, weak_controller(10), iterations=1, conditions=[0])
+    assert not isinstance(caught.value, ValueError)
+
+
+def test_an_ipopt_error_in_the_identification_keeps_the_start_and_says_so(monkeypatch):
+    from emgps_casadi.dynamics import identification
+    from emgps_casadi.rollouts import sample_rollouts
+
+    short = PointMass(Task(horizon=10))
+    traj = sample_rollouts(short, weak_controller(10), [0], 4, seed=0)
+    R = 0.3 * np.eye(4)
+    init = identification.naive_fit(traj.observations, traj.actions, R)
+
+    def broken(*args):
+        def call(**kwargs):
+            raise RuntimeError("Error in Function::call for 'identify'\n  [IpoptInterface] boom")
+        return call
+
+    monkeypatch.setattr(identification, "_solver", broken)
+    model = identification.ipopt_fit(traj.observations, traj.actions, R, init)
+    assert model.method == "naive" and not model.converged
+    assert any("latent-ipopt: IPOPT raised an error (Error in Function::call for 'identify' [IpoptInterface] boom)"
+               in e for e in model.events)
+    assert any("kept the start, a naive fit" in e for e in model.events)
+    np.testing.assert_allclose(model.A, init.A)
+
+
+def test_an_ipopt_error_in_the_exact_model_optimum_says_where(monkeypatch):
+    from emgps_casadi.trajopt import reference
+
+    task = Task(horizon=10)
+    nlp = reference._oracle_nlp(10, 4, 2)
+
+    def broken(**kwargs):
+        raise RuntimeError("Error in Function::call for 'oracle'")
+
+    monkeypatch.setattr(nlp, "solver", broken)
+    with pytest.raises(RuntimeError, match=r"exact-model optimum \(IPOPT\) failed for condition 1 at K=10"):
+        reference.exact_model_optimum(task, 1, start=reference.noise_blind_lqr(task, 1).controller)

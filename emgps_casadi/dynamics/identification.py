@@ -294,7 +294,10 @@ def _solver(nx: int, nu: int, K: int, N: int, measurement_noise: tuple, max_iter
         "ipopt.max_iter": int(max_iterations), "ipopt.tol": float(tolerance),
         "ipopt.hessian_approximation": "exact",
     }
-    return ca.nlpsol("identify", "ipopt", {"x": theta, "p": p, "f": obj}, opts)
+    try:
+        return ca.nlpsol("identify", "ipopt", {"x": theta, "p": p, "f": obj}, opts)
+    except RuntimeError as err:
+        raise RuntimeError(f"latent-ipopt identification: building the NLP failed at K={K}, N={N}: {err}") from err
 
 
 def ipopt_fit(observations, actions, R, init: IdentifiedModel, max_iterations=500, tolerance=1e-8,
@@ -305,8 +308,8 @@ def ipopt_fit(observations, actions, R, init: IdentifiedModel, max_iterations=50
     over ``θ`` with IPOPT and its exact Hessian, starting from ``init``; the Cholesky diagonals
     are bounded by ``√min_variance``. The returned log-likelihood is recomputed with the
     numeric smoother. ``converged`` is IPOPT's own verdict (``success``). If the solve ends
-    below its starting point, the starting point is returned, labelled with *its* method,
-    and ``events`` says so.
+    below its starting point, or IPOPT raises, the starting point is returned, labelled with
+    *its* method, and ``events`` says so (with IPOPT's error).
 
     Parameters
     ----------
@@ -334,17 +337,24 @@ def ipopt_fit(observations, actions, R, init: IdentifiedModel, max_iterations=50
     lbx = theta_lower_bounds(nx, nu, min_variance)
     x0 = pack_theta(init.A, init.B, init.c, init.Q, init.x1_mean, init.x1_cov, min_variance)
     x0 = np.maximum(x0, lbx + 1e-3 * np.sqrt(min_variance))  # strictly inside the bounds
-    sol = solver(x0=x0, p=p, lbx=lbx)
-    stats = solver.stats()
-    status, n_iter = str(stats["return_status"]), int(stats["iter_count"])
     events: list[str] = []
-    converged = bool(stats["success"])
-    if not converged:
-        _event(events, f"latent-ipopt: IPOPT stopped unconverged ({status}) after {n_iter} iterations "
-                       f"(cap {int(max_iterations)})")
-    elif status != "Solve_Succeeded":
-        _event(events, f"latent-ipopt: IPOPT met only its acceptable tolerance ({status})")
-    theta = np.asarray(sol["x"], dtype=float).reshape(-1)
+    try:
+        sol = solver(x0=x0, p=p, lbx=lbx)
+    except RuntimeError as err:
+        # the start is a valid fit: keep it (below), with the error in the report
+        sol = None
+        status, n_iter, converged = "error", 0, False
+        _event(events, f"latent-ipopt: IPOPT raised an error ({' '.join(str(err).split())})", logging.WARNING)
+    if sol is not None:
+        stats = solver.stats()
+        status, n_iter = str(stats["return_status"]), int(stats["iter_count"])
+        converged = bool(stats["success"])
+        if not converged:
+            _event(events, f"latent-ipopt: IPOPT stopped unconverged ({status}) after {n_iter} iterations "
+                           f"(cap {int(max_iterations)})")
+        elif status != "Solve_Succeeded":
+            _event(events, f"latent-ipopt: IPOPT met only its acceptable tolerance ({status})")
+    theta = np.full(x0.shape, np.nan) if sol is None else np.asarray(sol["x"], dtype=float).reshape(-1)
     ll0 = model_loglik(init, R, observations, actions)  # init may come from other data
     ll = -np.inf
     fell_back = False

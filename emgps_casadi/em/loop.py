@@ -7,11 +7,16 @@ that model, and an evaluation of the controller on fresh rollouts of the true sy
 cost-to-go, the paper's success test, the distance at the tested state), beside the
 exact-model optimum and the noise-blind LQR (SPEC §10). With ``out_dir`` every iteration is
 written atomically (the controllers of every iteration too) and an interrupted run resumes
-from the last completed iteration.
+from the last completed iteration. ``history.json`` also holds the run's configuration (the EM
+and dynamics settings, the task, the conditions and a digest of the initial controllers): a
+folder that holds a run with another configuration, or more iterations than asked for, is
+refused with a :class:`~emgps_casadi.config.UsageError` naming the first setting that differs.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -20,6 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ..config import UsageError, to_dict
 from ..controllers import LinearGaussianController, load_controllers, save_controllers, with_exploration
 from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values
 from ..files import write_json
@@ -72,6 +78,69 @@ def reference_costs(task, conditions) -> dict[int, dict] | None:
             for c in conditions}
 
 
+CONFIG_KEYS = ("settings", "task", "dynamics", "conditions", "initial_controllers")
+"""The configuration ``history.json`` stores and a resumed run must match, in the order compared."""
+
+
+def controllers_digest(controllers: Sequence[LinearGaussianController]) -> str:
+    """Return a short SHA-256 digest of the controllers' ``F``, ``e`` and ``chol`` (one per condition)."""
+    h = hashlib.sha256()
+    for ctl in controllers:
+        for arr in (ctl.F, ctl.e, ctl.chol):
+            h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _plain(value):
+    # NumPy scalars and arrays that settings accept, as JSON data
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON data")
+
+
+def _check_resume(saved: dict, config: dict) -> None:
+    # the first differing key, down to the field of a settings dict, as the GPS loop names it
+    for key, value in config.items():
+        if saved.get(key) != value:
+            if isinstance(value, dict) and isinstance(saved.get(key), dict):
+                differing = sorted(k for k in set(value) | set(saved[key]) if value.get(k) != saved[key].get(k))
+                key = f"{key}.{differing[0]}"
+            raise UsageError(f"the output folder holds a run with a different {key}; resume with the same "
+                             "settings or choose another output folder")
+
+
+_RECORD_FIELDS = {f.name for f in dataclasses.fields(LoopRecord)}
+_RECORD_REQUIRED = {f.name for f in dataclasses.fields(LoopRecord)
+                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+
+
+def _read_history(path: Path) -> dict:
+    """Return the saved ``history.json``, checked: a damaged file is one line naming it and the key."""
+    try:
+        saved = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise UsageError(f"{path}: not valid JSON ({err}); choose another output folder") from None
+    if not isinstance(saved, dict):
+        raise UsageError(f"{path}: expected a JSON object, got {type(saved).__name__}")
+    for key in ("completed_iterations", "records") + CONFIG_KEYS:
+        if key not in saved:
+            raise UsageError(f"{path}: missing key {key!r} (a damaged file, or one written by an older version); "
+                             "choose another output folder")
+    done = saved["completed_iterations"]
+    if isinstance(done, bool) or not isinstance(done, int) or done < 0:
+        raise UsageError(f"{path}: completed_iterations: expected a non-negative integer, got {done!r}")
+    if not isinstance(saved["records"], list):
+        raise UsageError(f"{path}: records: expected a list, got {type(saved['records']).__name__}")
+    for n, r in enumerate(saved["records"]):
+        if not isinstance(r, dict):
+            raise UsageError(f"{path}: records[{n}]: expected an object, got {type(r).__name__}")
+        missing, unknown = sorted(_RECORD_REQUIRED - set(r)), sorted(set(r) - _RECORD_FIELDS)
+        if missing or unknown:
+            what = f"missing key {missing[0]!r}" if missing else f"unknown key {unknown[0]!r}"
+            raise UsageError(f"{path}: records[{n}]: {what}")
+    return saved
+
+
 def run_em_loop(
     optimizer,
     env,
@@ -93,7 +162,8 @@ def run_em_loop(
     dynamics_settings : settings of the dynamics fit (default: noise-aware, for the env's task)
     conditions : condition indices (default: all of the task's)
     out_dir : folder for ``history.json``, ``controllers.npz`` and the rollouts, written after
-        every iteration; a run finding them there resumes after the last completed iteration
+        every iteration; a run finding them there resumes after the last completed iteration,
+        provided the folder's configuration is this one and it holds at most ``iterations``
     progress : show a progress bar
 
     Returns
@@ -101,30 +171,70 @@ def run_em_loop(
     controllers : list of LinearGaussianController, one per condition, after the last iteration
     records : list of LoopRecord; ``iterations + 1`` per condition (the last one evaluates the
         final controller and has no EM records)
+
+    Raises
+    ------
+    UsageError
+        An impossible argument (its name first), or an ``out_dir`` that cannot be resumed: another
+        configuration, more completed iterations than asked for, a damaged ``history.json``.
+    FloatingPointError
+        A controller produced a non-finite action (it diverged); the message says at which
+        iteration, and the completed iterations stay in ``out_dir``.
+    RuntimeError
+        A CasADi/IPOPT failure, prefixed with the iteration and condition.
     """
     s = optimizer.settings
     task = env.unwrapped.task
-    conditions = list(range(len(task.conditions))) if conditions is None else list(conditions)
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+        raise UsageError(f"iterations: must be an integer of at least 1, got {iterations!r}")
+    iterations = int(iterations)
+    n_task = len(task.conditions)
+    conditions = list(range(n_task)) if conditions is None else list(conditions)
+    if (not conditions or len(set(conditions)) != len(conditions)
+            or any(isinstance(c, bool) or not isinstance(c, (int, np.integer)) or not 0 <= c < n_task for c in conditions)):
+        raise UsageError(f"conditions: {conditions} is not a non-empty list of distinct indices below the task's {n_task}")
+    conditions = [int(c) for c in conditions]
     dyn = DynamicsSettings.for_task(task) if dynamics_settings is None else dynamics_settings
     if dyn.cost_channel != optimizer.cost_channel:
-        raise ValueError(
-            f"the optimizer's cost_channel {optimizer.cost_channel!r} differs from the dynamics fit's {dyn.cost_channel!r}"
+        raise UsageError(
+            f"cost_channel: the optimizer's {optimizer.cost_channel!r} differs from the dynamics fit's {dyn.cost_channel!r}"
         )
     if isinstance(controller0, LinearGaussianController):
         controllers = [controller0] * len(conditions)
     else:
         controllers = list(controller0)
         if len(controllers) != len(conditions):
-            raise ValueError(f"controller0 has {len(controllers)} controllers for {len(conditions)} conditions")
+            raise UsageError(f"controller0 has {len(controllers)} controllers for {len(conditions)} conditions")
+    for ctl in controllers:
+        if (ctl.K, ctl.nx, ctl.nu) != (task.horizon, task.nx, task.nu):
+            raise UsageError(f"controller0: (K, nx, nu) = {(ctl.K, ctl.nx, ctl.nu)} does not match the task's "
+                             f"{(task.horizon, task.nx, task.nu)}")
+    # compared like with like: as history.json holds it
+    config = json.loads(json.dumps({
+        "settings": s.to_dict(), "task": to_dict(task), "dynamics": dyn.to_dict(), "conditions": conditions,
+        "initial_controllers": controllers_digest(controllers),
+    }, default=_plain))
     fitters = [DynamicsFitter(dyn) for _ in conditions]
     records: list[LoopRecord] = []
     start = 0
     out = None if out_dir is None else Path(out_dir)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        if (out / "history.json").exists() and (out / "controllers.npz").exists():
-            saved = json.loads((out / "history.json").read_text())
+        hist_path = out / "history.json"
+        if hist_path.exists():
+            saved = _read_history(hist_path)
+            _check_resume(saved, config)
             start = saved["completed_iterations"]
+            if start > iterations:
+                # keeping the later controllers would report a longer run than the one asked for
+                raise UsageError(f"iterations: the output folder already holds {start} iterations, more than the "
+                                 f"{iterations} asked for; ask for at least {start} or choose another output folder")
+            needed = [out / "controllers.npz"] + [out / f"rollouts_it{i:02d}_c{c}.npz" for c in conditions
+                                                  for i in range(max(0, start - dyn.buffer_length), start)]
+            for path in needed:
+                if not path.is_file():
+                    raise UsageError(f"{path}: missing, though {hist_path.name} records {start} completed iterations; "
+                                     "choose another output folder")
             # the final evaluation of a shorter run is redone as part of the next iteration
             records = [LoopRecord(**r) for r in saved["records"] if r["iteration"] < start]
             controllers = load_controllers(out / "controllers.npz")
@@ -134,6 +244,19 @@ def run_em_loop(
                     fitters[j].fit(Trajectories.load(out / f"rollouts_it{i:02d}_c{c}.npz"))
     if out is not None and start == 0:
         save_controllers(out / "controllers_it00.npz", controllers)
+
+    def history(completed):
+        return {**config, "iterations": iterations, "completed_iterations": completed,
+                "records": [r.__dict__ for r in records]}
+
+    def failed(err, i, c=None):
+        # where it happened, and what is kept; the original error stays chained for its traceback.
+        # A solver's message may run over lines, so it comes last; a diverged action's is one line.
+        kept = f"; {out} holds the {i} completed iterations" if out is not None and i > 0 else ""
+        if c is None:
+            return type(err)(f"{err} at iteration {i}{kept}")
+        return type(err)(f"at iteration {i}, condition {c}{kept}: {err}")
+
     root = np.random.SeedSequence(s.seed)
     seeds = root.generate_state(4 * (iterations + 1) * len(conditions)).reshape(iterations + 1, len(conditions), 4)
 
@@ -141,7 +264,10 @@ def run_em_loop(
 
     def final_records(i):
         for j, c in enumerate(conditions):
-            ev = evaluate_controller(env, controllers[j], c, s.evaluation_rollouts, int(seeds[i, j, 0]))
+            try:
+                ev = evaluate_controller(env, controllers[j], c, s.evaluation_rollouts, int(seeds[i, j, 0]))
+            except FloatingPointError as err:
+                raise failed(err, i) from err
             records.append(LoopRecord(i, c, trace_sum=float(np.sum(controllers[j].chol ** 2)), reference=refs.get(c), **ev))
 
     steps = range(start, iterations)
@@ -151,45 +277,52 @@ def run_em_loop(
         steps = tqdm(steps, desc=f"EM ({s.mode})", initial=start, total=iterations)
     for i in steps:
         for j, c in enumerate(conditions):
-            ctl = controllers[j]
-            ev = evaluate_controller(env, ctl, c, s.evaluation_rollouts, int(seeds[i, j, 0]))
-            # the fit's rollouts explore at least at the exploration variance (SPEC §2.5: it helps the
-            # identification more than more rollouts); the evaluation above uses the controller as is
-            explorer = with_exploration(ctl, dyn.exploration_variance) if dyn.exploration_variance else ctl
-            t0 = time.perf_counter()
-            traj = sample_rollouts(env, explorer, [c], s.rollouts_per_condition, seed=int(seeds[i, j, 1]))
-            t_sample = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            fitted = fitters[j].fit(traj)
-            model = fitted.model_
-            t_fit = time.perf_counter() - t0
-            report = getattr(fitted, "report_", None)
-            y = cost_channel_values(traj.costs, dyn.cost_channel, dyn.cost_scale)[:, :, None]
-            # the data mode conditions on the rollouts' costs, so its θ^i is the controller that
-            # produced them (the explorer), not the one it was derived from
-            start_ctl = explorer if s.mode == "data" else ctl
-            new, hist = optimizer.fit(
-                model, start_ctl, y=y, iterations=s.inner_iterations, rng=np.random.default_rng(int(seeds[i, j, 2]))
-            )
-            controllers[j] = new
-            em_dicts = hist.to_dicts()
-            seconds = {"sampling": t_sample, "fit": t_fit}
-            for key in ("build", "estep", "mstep", "covariance"):
-                seconds[key] = float(sum(it["seconds"][key] for it in em_dicts))
-            records.append(
-                LoopRecord(
-                    i, c, trace_sum=float(np.sum(ctl.chol**2)), em=em_dicts, fit_report=report,
-                    reference=refs.get(c), seconds=seconds, **ev,
+            try:
+                ctl = controllers[j]
+                ev = evaluate_controller(env, ctl, c, s.evaluation_rollouts, int(seeds[i, j, 0]))
+                # the fit's rollouts explore at least at the exploration variance (SPEC §2.5: it helps the
+                # identification more than more rollouts); the evaluation above uses the controller as is
+                explorer = with_exploration(ctl, dyn.exploration_variance) if dyn.exploration_variance else ctl
+                t0 = time.perf_counter()
+                traj = sample_rollouts(env, explorer, [c], s.rollouts_per_condition, seed=int(seeds[i, j, 1]))
+                t_sample = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                fitted = fitters[j].fit(traj)
+                model = fitted.model_
+                t_fit = time.perf_counter() - t0
+                report = getattr(fitted, "report_", None)
+                y = cost_channel_values(traj.costs, dyn.cost_channel, dyn.cost_scale)[:, :, None]
+                # the data mode conditions on the rollouts' costs, so its θ^i is the controller that
+                # produced them (the explorer), not the one it was derived from
+                start_ctl = explorer if s.mode == "data" else ctl
+                new, hist = optimizer.fit(
+                    model, start_ctl, y=y, iterations=s.inner_iterations, rng=np.random.default_rng(int(seeds[i, j, 2]))
                 )
-            )
-            if out is not None:
-                traj.save(out / f"rollouts_it{i:02d}_c{c}.npz")
+                controllers[j] = new
+                em_dicts = hist.to_dicts()
+                seconds = {"sampling": t_sample, "fit": t_fit}
+                for key in ("build", "estep", "mstep", "covariance"):
+                    seconds[key] = float(sum(it["seconds"][key] for it in em_dicts))
+                records.append(
+                    LoopRecord(
+                        i, c, trace_sum=float(np.sum(ctl.chol**2)), em=em_dicts, fit_report=report,
+                        reference=refs.get(c), seconds=seconds, **ev,
+                    )
+                )
+                if out is not None:
+                    traj.save(out / f"rollouts_it{i:02d}_c{c}.npz")
+            except FloatingPointError as err:  # its message names the condition
+                raise failed(err, i) from err
+            except RuntimeError as err:
+                if type(err) is not RuntimeError:
+                    raise
+                raise failed(err, i, c) from err
         if out is not None:
             save_controllers(out / f"controllers_it{i + 1:02d}.npz", controllers)
             save_controllers(out / "controllers.npz", controllers)
-            write_json(out / "history.json", {"completed_iterations": i + 1, "records": [r.__dict__ for r in records]})
+            write_json(out / "history.json", history(i + 1))
     if not any(r.iteration == iterations for r in records):
         final_records(iterations)
         if out is not None:
-            write_json(out / "history.json", {"completed_iterations": iterations, "records": [r.__dict__ for r in records]})
+            write_json(out / "history.json", history(iterations))
     return controllers, records

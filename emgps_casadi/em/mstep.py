@@ -133,7 +133,10 @@ class MStepSolver:
             "ipopt.hessian_approximation": "exact",
         }
         t0 = time.perf_counter()
-        self.solver = ca.nlpsol("mstep", "ipopt", nlp, opts)
+        try:
+            self.solver = ca.nlpsol("mstep", "ipopt", nlp, opts)
+        except RuntimeError as err:
+            raise RuntimeError(f"M-step (IPOPT): building the NLP failed at K={K}: {err}") from err
         self.build_seconds = time.perf_counter() - t0
         # bounds: the Cholesky diagonal is floored; off-diagonals and gains are free
         self._diag = lay.chol_diag_index(K)
@@ -178,7 +181,11 @@ class MStepSolver:
             lbx[mean] = ubx[mean] = x0[mean]
         ubg = np.full(self.K, np.inf) if trace_bound is None else np.asarray(trace_bound, float)
         t0 = time.perf_counter()
-        sol = self.solver(x0=x0, p=params, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=ubg)
+        try:
+            sol = self.solver(x0=x0, p=params, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=ubg)
+        except RuntimeError as err:
+            # an unconverged solve returns with its status; raising means the call itself broke
+            raise RuntimeError(f"M-step (IPOPT) failed at K={self.K}: {err}") from err
         seconds = time.perf_counter() - t0
         st = self.solver.stats()
         theta = np.asarray(sol["x"]).reshape(-1)

@@ -272,7 +272,11 @@ class EMTrajectoryOptimizer:
 
         def grad_hess(theta):
             # the prior acts on Σ only, which is held: it shifts L, not its (F, e) derivatives
-            out = sym.loglik_hess_mean(*sym.inputs(theta, pm, Y, m1, P1))
+            try:
+                out = sym.loglik_hess_mean(*sym.inputs(theta, pm, Y, m1, P1))
+            except RuntimeError as err:
+                # a graph evaluation fails only on bad input, never on a numerical condition: no fallback
+                raise RuntimeError(f"Newton step (CasADi Hessian of L_θ(Y)) failed at K={pm.K}: {err}") from err
             return (float(np.asarray(out[0]).ravel()[0]) + solver.log_prior(theta),
                     np.asarray(out[1]).ravel()[index], np.asarray(out[2]))
 
@@ -310,7 +314,10 @@ class EMTrajectoryOptimizer:
         sig_idx = solver.sigma_index
         sym = symbolic_inference(K, nx, nu, ny, N=Y.shape[0])
         H_aux = solver.hessian(theta_m, params)
-        H_obs = np.asarray(sym.loglik_hess_cov(*sym.inputs(theta_i, pm, Y, m1, P1)))
+        try:
+            H_obs = np.asarray(sym.loglik_hess_cov(*sym.inputs(theta_i, pm, Y, m1, P1)))
+        except RuntimeError as err:
+            raise RuntimeError(f"information update (CasADi Hessian of L_θ(Y)) failed at K={K}: {err}") from err
         H_obs = H_obs + solver.prior_hessian(theta_i)[:, sig_idx]
         upd = information_update(H_aux, H_obs, sig_idx, theta_i[sig_idx])
         if upd.singular_directions:

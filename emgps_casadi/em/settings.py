@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..config import UsageError
+
 OBSERVATION_MODES = ("quadratic", "target", "data", "simulated")
 """What the E-step conditions on (SPEC §6); see :mod:`emgps_casadi.em.observations`."""
 
@@ -29,7 +31,11 @@ closed-form M-step and more missing information)."""
 
 @dataclass(frozen=True)
 class EMSettings:
-    """Settings of :class:`~emgps_casadi.em.EMTrajectoryOptimizer`."""
+    """Settings of :class:`~emgps_casadi.em.EMTrajectoryOptimizer`.
+
+    An impossible value raises :class:`~emgps_casadi.config.UsageError` (a ``ValueError``) whose
+    message starts with the field's name.
+    """
 
     step_rule: str = "newton"
     """See :data:`STEP_RULES`. Measured on the exact point mass (``docs/em_optimum.md``): from the
@@ -104,7 +110,8 @@ class EMSettings:
     """``S``: rollouts per condition and iteration in :meth:`run` (paper: 10)."""
 
     evaluation_rollouts: int = 100
-    """Fresh rollouts per condition used by :meth:`run` to measure the true cost-to-go."""
+    """Fresh rollouts per condition used by :meth:`run` to measure the true cost-to-go (at least 2,
+    for its standard error)."""
 
     ipopt_tol: float = 1e-10
     """IPOPT's ``tol`` for the M-step."""
@@ -122,27 +129,30 @@ class EMSettings:
     def __post_init__(self):
         for name, options in (("step_rule", STEP_RULES), ("mode", OBSERVATION_MODES), ("covariance_update", COVARIANCE_UPDATES), ("latent", LATENTS)):
             if getattr(self, name) not in options:
-                raise ValueError(f"{name}: unknown value {getattr(self, name)!r} (choose from {', '.join(options)})")
+                raise UsageError(f"{name}: unknown value {getattr(self, name)!r} (choose from {', '.join(options)})")
         if (self.covariance_update == "shrink") != (self.step_rule == "newton"):
-            raise ValueError(
+            raise UsageError(
                 f"covariance_update: {self.covariance_update!r} does not go with step_rule={self.step_rule!r} "
                 '("newton" takes "shrink"; "paper" takes information, mstep or trace-constrained)'
             )
+        if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))
+                                      or self.seed < 0):
+            raise UsageError(f"seed: must be a non-negative integer or None, got {self.seed!r}")
         for name in ("temperature", "chol_floor", "iw_prior_scale", "ipopt_tol", "newton_damping"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-                raise ValueError(f"{name}: must be a positive number, got {v!r}")
+                raise UsageError(f"{name}: must be a positive number, got {v!r}")
         if not isinstance(self.noise_aware, bool):
-            raise ValueError(f"noise_aware: expected True or False, got {self.noise_aware!r}")
+            raise UsageError(f"noise_aware: expected True or False, got {self.noise_aware!r}")
         if not (isinstance(self.sigma_shrink, (int, float)) and 0 < self.sigma_shrink <= 1):
-            raise ValueError(f"sigma_shrink: must be in (0, 1], got {self.sigma_shrink!r}")
-        if not (np.isfinite(self.iw_prior_dof) and self.iw_prior_dof >= 0):
-            raise ValueError(f"iw_prior_dof: must be a non-negative number, got {self.iw_prior_dof!r}")
-        for name, low in (("inner_iterations", 1), ("rollouts_per_condition", 1), ("evaluation_rollouts", 1),
+            raise UsageError(f"sigma_shrink: must be in (0, 1], got {self.sigma_shrink!r}")
+        if not (isinstance(self.iw_prior_dof, (int, float)) and np.isfinite(self.iw_prior_dof) and self.iw_prior_dof >= 0):
+            raise UsageError(f"iw_prior_dof: must be a non-negative number, got {self.iw_prior_dof!r}")
+        for name, low in (("inner_iterations", 1), ("rollouts_per_condition", 1), ("evaluation_rollouts", 2),
                           ("ipopt_max_iter", 1), ("backtracking_steps", 0), ("newton_steps", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
-                raise ValueError(f"{name}: must be an integer >= {low}, got {v!r}")
+                raise UsageError(f"{name}: must be an integer >= {low}, got {v!r}")
 
     @classmethod
     def paper(cls, **changes) -> "EMSettings":
@@ -153,15 +163,15 @@ class EMSettings:
 
     @classmethod
     def from_dict(cls, data: dict) -> "EMSettings":
-        """Return validated settings from plain data (unknown keys raise ``ValueError``)."""
+        """Return validated settings from plain data (unknown keys raise :class:`~emgps_casadi.config.UsageError`)."""
         return cls().replace(**dict(data))
 
     def replace(self, **changes) -> "EMSettings":
-        """Return a validated copy with some fields replaced (unknown names raise ``ValueError``)."""
+        """Return a validated copy with some fields replaced (unknown names raise :class:`~emgps_casadi.config.UsageError`)."""
         known = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(changes) - known)
         if unknown:
-            raise ValueError(f"{unknown[0]}: unknown EM setting (known: {', '.join(sorted(known))})")
+            raise UsageError(f"{unknown[0]}: unknown EM setting (known: {', '.join(sorted(known))})")
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:

@@ -93,10 +93,13 @@ class _OracleNLP:
         t0 = time.perf_counter()
         p = ca.vertcat(ca.vec(par), m1, ca.vec(P1))
         self.cost = ca.Function("expected_cost", [x, p], [J[-1]])
-        self.solver = ca.nlpsol("oracle", "ipopt", {"x": x, "p": p, "f": J[-1]}, {
-            "expand": True, "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
-            "ipopt.tol": 1e-12, "ipopt.max_iter": 500,
-        })
+        try:
+            self.solver = ca.nlpsol("oracle", "ipopt", {"x": x, "p": p, "f": J[-1]}, {
+                "expand": True, "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+                "ipopt.tol": 1e-12, "ipopt.max_iter": 500,
+            })
+        except RuntimeError as err:
+            raise RuntimeError(f"exact-model optimum (IPOPT): building the NLP failed at K={K}: {err}") from err
         self.build_seconds = time.perf_counter() - t0
 
     def pack(self, controller: LinearGaussianController) -> np.ndarray:
@@ -169,12 +172,16 @@ def _solve_optimum(task: Task, condition: int, action_variance: float, start: Li
     nlp = _oracle_nlp(K, nx, nu)
     p = _parameters(task, condition, np.einsum("kji,kjl->kil", chol, chol), measurement_variances(task, nx))
     t0 = time.perf_counter()
-    sol = nlp.solver(x0=nlp.pack(start), p=p)
+    try:
+        sol = nlp.solver(x0=nlp.pack(start), p=p)
+    except RuntimeError as err:
+        raise RuntimeError(f"exact-model optimum (IPOPT) failed for condition {condition} at K={K}: {err}") from err
     st = nlp.solver.stats()
     info = {"status": st["return_status"], "success": bool(st["success"]), "iterations": int(st["iter_count"]),
             "seconds": time.perf_counter() - t0, "build_seconds": nlp.build_seconds}
     if not st["success"]:
-        raise RuntimeError(f"the exact-model optimum did not converge: IPOPT says {st['return_status']}")
+        raise RuntimeError(f"the exact-model optimum did not converge for condition {condition} at K={K}: "
+                           f"IPOPT says {st['return_status']}")
     return ReferenceController("oracle", nlp.unpack(np.asarray(sol["x"]).ravel(), chol), float(sol["f"]), info)
 
 
