@@ -485,7 +485,8 @@ def build_parser() -> argparse.ArgumentParser:
         "their policies on the same held-out test set beside the exact-model optimum and the noise-blind "
         "LQR, and write DIR/summary.json, DIR/report.md and the figures. Finished cells are kept on a re-run.",
     )
-    p.add_argument("--quick", action="store_true", help="a small study (1 seed, 3 iterations, small test set)")
+    p.add_argument("--quick", action="store_true",
+                   help="a small demo study (1 seed, the six paper variants, short runs, small test set)")
     p.add_argument("--seeds", type=int, default=None, help="number of training seeds (default 3; quick: 1)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: the cores, at most 4)")
     p.add_argument("--out", default=None, help="output folder (default results/reproduce[-quick])")

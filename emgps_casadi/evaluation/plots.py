@@ -135,6 +135,10 @@ def plot_cost_boxplots(evaluations: dict[str, Evaluation], title: str = "") -> F
     ax.boxplot([evaluations[v].cost_to_go for v in labels], showmeans=True)
     ax.set_xticks(np.arange(1, len(labels) + 1), labels)
     n = {evaluations[v].n_experiments for v in labels}
+    costs = np.concatenate([evaluations[v].cost_to_go for v in labels])
+    if costs.min() > 0 and costs.max() > 50 * costs.min():
+        ax.set_yscale("log")  # a diverged rollout (10⁶ and more) would flatten every box
+    ax.tick_params(axis="x", labelrotation=20)
     ax.set(ylabel="true cost-to-go Σ_k Y_k",
            title=f"cost over {n.pop() if len(n) == 1 else 'the'} test experiments (triangle: mean)")
     if title:
@@ -274,9 +278,12 @@ def plot_success(successes: dict, samples: dict | None = None, ylabel: str = "su
     finals = [curves[v][1][:, -1] if v in curves else np.asarray(successes[v], dtype=float) for v in names]
     finals = [f[:, -1] if f.ndim == 2 else f for f in finals]
     stats = [_mean_and_ci(f) for f in finals]
-    ax_b.bar(np.arange(len(names)), [m for m, _ in stats], yerr=[h for _, h in stats], capsize=4,
+    # the t-interval is symmetric, success is not negative: clip the lower whisker at 0
+    low = [min(h, m) if np.isfinite(h) else h for m, h in stats]
+    ax_b.bar(np.arange(len(names)), [m for m, _ in stats], yerr=[low, [h for _, h in stats]], capsize=4,
              color=[f"C{i}" for i in range(len(names))])
     ax_b.set_xticks(np.arange(len(names)), [f"{v}\n({f.size} seeds)" for v, f in zip(names, finals)])
+    ax_b.tick_params(axis="x", labelrotation=20)
     ax_b.set(ylabel=ylabel, title="success (mean over seeds, 95 % CI)")
     if curves:
         ax_s = axes[1]

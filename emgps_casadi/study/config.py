@@ -54,16 +54,16 @@ class StudyConfig:
 
     @classmethod
     def quick(cls, **changes) -> "StudyConfig":
-        """A small study for demos (about 3 minutes on 2 cores): one seed, the six paper rows and two
-        departures, short runs and a small test set. Its numbers show the pipeline, not the result.
+        """A small study for demos (about 3 minutes on 2 cores): one seed, the six paper rows, short
+        runs and a small test set. Its numbers show the pipeline working, not the study's result.
 
-        The baselines get 6 iterations: EM-GPS from a baseline that is still far from the target
-        makes large EM steps whose gains vary from step to step, which a policy of ``x̃`` alone
-        cannot follow (measured: from 3-iteration baselines its closed loop diverged).
+        Five baseline iterations leave the baselines far from the target (GPS:MD with the GPS-style
+        fit often passes through a divergent iteration there), and EM-GPS from such a start makes
+        large EM steps whose gains vary from step to step, which a policy of ``x̃`` alone cannot
+        follow: expect diverged rollouts in the quick report. The full study is the measurement.
         """
-        base = dict(seeds=(0,), variants=PAPER_VARIANTS + ("GPS:MD/noise-aware fit", "EM-GPS:MD/paper step"),
-                    baseline_iterations=6, em_iterations=2, baseline_rollouts=10, em_rollouts=8,
-                    evaluation_rollouts=10, n_dists=4, n_rollouts=5)
+        base = dict(seeds=(0,), variants=PAPER_VARIANTS, baseline_iterations=5, em_iterations=2,
+                    baseline_rollouts=10, em_rollouts=8, evaluation_rollouts=10, n_dists=4, n_rollouts=5)
         return cls(**{**base, **changes})
 
     def replace(self, **changes) -> "StudyConfig":

@@ -74,12 +74,13 @@ def _cell_job(args):
         return name, seed, None, traceback.format_exc()
 
 
-def _confidence_interval(values) -> list | None:
+def _confidence_interval(values, n: int) -> list | None:
+    """Return the 95 % t-interval of the mean success count over seeds, clipped to ``[0, n]``."""
     values = np.asarray(values, float)
     if values.size < 2:
         return None
     half = stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / np.sqrt(values.size)
-    return [float(values.mean() - half), float(values.mean() + half)]
+    return [float(max(0.0, values.mean() - half)), float(min(n, values.mean() + half))]
 
 
 def aggregate(results: dict, references: dict, config: StudyConfig) -> dict:
@@ -97,7 +98,7 @@ def aggregate(results: dict, references: dict, config: StudyConfig) -> dict:
         q1, med, q3 = np.percentile(costs, [25, 50, 75])
         row = {
             "success": {"mean": float(np.mean(counts)), "per_seed": counts, "n_experiments": n,
-                        "ci95": _confidence_interval(counts)},
+                        "ci95": _confidence_interval(counts, n)},
             "success_rate": float(np.mean(counts) / n),
             "cost_median": float(med), "cost_q1": float(q1), "cost_q3": float(q3),
             "cost_mean": float(costs.mean()),
