@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import dis
 import os
 import re
 import sys
@@ -13,10 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .config import UsageError
+from .errors import UsageError
 from .files import write_json
 
-_PACKAGE = Path(__file__).resolve().parent
 
 EM_FLAGS = {
     "iterations": "--iterations", "rollouts_per_condition": "--rollouts", "evaluation_rollouts": "--eval-rollouts",
@@ -35,22 +33,12 @@ GPS_FLAGS = {
 
 
 def _is_user_error(err: BaseException) -> bool:
-    """Whether ``err`` is input the user can fix: printed in one line rather than with a traceback."""
-    if isinstance(err, UsageError):
-        return True
-    # A plain ValueError counts when a `raise` statement of this package raised it: the setting
-    # checks of the modules that raise ValueError name what is wrong. NumPy's never count:
-    # LinAlgError is a ValueError subclass, and a broadcast error comes from an operator or from
-    # NumPy's own code, not from one of our raise statements.
-    tb = err.__traceback__
-    if type(err) is not ValueError or tb is None:
-        return False
-    while tb.tb_next is not None:
-        tb = tb.tb_next
-    code = tb.tb_frame.f_code
-    if not Path(code.co_filename).resolve().is_relative_to(_PACKAGE):
-        return False
-    return any(ins.offset == tb.tb_lasti and ins.opname == "RAISE_VARARGS" for ins in dis.get_instructions(code))
+    """Whether ``err`` is input the user can fix: printed in one line rather than with a traceback.
+
+    Every validation in the package raises :class:`~emgps_casadi.errors.UsageError`; any other
+    ``ValueError`` (NumPy's ``LinAlgError``, a broadcast error) is a bug or a numerical failure.
+    """
+    return isinstance(err, UsageError)
 
 
 def _flagged(err: BaseException, flags: dict) -> UsageError:
@@ -221,18 +209,18 @@ def _baseline_controllers(source: Path, baseline: str, conditions):
 
     hist_path = source / "history.json"
     if not hist_path.is_file() or not (source / "controllers.npz").is_file():
-        raise ValueError(f"--from: {source} holds no finished baseline run (history.json, controllers.npz)")
+        raise UsageError(f"--from: {source} holds no finished baseline run (history.json, controllers.npz)")
     hist = json.loads(hist_path.read_text())
     if hist.get("algorithm") != baseline:
-        raise ValueError(f"--from: {source} holds a {hist.get('algorithm')!r} run; this variant starts from {baseline!r}")
+        raise UsageError(f"--from: {source} holds a {hist.get('algorithm')!r} run; this variant starts from {baseline!r}")
     if hist.get("completed_iterations") != hist.get("iterations"):
-        raise ValueError(f"--from: the run in {source} stopped after {hist.get('completed_iterations')} of "
+        raise UsageError(f"--from: the run in {source} stopped after {hist.get('completed_iterations')} of "
                          f"{hist.get('iterations')} iterations; finish it first")
     saved = hist["conditions"]
     wanted = saved if conditions is None else conditions
     missing = sorted(set(wanted) - set(saved))
     if missing:
-        raise ValueError(f"--condition: the run in {source} has no condition {missing[0]}")
+        raise UsageError(f"--condition: the run in {source} has no condition {missing[0]}")
     ctls = load_controllers(source / "controllers.npz")
     return [ctls[saved.index(c)] for c in wanted], wanted
 
@@ -246,19 +234,19 @@ def cmd_run(args) -> int:
 
     task = load_task(args.task)
     if args.iterations is not None and args.iterations < 1:
-        raise ValueError(f"--iterations: must be at least 1, got {args.iterations}")
+        raise UsageError(f"--iterations: must be at least 1, got {args.iterations}")
     # the settings' own checks name their fields (rollouts_per_condition); these name the flags
     _check_at_least("--rollouts", args.rollouts, 2)
     _check_at_least("--eval-rollouts", args.eval_rollouts, 2)
     _check_positive("--variance", args.variance)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out: {out} exists and is not a folder")
+        raise UsageError(f"--out: {out} exists and is not a folder")
     conditions = None if args.condition is None else [args.condition]
     env = PointMass(task)
     if args.algorithm not in EMGPS_ALGORITHMS:
         if args.from_dir is not None:
-            raise ValueError("--from: only the EM-GPS variants (emgps-*) start from a saved baseline")
+            raise UsageError("--from: only the EM-GPS variants (emgps-*) start from a saved baseline")
         settings = _gps_settings(args, args.algorithm)
         res = run_gps(env, settings, iterations=args.iterations, conditions=conditions, out_dir=out,
                       progress=not args.quiet)
@@ -305,14 +293,14 @@ def cmd_evaluate(args) -> int:
     run = Path(args.run_dir)
     hist_path = run / "history.json"
     if not hist_path.is_file() or not (run / "policy.pt").is_file():
-        raise ValueError(f"RUN_DIR: {run} holds no finished run with a policy (history.json, policy.pt)")
+        raise UsageError(f"RUN_DIR: {run} holds no finished run with a policy (history.json, policy.pt)")
     for flag, value, low in (("--n-dists", args.n_dists, 1), ("--n-rollouts", args.n_rollouts, 2)):
         if value < low:
-            raise ValueError(f"{flag}: must be at least {low}, got {value}")
+            raise UsageError(f"{flag}: must be at least {low}, got {value}")
     if args.test_spread < 0:
-        raise ValueError(f"--test-spread: must be non-negative, got {args.test_spread}")
+        raise UsageError(f"--test-spread: must be non-negative, got {args.test_spread}")
     if args.noise is not None and args.noise < 0:
-        raise ValueError(f"--noise: must be a non-negative variance, got {args.noise}")
+        raise UsageError(f"--noise: must be a non-negative variance, got {args.noise}")
     hist = json.loads(hist_path.read_text())
     task = task_from_dict(hist["task"])
     if args.noise is not None:
@@ -338,9 +326,9 @@ def cmd_reproduce(args) -> int:
     from .study import StudyConfig, reproduce
 
     if args.seeds is not None and args.seeds < 1:
-        raise ValueError(f"--seeds: must be at least 1, got {args.seeds}")
+        raise UsageError(f"--seeds: must be at least 1, got {args.seeds}")
     if args.jobs is not None and args.jobs < 1:
-        raise ValueError(f"--jobs: must be at least 1, got {args.jobs}")
+        raise UsageError(f"--jobs: must be at least 1, got {args.jobs}")
     config = StudyConfig.quick() if args.quick else StudyConfig()
     if args.seeds is not None:
         config = config.replace(seeds=tuple(range(args.seeds)))

@@ -19,21 +19,12 @@ from typing import Any
 import numpy as np
 
 from .costs import QuadraticCost, check_psd
+from .errors import UsageError
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
-
-
-class UsageError(ValueError):
-    """Input the user can fix: a flag, a setting, a task file or an output folder.
-
-    The message is one line that starts with what the user typed (``--iterations: must be at
-    least 1, got 0``, ``temperature: must be a positive number``, ``results/em/history.json:
-    missing key 'records'``); the ``emgps`` command prints it without a traceback. Errors that
-    signal a bug or a numerical failure are never of this type.
-    """
 
 
 class ConfigError(UsageError):

@@ -29,6 +29,7 @@ import numpy as np
 from .config import Task
 from .files import save_npz
 from .numerics import floor_eigenvalues
+from .errors import UsageError
 
 
 class ControllerThetaLayout(NamedTuple):
@@ -91,9 +92,9 @@ def theta_step_sx(theta_k, nx: int, nu: int):
 def _as_float_array(name: str, value, ndim: int) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.ndim != ndim:
-        raise ValueError(f"{name} must have {ndim} dimensions, got shape {arr.shape}")
+        raise UsageError(f"{name} must have {ndim} dimensions, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or infinite values")
+        raise UsageError(f"{name} contains NaN or infinite values")
     return arr
 
 
@@ -122,15 +123,15 @@ class LinearGaussianController:
         chol = _as_float_array("chol", self.chol, 3)
         K, nu, nx = F.shape
         if e.shape != (K, nu):
-            raise ValueError(f"e must have shape (K, nu) = {(K, nu)} to match F {F.shape}, got {e.shape}")
+            raise UsageError(f"e must have shape (K, nu) = {(K, nu)} to match F {F.shape}, got {e.shape}")
         if chol.shape != (K, nu, nu):
-            raise ValueError(f"chol must have shape (K, nu, nu) = {(K, nu, nu)}, got {chol.shape}")
+            raise UsageError(f"chol must have shape (K, nu, nu) = {(K, nu, nu)}, got {chol.shape}")
         if np.any(np.tril(chol, -1) != 0.0):
-            raise ValueError("chol must be upper-triangular (Σ_k = chol_kᵀ chol_k); found entries below the diagonal")
+            raise UsageError("chol must be upper-triangular (Σ_k = chol_kᵀ chol_k); found entries below the diagonal")
         diag = np.diagonal(chol, axis1=1, axis2=2)
         if np.any(diag <= 0.0):
             k, i = np.argwhere(diag <= 0.0)[0]
-            raise ValueError(f"chol must have a positive diagonal; chol[{k}, {i}, {i}] = {diag[k, i]:g}")
+            raise UsageError(f"chol must have a positive diagonal; chol[{k}, {i}, {i}] = {diag[k, i]:g}")
         for name, arr in (("F", F), ("e", e), ("chol", chol)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -193,7 +194,7 @@ class LinearGaussianController:
         lay = theta_step_layout(nx, nu)
         theta = np.asarray(theta, dtype=float)
         if theta.shape != (K * lay.size,):
-            raise ValueError(f"theta must have shape ({K * lay.size},) for K={K}, nx={nx}, nu={nu}; got {theta.shape}")
+            raise UsageError(f"theta must have shape ({K * lay.size},) for K={K}, nx={nx}, nu={nu}; got {theta.shape}")
         steps = theta.reshape(K, lay.size)
         F = steps[:, lay.F].reshape(K, nx, nu).transpose(0, 2, 1)
         chol = np.zeros((K, nu, nu))
@@ -207,18 +208,18 @@ class LinearGaussianController:
         chol = np.empty_like(cov)
         for k, S in enumerate(cov):
             if not np.allclose(S, S.T, rtol=1e-10, atol=1e-12):
-                raise ValueError(f"cov[{k}] is not symmetric")
+                raise UsageError(f"cov[{k}] is not symmetric")
             try:
                 chol[k] = np.linalg.cholesky(S).T
             except np.linalg.LinAlgError:
-                raise ValueError(f"cov[{k}] is not positive definite") from None
+                raise UsageError(f"cov[{k}] is not positive definite") from None
         return cls(F=F, e=e, chol=chol)
 
     @classmethod
     def constant(cls, K: int, nx: int, nu: int, e=None, variance: float = 1.0, F=None) -> "LinearGaussianController":
         """Return a controller with the same ``F``, ``e`` and ``Σ = variance·I`` at every step."""
         if variance <= 0:
-            raise ValueError(f"variance must be positive, got {variance}")
+            raise UsageError(f"variance must be positive, got {variance}")
         F = np.zeros((K, nu, nx)) if F is None else np.broadcast_to(np.asarray(F, float), (K, nu, nx)).copy()
         e = np.zeros((K, nu)) if e is None else np.broadcast_to(np.asarray(e, float), (K, nu)).copy()
         chol = np.broadcast_to(np.sqrt(variance) * np.eye(nu), (K, nu, nu)).copy()
@@ -266,7 +267,7 @@ def with_exploration(controller: LinearGaussianController, variance: float) -> L
     it; ``F`` and ``e`` are unchanged.
     """
     if not (np.isfinite(variance) and variance > 0):
-        raise ValueError(f"variance must be a positive number, got {variance!r}")
+        raise UsageError(f"variance must be a positive number, got {variance!r}")
     return LinearGaussianController.from_covariance(controller.F, controller.e,
                                                     floor_eigenvalues(controller.cov, float(variance)))
 

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import UsageError
+
 COST_CHANNELS = ("linear", "exp")
 """Transforms ``y = h(Y)`` of the cost channel: ``-β·Y`` or ``exp(-β·Y)`` (SPEC §1)."""
 
@@ -19,7 +21,7 @@ COST_CHANNELS = ("linear", "exp")
 def check_cost_channel(channel: str) -> str:
     """Return ``channel`` if it names a cost channel; raise ``ValueError`` naming the choices otherwise."""
     if channel not in COST_CHANNELS:
-        raise ValueError(f"cost_channel: unknown value {channel!r} (choose from {', '.join(COST_CHANNELS)})")
+        raise UsageError(f"cost_channel: unknown value {channel!r} (choose from {', '.join(COST_CHANNELS)})")
     return channel
 
 
@@ -27,16 +29,16 @@ def check_psd(name: str, M: np.ndarray, strict: bool) -> np.ndarray:
     """Return ``M`` as a float array after checking it is square, symmetric and PSD (PD if strict)."""
     M = np.asarray(M, dtype=float)
     if M.ndim != 2 or M.shape[0] != M.shape[1]:
-        raise ValueError(f"{name} must be a square matrix, got shape {M.shape}")
+        raise UsageError(f"{name} must be a square matrix, got shape {M.shape}")
     if not np.all(np.isfinite(M)):
-        raise ValueError(f"{name} contains NaN or infinite values")
+        raise UsageError(f"{name} contains NaN or infinite values")
     if not np.allclose(M, M.T, rtol=1e-10, atol=1e-12):
-        raise ValueError(f"{name} must be symmetric")
+        raise UsageError(f"{name} must be symmetric")
     eig = np.linalg.eigvalsh(M)
     if strict and eig.min() <= 0:
-        raise ValueError(f"{name} must be positive definite (smallest eigenvalue {eig.min():g})")
+        raise UsageError(f"{name} must be positive definite (smallest eigenvalue {eig.min():g})")
     if not strict and eig.min() < -1e-12 * max(1.0, abs(eig).max()):
-        raise ValueError(f"{name} must be positive semidefinite (smallest eigenvalue {eig.min():g})")
+        raise UsageError(f"{name} must be positive semidefinite (smallest eigenvalue {eig.min():g})")
     return M
 
 
@@ -63,9 +65,9 @@ class QuadraticCost:
         xt = np.asarray(self.x_target, dtype=float).reshape(-1)
         ut = np.asarray(self.u_target, dtype=float).reshape(-1)
         if xt.shape != (Qx.shape[0],):
-            raise ValueError(f"x_target must have shape ({Qx.shape[0]},) to match Qx, got {xt.shape}")
+            raise UsageError(f"x_target must have shape ({Qx.shape[0]},) to match Qx, got {xt.shape}")
         if ut.shape != (Qu.shape[0],):
-            raise ValueError(f"u_target must have shape ({Qu.shape[0]},) to match Qu, got {ut.shape}")
+            raise UsageError(f"u_target must have shape ({Qu.shape[0]},) to match Qu, got {ut.shape}")
         for name, arr in (("Qx", Qx), ("Qu", Qu), ("x_target", xt), ("u_target", ut)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)

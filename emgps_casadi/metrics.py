@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .rollouts import Trajectories
+from .errors import UsageError
 
 
 @dataclass(frozen=True)
@@ -34,11 +35,11 @@ class SuccessTest:
         for name in ("position_radii", "action_radii"):
             r = np.asarray(getattr(self, name), dtype=float)
             if r.shape != (2,) or not np.all(np.isfinite(r)) or np.any(r <= 0):
-                raise ValueError(f"{name}: need two positive radii, got {getattr(self, name)!r}")
+                raise UsageError(f"{name}: need two positive radii, got {getattr(self, name)!r}")
         for name in ("position_center", "action_center"):
             c = np.asarray(getattr(self, name), dtype=float)
             if c.shape != (2,) or not np.all(np.isfinite(c)):
-                raise ValueError(f"{name}: need two finite coordinates, got {getattr(self, name)!r}")
+                raise UsageError(f"{name}: need two finite coordinates, got {getattr(self, name)!r}")
 
     @classmethod
     def for_task(cls, task) -> "SuccessTest":
@@ -56,7 +57,7 @@ def tested_state_and_action(traj: Trajectories) -> tuple[np.ndarray, np.ndarray]
     """Return the true positions ``x_K`` [N, 2] and actions ``u_{K-1}`` [N, 2] the success test looks at."""
     K = traj.K
     if K < 2:
-        raise ValueError(f"the success test needs a horizon K >= 2, got K = {K}")
+        raise UsageError(f"the success test needs a horizon K >= 2, got K = {K}")
     return traj.states[:, K - 1, :2], traj.actions[:, K - 2, :2]
 
 

@@ -9,6 +9,7 @@ import numpy as np
 
 from .costs import QuadraticCost
 from .files import save_npz
+from .errors import UsageError
 
 Policy = Callable[[int, np.ndarray, np.random.Generator], np.ndarray]
 """Any callable ``policy(k, observation, rng) -> action``; a controller or a network policy."""
@@ -49,7 +50,7 @@ class Trajectories:
         }
         for name, shape in expected.items():
             if np.shape(getattr(self, name)) != shape:
-                raise ValueError(f"Trajectories.{name} must have shape {shape}, got {np.shape(getattr(self, name))}")
+                raise UsageError(f"Trajectories.{name} must have shape {shape}, got {np.shape(getattr(self, name))}")
 
     @property
     def N(self) -> int:
@@ -119,7 +120,7 @@ def sample_rollouts(
         conditions = range(int(conditions))
     conditions = list(conditions)
     if n_per_condition < 1:
-        raise ValueError(f"n_per_condition must be at least 1, got {n_per_condition}")
+        raise UsageError(f"n_per_condition must be at least 1, got {n_per_condition}")
     env = getattr(env, "unwrapped", env)
     cost = env.cost if cost is None else cost
     K = env.horizon

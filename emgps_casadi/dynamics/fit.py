@@ -43,6 +43,7 @@ from .posterior import (
 )
 from .prior import GMMPrior
 from .settings import DynamicsSettings
+from ..errors import UsageError
 
 
 class FitReport(NamedTuple):
@@ -163,7 +164,7 @@ def check_trajectories(traj: Trajectories, name: str = "trajectories", need_cost
         bad = ~np.isfinite(arr)
         if np.any(bad):
             idx = tuple(np.argwhere(bad)[0])
-            raise ValueError(
+            raise UsageError(
                 f"{name}.{field} contains a non-finite value ({arr[idx]}) at rollout (sample) {idx[0]}, "
                 f"time step {idx[1]}"
             )
@@ -310,7 +311,7 @@ def fit_dynamics(
     """
     t0 = time.perf_counter()
     if settings is None:
-        raise ValueError(
+        raise UsageError(
             "fit_dynamics needs settings: DynamicsSettings(measurement_noise=ϖ) (the known noise variance)"
         )
     if not isinstance(trajectories, Trajectories):
@@ -321,7 +322,7 @@ def fit_dynamics(
     history = list(history)
     for i, h in enumerate(history):
         if (h.K, h.nx, h.nu) != (K, nx, nu):
-            raise ValueError(f"history[{i}] has (K, nx, nu) = {(h.K, h.nx, h.nu)}, expected {(K, nx, nu)}")
+            raise UsageError(f"history[{i}] has (K, nx, nu) = {(h.K, h.nx, h.nu)}, expected {(K, nx, nu)}")
         check_trajectories(h, f"history[{i}]", need_costs=False)
     obs = trajectories.observations
     act = trajectories.actions

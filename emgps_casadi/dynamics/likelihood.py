@@ -30,6 +30,7 @@ import numpy as np
 
 from ..inference import pack_sequences
 from ..numerics import LOG_2PI, floor_eigenvalues, symmetrise
+from ..errors import UsageError
 
 
 class IdentificationLayout(NamedTuple):
@@ -161,7 +162,7 @@ def measurement_noise_key(R, nx: int) -> tuple:
     """Return ``diag(R)`` as a hashable tuple: the graphs are cached per measurement noise."""
     R = np.asarray(R, dtype=float)
     if R.shape != (nx, nx) or np.any(R != np.diag(np.diag(R))) or np.any(np.diag(R) <= 0):
-        raise ValueError("the measurement covariance R must be diagonal with a positive diagonal (ϖ I)")
+        raise UsageError("the measurement covariance R must be diagonal with a positive diagonal (ϖ I)")
     return tuple(float(v) for v in np.diag(R))
 
 

@@ -9,6 +9,7 @@ import numpy as np
 from scipy import linalg as sla
 
 from ..numerics import symmetrise
+from ..errors import UsageError
 
 
 def empirical_moments(samples: np.ndarray, extra_cov: np.ndarray | None = None):
@@ -66,7 +67,7 @@ def niw_posterior(mean_hat, cov_hat, n, prior_mean, prior_cov, k0: float, n0: fl
     mean_hat = np.asarray(mean_hat, dtype=float)
     prior_mean = np.asarray(prior_mean, dtype=float)
     if n + n0 <= 0:
-        raise ValueError("the NIW posterior needs M + n0 > 0 (no data and no prior)")
+        raise UsageError("the NIW posterior needs M + n0 > 0 (no data and no prior)")
     mean = (k0 * prior_mean + n * mean_hat) / (k0 + n) if k0 + n > 0 else mean_hat
     d = mean_hat - prior_mean
     shift = (k0 * n / (k0 + n)) if k0 + n > 0 else 0.0

@@ -18,6 +18,8 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import BayesianGaussianMixture
 from threadpoolctl import threadpool_limits
 
+from ..errors import UsageError
+
 log = logging.getLogger(__name__)
 
 _MIN_STD = 1e-3
@@ -148,12 +150,12 @@ class GMMPrior:
         if tuples.ndim == 2:
             tuples = tuples[None]
         if tuples.ndim != 3 or tuples.shape[0] * tuples.shape[1] == 0:
-            raise ValueError(f"tuples must have shape (N, K, D) with N, K >= 1, got {tuples.shape}")
+            raise UsageError(f"tuples must have shape (N, K, D) with N, K >= 1, got {tuples.shape}")
         if not np.all(np.isfinite(tuples)):
             n, k, _ = np.argwhere(~np.isfinite(tuples))[0]
-            raise ValueError(f"tuples contain NaN or infinite values (rollout {n}, time step {k})")
+            raise UsageError(f"tuples contain NaN or infinite values (rollout {n}, time step {k})")
         if self.buffer_ and self.buffer_[-1].shape[-1] != tuples.shape[-1]:
-            raise ValueError(
+            raise UsageError(
                 f"tuple dimension changed from {self.buffer_[-1].shape[-1]} to {tuples.shape[-1]}; "
                 "use a new GMMPrior for a new problem"
             )
@@ -209,7 +211,7 @@ class GMMPrior:
         self._check_fitted()
         points = np.asarray(points, dtype=float)
         if points.ndim != 2 or points.shape[1] != self.dim:
-            raise ValueError(f"points must have shape (M, {self.dim}), got {points.shape}")
+            raise UsageError(f"points must have shape (M, {self.dim}), got {points.shape}")
         with threadpool_limits(limits=1, user_api="blas"):
             return self._gmm.predict_proba((points - self._shift) / self._scale)[:, self._keep]
 
@@ -258,7 +260,7 @@ class GMMPrior:
         """
         tuples = np.asarray(tuples, dtype=float)
         if tuples.ndim != 3:
-            raise ValueError(f"tuples must have shape (M, K, D), got {tuples.shape}")
+            raise UsageError(f"tuples must have shape (M, K, D), got {tuples.shape}")
         M, K, D = tuples.shape
         resp = self._responsibilities(tuples.reshape(M * K, D)).reshape(M, K, -1).mean(axis=0)
         weights = np.stack([self._normalise(r) for r in resp])

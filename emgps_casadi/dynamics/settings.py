@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..costs import check_cost_channel
+from ..errors import UsageError
 
 METHODS = ("latent-ipopt", "latent-em", "bcls", "naive")
 """Identification methods: latent-state maximum likelihood by IPOPT or by EM (SPEC §2.5),
@@ -129,20 +130,20 @@ class DynamicsSettings:
 
     def __post_init__(self):
         if self.method not in METHODS:
-            raise ValueError(f"method: unknown value {self.method!r} (choose from {', '.join(METHODS)})")
+            raise UsageError(f"method: unknown value {self.method!r} (choose from {', '.join(METHODS)})")
         check_cost_channel(self.cost_channel)
         if self.conditioning_mean not in CONDITIONING_MEANS:
-            raise ValueError(
+            raise UsageError(
                 f"conditioning_mean: unknown value {self.conditioning_mean!r} "
                 f"(choose from {', '.join(CONDITIONING_MEANS)})"
             )
         w = np.atleast_1d(np.asarray(self.measurement_noise, dtype=float))
         if w.ndim != 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
-            raise ValueError(
+            raise UsageError(
                 f"measurement_noise: must be a non-negative variance or one per state, got {self.measurement_noise!r}"
             )
         if w.size > 1 and (np.any(w == 0) and np.any(w > 0)):
-            raise ValueError("measurement_noise: either all state dimensions are noisy or none is")
+            raise UsageError("measurement_noise: either all state dimensions are noisy or none is")
         object.__setattr__(
             self, "measurement_noise", float(w[0]) if w.size == 1 else tuple(float(v) for v in w)
         )
@@ -150,14 +151,14 @@ class DynamicsSettings:
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-                raise ValueError(f"{name}: must be a positive number, got {v!r}")
+                raise UsageError(f"{name}: must be a positive number, got {v!r}")
         nonneg = ("prior_strength", "regularization", "gmm_min_weight", "gmm_mean_precision_prior", "gmm_tol")
         for name in nonneg:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
-                raise ValueError(f"{name}: must be a non-negative number, got {v!r}")
+                raise UsageError(f"{name}: must be a non-negative number, got {v!r}")
         if self.gmm_min_weight >= 1:
-            raise ValueError(f"gmm_min_weight: must be below 1, got {self.gmm_min_weight}")
+            raise UsageError(f"gmm_min_weight: must be below 1, got {self.gmm_min_weight}")
         ints = {
             "buffer_length": 1, "max_iterations": 1, "ipopt_max_iterations": 1, "gmm_max_clusters": 1, "gmm_min_samples_per_cluster": 1,
             "gmm_max_iter": 1, "tv_iterations": 0,
@@ -165,16 +166,16 @@ class DynamicsSettings:
         for name, low in ints.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
-                raise ValueError(f"{name}: must be an integer >= {low}, got {v!r}")
+                raise UsageError(f"{name}: must be an integer >= {low}, got {v!r}")
         if not isinstance(self.use_gmm, bool):
-            raise ValueError(f"use_gmm: expected True or False, got {self.use_gmm!r}")
+            raise UsageError(f"use_gmm: expected True or False, got {self.use_gmm!r}")
 
     # -- helpers ---------------------------------------------------------------------------
     def measurement_noise_cov(self, nx: int) -> np.ndarray:
         """Return the measurement covariance ``ϖ I`` (or ``diag(ϖ)``), shape [nx, nx]."""
         w = np.atleast_1d(np.asarray(self.measurement_noise, dtype=float))
         if w.size not in (1, nx):
-            raise ValueError(f"measurement_noise has {w.size} entries but the state has {nx} dimensions")
+            raise UsageError(f"measurement_noise has {w.size} entries but the state has {nx} dimensions")
         return np.diag(np.broadcast_to(w, (nx,)).astype(float))
 
     @property
@@ -187,7 +188,7 @@ class DynamicsSettings:
         known = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(changes) - known)
         if unknown:
-            raise ValueError(f"{unknown[0]}: unknown dynamics setting (known: {', '.join(sorted(known))})")
+            raise UsageError(f"{unknown[0]}: unknown dynamics setting (known: {', '.join(sorted(known))})")
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
@@ -203,9 +204,9 @@ class DynamicsSettings:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
-            raise ValueError(f"{unknown[0]}: unknown dynamics setting (known: {', '.join(sorted(known))})")
+            raise UsageError(f"{unknown[0]}: unknown dynamics setting (known: {', '.join(sorted(known))})")
         if "measurement_noise" not in data:
-            raise ValueError("measurement_noise: missing (the known noise variance of the task)")
+            raise UsageError("measurement_noise: missing (the known noise variance of the task)")
         data = dict(data)
         if isinstance(data["measurement_noise"], list):
             data["measurement_noise"] = tuple(data["measurement_noise"])

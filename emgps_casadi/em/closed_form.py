@@ -17,6 +17,7 @@ from ..controllers import LinearGaussianController
 from ..inference import Moments, TVLGModel, closed_loop_gamma, closed_loop_noise
 from ..inference.lgssm import effective_action_cov
 from ..numerics import symmetrise
+from ..errors import UsageError
 
 
 def ecm_gains(model: TVLGModel, controller: LinearGaussianController, moments: Moments) -> LinearGaussianController:
@@ -26,7 +27,7 @@ def ecm_gains(model: TVLGModel, controller: LinearGaussianController, moments: M
     Exact for state feedback only: with measurement noise ``Π_k`` depends on ``F_k`` too.
     """
     if np.any(model.measurement_noise > 0):
-        raise ValueError("the closed-form ECM gains need measurement_noise = 0; use the IPOPT M-step")
+        raise UsageError("the closed-form ECM gains need measurement_noise = 0; use the IPOPT M-step")
     Pi = closed_loop_noise(model, controller)
     BP, Abar = model.BP, model.Abar
     nx = model.nx
@@ -86,7 +87,7 @@ def state_action_mstep(model: TVLGModel, controller: LinearGaussianController, m
     ``F`` and ``Σ`` (use the IPOPT M-step).
     """
     if np.any(model.measurement_noise > 0):
-        raise ValueError("the closed-form state-action M-step needs measurement_noise = 0; use the IPOPT M-step")
+        raise UsageError("the closed-form state-action M-step needs measurement_noise = 0; use the IPOPT M-step")
     am = action_moments(model, controller, moments)
     nx = model.nx
     G = np.linalg.solve(np.swapaxes(am.S, 1, 2), np.swapaxes(am.Euz, 1, 2)).swapaxes(1, 2)

@@ -15,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..numerics import symmetrise
+from ..errors import UsageError
 
 
 class InformationUpdate(NamedTuple):
@@ -49,7 +50,7 @@ def information_sigma_block(aux_hessian: np.ndarray, obs_hessian_cols: np.ndarra
 def _sigma_block(aux_hessian, obs_hessian_cols, sigma_index, rel_tol: float = 1e-12):
     n = aux_hessian.shape[0]
     if aux_hessian.shape != (n, n) or obs_hessian_cols.shape != (n, sigma_index.size):
-        raise ValueError(
+        raise UsageError(
             f"need aux_hessian [n, n] and obs_hessian_cols [n, s]; got {aux_hessian.shape} and {obs_hessian_cols.shape}"
         )
     # (A⁻¹ B)[Σ, Σ] = (A⁻¹ B[:, Σ])[Σ, :]: only the covariance columns of B are needed. A is

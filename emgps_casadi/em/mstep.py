@@ -34,6 +34,7 @@ from ..controllers import LinearGaussianController, theta_step_layout, theta_ste
 from ..numerics import LOG_2PI
 from ..inference import Moments, TVLGModel, pack_model, pack_moments, symbolic_inference
 from .closed_form import ActionMoments
+from ..errors import UsageError
 
 
 
@@ -106,7 +107,7 @@ class MStepSolver:
             par = ca.SX.sym("params_k", nu * nu + nu * n1 + n1 * n1 + 1 + nx)
             q = _state_action_q_sx(th, par, nx, nu)
         else:
-            raise ValueError(f"latent: unknown value {latent!r} (choose from state, state-action)")
+            raise UsageError(f"latent: unknown value {latent!r} (choose from state, state-action)")
         U = theta_step_sx(th, nx, nu)[2]
         prior = _log_iw_prior_sx(U, nu, iw_dof, iw_scale) if iw_dof > 0 else ca.SX(0.0)
         kernel = ca.Function("q_k", [th, par], [q + prior, prior, ca.sumsqr(U)], {"cse": True})

@@ -22,6 +22,7 @@ import numpy as np
 from ..costs import QuadraticCost, check_cost_channel
 from ..numerics import sample_gaussian, symmetrise
 from ..inference import LGSSM, TVLGModel, closed_loop
+from ..errors import UsageError
 
 
 
@@ -55,7 +56,7 @@ def quadratic_pseudo_model(model: TVLGModel, cost: QuadraticCost, temperature: f
     ``exp(-temperature · Y_k)`` exactly.
     """
     if temperature <= 0:
-        raise ValueError(f"temperature must be positive, got {temperature}")
+        raise UsageError(f"temperature must be positive, got {temperature}")
     K, nx, nu = model.K, model.nx, model.nu
     Lx, Lu = factor_weight(cost.Qx), factor_weight(cost.Qu)
     rx, ru = Lx.shape[0], Lu.shape[0]
@@ -116,18 +117,18 @@ def make_observations(
         return ObservationProblem(model, np.full((1, K, ny), zero_cost_value(cost_channel)), False)
     if mode == "data":
         if y_data is None:
-            raise ValueError("mode 'data' needs the rollouts' cost channel y_data [N, K, ny]")
+            raise UsageError("mode 'data' needs the rollouts' cost channel y_data [N, K, ny]")
         y = np.asarray(y_data, dtype=float)
         y = y[None] if y.ndim == 2 else y
         if y.ndim != 3 or y.shape[1:] != (K, ny):
-            raise ValueError(f"y_data must have shape (N, K, ny) = (N, {K}, {ny}), got {np.shape(y_data)}")
+            raise UsageError(f"y_data must have shape (N, K, ny) = (N, {K}, {ny}), got {np.shape(y_data)}")
         if not np.all(np.isfinite(y)):
             n, k = np.argwhere(~np.isfinite(y))[0][:2]
-            raise ValueError(f"y_data has a NaN or infinite value in sequence {n} at step {k}")
+            raise UsageError(f"y_data has a NaN or infinite value in sequence {n} at step {k}")
         return ObservationProblem(model, y, False)
     if mode == "simulated":
         return ObservationProblem(model, np.zeros((1, K, ny)), True)
-    raise ValueError(f"mode: unknown value {mode!r} (choose from quadratic, target, data, simulated)")
+    raise UsageError(f"mode: unknown value {mode!r} (choose from quadratic, target, data, simulated)")
 
 
 def resample(problem: ObservationProblem, controller, rng: np.random.Generator, m1, P1) -> ObservationProblem:

@@ -26,6 +26,7 @@ from .mstep import mstep_solver
 from .observations import ObservationProblem, make_observations, resample
 from .settings import EMSettings
 from .steps import levenberg_marquardt
+from ..errors import UsageError
 
 log = logging.getLogger(__name__)
 
@@ -128,7 +129,7 @@ class EMTrajectoryOptimizer:
         rng : generator of the ``simulated`` mode (default: seeded by ``settings.seed``)
         """
         if (controller0.K, controller0.nx, controller0.nu) != (model.K, model.nx, model.nu):
-            raise ValueError(
+            raise UsageError(
                 f"controller0 (K, nx, nu) = {(controller0.K, controller0.nx, controller0.nu)} does not match "
                 f"the model's {(model.K, model.nx, model.nu)}"
             )

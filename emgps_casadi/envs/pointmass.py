@@ -22,6 +22,7 @@ import pymunk
 
 from ..config import Task
 from ..numerics import sample_gaussian
+from ..errors import UsageError
 
 BODY_RADIUS = 0.5
 WALL_BOX = ((-20.0, 0.0), (20.0, 40.0))
@@ -164,14 +165,14 @@ class PointMass(gym.Env):
         options = {} if options is None else dict(options)
         unknown = set(options) - {"condition", "x0"}
         if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; use 'condition' or 'x0'")
+            raise UsageError(f"unknown reset option(s) {sorted(unknown)}; use 'condition' or 'x0'")
         condition = int(options.get("condition", 0))
         if not 0 <= condition < len(self.conditions):
-            raise ValueError(f"condition {condition} out of range: the task has {len(self.conditions)} conditions")
+            raise UsageError(f"condition {condition} out of range: the task has {len(self.conditions)} conditions")
         if "x0" in options and options["x0"] is not None:
             x = np.asarray(options["x0"], dtype=float).reshape(-1)
             if x.shape != (4,) or not np.all(np.isfinite(x)):
-                raise ValueError(f"x0 must be 4 finite numbers [px, py, vx, vy], got {options['x0']!r}")
+                raise UsageError(f"x0 must be 4 finite numbers [px, py, vx, vy], got {options['x0']!r}")
         else:
             x = sample_gaussian(*self.conditions[condition].moments(), self.np_random)
         noise = self.task.noise
@@ -185,9 +186,9 @@ class PointMass(gym.Env):
     def step(self, action):
         u = np.asarray(action, dtype=float).reshape(-1)
         if u.shape != (2,):
-            raise ValueError(f"action must have shape (2,), got {np.shape(action)}")
+            raise UsageError(f"action must have shape (2,), got {np.shape(action)}")
         if not np.all(np.isfinite(u)):
-            raise ValueError(f"action must be finite, got {u}")
+            raise UsageError(f"action must be finite, got {u}")
         lim = self.task.physics.action_limit
         u = np.clip(u, -lim, lim)
         x = self._state

@@ -10,6 +10,7 @@ from matplotlib.patches import Ellipse
 from matplotlib.ticker import MaxNLocator
 
 from ..rollouts import Trajectories
+from ..errors import UsageError
 
 if TYPE_CHECKING:  # for the annotations only: the figures read the evaluations' attributes
     from .protocol import Evaluation
@@ -114,10 +115,10 @@ def plot_em_against_references(runs: dict, title: str = "", reference_success: d
 
 def _with_trajectories(evaluations: dict) -> dict:
     if not evaluations:
-        raise ValueError("evaluations: need at least one variant")
+        raise UsageError("evaluations: need at least one variant")
     for name, ev in evaluations.items():
         if getattr(ev, "trajectories", None) is None:
-            raise ValueError(f"evaluations[{name!r}]: has no trajectories (an evaluation read from JSON keeps "
+            raise UsageError(f"evaluations[{name!r}]: has no trajectories (an evaluation read from JSON keeps "
                              "only the per-experiment scores)")
     return evaluations
 
@@ -128,7 +129,7 @@ def plot_cost_boxplots(evaluations: dict[str, Evaluation], title: str = "") -> F
     ``evaluations`` maps a variant's label to its :class:`~emgps_casadi.evaluation.Evaluation`.
     """
     if not evaluations:
-        raise ValueError("evaluations: need at least one variant")
+        raise UsageError("evaluations: need at least one variant")
     fig = Figure(figsize=(1.6 * len(evaluations) + 2.5, 4.2), layout="constrained")
     ax = fig.subplots()
     labels = list(evaluations)
@@ -197,13 +198,13 @@ def plot_action_density(evaluations: dict[str, Evaluation], n_dists: int = 5, n_
 
     for name, value in (("n_dists", n_dists), ("n_rollouts", n_rollouts)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"{name}: must be a positive integer, got {value!r}")
+            raise UsageError(f"{name}: must be a positive integer, got {value!r}")
     evaluations = _with_trajectories(evaluations)
     steps = slice(None) if steps is None else steps
     actions = {name: ev.trajectories.actions[_first_experiments(ev, n_dists, n_rollouts), steps].reshape(
         -1, ev.trajectories.nu) for name, ev in evaluations.items()}
     if any(a.size == 0 for a in actions.values()):
-        raise ValueError(f"steps: {steps!r} selects no action")
+        raise UsageError(f"steps: {steps!r} selects no action")
     nu = next(iter(actions.values())).shape[1]
     fig = Figure(figsize=(5 * nu, 4.2), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, nu))
@@ -253,11 +254,11 @@ def plot_success(successes: dict, samples: dict | None = None, ylabel: str = "su
     t-interval; the second panel, drawn when ``samples`` is given, is success against samples.
     """
     if not successes:
-        raise ValueError("successes: need at least one variant")
+        raise UsageError("successes: need at least one variant")
     samples = {} if samples is None else dict(samples)
     unknown = [v for v in samples if v not in successes]
     if unknown:
-        raise ValueError(f"samples: variants {unknown} have no successes")
+        raise UsageError(f"samples: variants {unknown} have no successes")
     curves = {}
     for name, values in successes.items():
         values = np.asarray(values, dtype=float)
@@ -265,11 +266,11 @@ def plot_success(successes: dict, samples: dict | None = None, ylabel: str = "su
             counts = np.asarray(samples[name], dtype=float).reshape(-1)
             values = values.reshape(1, -1) if values.ndim == 1 else values
             if values.ndim != 2 or values.shape[1] != counts.size:
-                raise ValueError(f"successes[{name!r}]: need shape [n_seeds, {counts.size}] to match "
+                raise UsageError(f"successes[{name!r}]: need shape [n_seeds, {counts.size}] to match "
                                  f"samples[{name!r}], got {np.shape(successes[name])}")
             curves[name] = (counts, values)
         elif values.ndim not in (1, 2) or values.size == 0:
-            raise ValueError(f"successes[{name!r}]: need one value per seed (or a curve per seed), "
+            raise UsageError(f"successes[{name!r}]: need one value per seed (or a curve per seed), "
                              f"got shape {values.shape}")
     fig = Figure(figsize=(11 if curves else 1.4 * len(successes) + 3, 4.2), layout="constrained")
     axes = fig.subplots(1, 2) if curves else [fig.subplots()]

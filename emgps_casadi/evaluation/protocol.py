@@ -26,6 +26,7 @@ from ..envs import PointMass
 from ..metrics import SuccessTest, final_distance, success, tested_state_and_action
 from ..rollouts import Policy, Trajectories, sample_rollouts
 from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
+from ..errors import UsageError
 
 _TEST_SET_KEYS = ("conditions", "source", "spread", "seed")
 _EVALUATION_KEYS = ("cost_to_go", "final_position", "final_distance", "success", "action_variance",
@@ -38,11 +39,11 @@ def _condition_to_dict(c: Condition) -> dict:
 
 def _check_keys(name: str, data, keys) -> None:
     if not isinstance(data, Mapping):
-        raise ValueError(f"{name}: expected a mapping, got {type(data).__name__}")
+        raise UsageError(f"{name}: expected a mapping, got {type(data).__name__}")
     missing = [k for k in keys if k not in data]
     unknown = [k for k in data if k not in keys and k != "summary"]
     if missing or unknown:
-        raise ValueError(f"{name}: missing keys {missing}, unknown keys {unknown}")
+        raise UsageError(f"{name}: missing keys {missing}, unknown keys {unknown}")
 
 
 @dataclass(frozen=True)
@@ -68,18 +69,18 @@ class TestSet:
     def __post_init__(self):
         conditions = tuple(self.conditions)
         if not conditions or not all(isinstance(c, Condition) for c in conditions):
-            raise ValueError("conditions: need a non-empty sequence of Condition")
+            raise UsageError("conditions: need a non-empty sequence of Condition")
         nx = len(conditions[0].mean)
         for j, c in enumerate(conditions):
             if len(c.mean) != nx or np.shape(c.cov) != (nx, nx):
-                raise ValueError(f"conditions[{j}]: need a mean of {nx} entries and a {nx}x{nx} covariance, "
+                raise UsageError(f"conditions[{j}]: need a mean of {nx} entries and a {nx}x{nx} covariance, "
                                  f"got {len(c.mean)} and {np.shape(c.cov)}")
         source = tuple(int(s) for s in self.source)
         if len(source) != len(conditions) or any(s < 0 for s in source):
-            raise ValueError(f"source: need one non-negative training-condition index per test distribution "
+            raise UsageError(f"source: need one non-negative training-condition index per test distribution "
                              f"({len(conditions)}), got {self.source!r}")
         if not (np.isfinite(self.spread) and self.spread >= 0):
-            raise ValueError(f"spread: must be a non-negative number, got {self.spread!r}")
+            raise UsageError(f"spread: must be a non-negative number, got {self.spread!r}")
         object.__setattr__(self, "conditions", conditions)
         object.__setattr__(self, "source", source)
         object.__setattr__(self, "spread", float(self.spread))
@@ -108,9 +109,9 @@ class TestSet:
         """Raise ``ValueError`` unless the test distributions live in the state space of ``task``."""
         nx = len(task.cost.x_target)
         if self.nx != nx:
-            raise ValueError(f"test_set: its distributions have {self.nx} state entries, the task has {nx}")
+            raise UsageError(f"test_set: its distributions have {self.nx} state entries, the task has {nx}")
         if max(self.source) >= len(task.conditions):
-            raise ValueError(f"test_set: drawn around training condition {max(self.source)}, "
+            raise UsageError(f"test_set: drawn around training condition {max(self.source)}, "
                              f"the task has {len(task.conditions)} conditions")
 
     def to_dict(self) -> dict:
@@ -138,11 +139,11 @@ def make_test_set(task: Task, n_dists: int = 10, spread: float = 0.5, seed: int 
     those of the training condition, so only where the mass starts changes.
     """
     if isinstance(n_dists, bool) or not isinstance(n_dists, (int, np.integer)) or n_dists < 1:
-        raise ValueError(f"n_dists: must be a positive integer, got {n_dists!r}")
+        raise UsageError(f"n_dists: must be a positive integer, got {n_dists!r}")
     if not (isinstance(spread, (int, float, np.floating)) and np.isfinite(spread) and spread >= 0):
-        raise ValueError(f"spread: must be a non-negative number, got {spread!r}")
+        raise UsageError(f"spread: must be a non-negative number, got {spread!r}")
     if len(task.cost.x_target) < 2:
-        raise ValueError("task: the test set perturbs the position, the first two state entries")
+        raise UsageError("task: the test set perturbs the position, the first two state entries")
     rng = np.random.default_rng(seed)
     offsets = rng.normal(0.0, float(spread), size=(int(n_dists), 2))
     conditions, source = [], []
@@ -216,15 +217,15 @@ class Evaluation:
         }
         N = arrays["cost_to_go"].shape[0] if arrays["cost_to_go"].ndim == 1 else -1
         if N < 1:
-            raise ValueError(f"cost_to_go: need a non-empty vector, got shape {arrays['cost_to_go'].shape}")
+            raise UsageError(f"cost_to_go: need a non-empty vector, got shape {arrays['cost_to_go'].shape}")
         for name, arr in arrays.items():
             shape = (N, 2) if name == "final_position" else (N,)
             if arr.shape != shape:
-                raise ValueError(f"{name}: must have shape {shape}, got {arr.shape}")
+                raise UsageError(f"{name}: must have shape {shape}, got {arr.shape}")
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
         if self.trajectories is not None and self.trajectories.N != N:
-            raise ValueError(f"trajectories: {self.trajectories.N} rollouts for {N} experiments")
+            raise UsageError(f"trajectories: {self.trajectories.N} rollouts for {N} experiments")
 
     @classmethod
     def from_trajectories(cls, traj: Trajectories, test: SuccessTest | None = None,
@@ -305,18 +306,18 @@ def _policies_per_distribution(policy, n_dists: int) -> list:
     if isinstance(policy, Mapping):
         missing = [j for j in range(n_dists) if j not in policy]
         if missing:
-            raise ValueError(f"policy: the mapping has no policy for test distributions {missing}")
+            raise UsageError(f"policy: the mapping has no policy for test distributions {missing}")
         out = [policy[j] for j in range(n_dists)]
     elif isinstance(policy, Sequence) and not isinstance(policy, (str, bytes)):
         if len(policy) != n_dists:
-            raise ValueError(f"policy: need one policy per test distribution ({n_dists}), got {len(policy)}")
+            raise UsageError(f"policy: need one policy per test distribution ({n_dists}), got {len(policy)}")
         out = list(policy)
     else:
-        raise ValueError(f"policy: expected a callable policy(k, observation, rng) or a sequence or mapping of them, "
+        raise UsageError(f"policy: expected a callable policy(k, observation, rng) or a sequence or mapping of them, "
                          f"got {type(policy).__name__}")
     for j, p in enumerate(out):
         if not callable(p):
-            raise ValueError(f"policy: the policy of test distribution {j} is not callable ({type(p).__name__})")
+            raise UsageError(f"policy: the policy of test distribution {j} is not callable ({type(p).__name__})")
     return out
 
 
@@ -338,9 +339,9 @@ def evaluate_policy(task: Task, policy: Policy | Sequence[Policy] | Mapping[int,
         and measurement noise
     """
     if not isinstance(test_set, TestSet):
-        raise ValueError(f"test_set: expected a TestSet, got {type(test_set).__name__}")
+        raise UsageError(f"test_set: expected a TestSet, got {type(test_set).__name__}")
     if isinstance(n_rollouts, bool) or not isinstance(n_rollouts, (int, np.integer)) or n_rollouts < 1:
-        raise ValueError(f"n_rollouts: must be a positive integer, got {n_rollouts!r}")
+        raise UsageError(f"n_rollouts: must be a positive integer, got {n_rollouts!r}")
     test_task = test_set.task(task)
     policies = _policies_per_distribution(policy, test_set.n_dists)
     env = PointMass(test_task)

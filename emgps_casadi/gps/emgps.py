@@ -39,6 +39,7 @@ from ..files import write_json
 from ..policy import GaussianMLPPolicy, PolicyLearner, PolicySettings, targets_from_controllers
 from ..policy.targets import PolicyTargets
 from ..rollouts import Trajectories
+from ..errors import UsageError
 
 EMGPS_ALGORITHMS = {"emgps-pi": "gps-pi", "emgps-ilqg": "gps-ilqg", "emgps-md": "gps-md"}
 """Each EM-GPS variant and the baseline whose controllers it starts from."""
@@ -65,10 +66,10 @@ class EMGPSSettings:
 
     def __post_init__(self):
         if not isinstance(self.em, EMSettings) or not isinstance(self.policy, PolicySettings):
-            raise ValueError("em and policy must be EMSettings and PolicySettings")
+            raise UsageError("em and policy must be EMSettings and PolicySettings")
         if isinstance(self.evaluation_rollouts, bool) or int(self.evaluation_rollouts) != self.evaluation_rollouts \
                 or self.evaluation_rollouts < 2:
-            raise ValueError(f"evaluation_rollouts: expected an integer of at least 2, got {self.evaluation_rollouts!r}")
+            raise UsageError(f"evaluation_rollouts: expected an integer of at least 2, got {self.evaluation_rollouts!r}")
 
     def to_dict(self) -> dict:
         return {"em": self.em.to_dict(), "dynamics_method": self.dynamics_method, "policy": self.policy.to_dict(),
@@ -79,7 +80,7 @@ class EMGPSSettings:
         d = dict(d)
         unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
-            raise ValueError(f"{unknown[0]}: unknown EM-GPS setting")
+            raise UsageError(f"{unknown[0]}: unknown EM-GPS setting")
         if isinstance(d.get("em"), dict):
             d["em"] = EMSettings.from_dict(d["em"])
         if isinstance(d.get("policy"), dict):
@@ -131,7 +132,7 @@ def run_emgps(
     task = env.unwrapped.task
     iterations = task.iterations if iterations is None else int(iterations)
     if iterations < 1:
-        raise ValueError(f"iterations: must be at least 1, got {iterations}")
+        raise UsageError(f"iterations: must be at least 1, got {iterations}")
     conditions = list(range(len(task.conditions))) if conditions is None else [int(c) for c in conditions]
     dyn = DynamicsSettings.for_task(task, method=s.dynamics_method)
     em_settings = s.em.replace(seed=s.seed)

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..controllers import LinearGaussianController
 from ..numerics import symmetrise
+from ..errors import UsageError
 
 
 def linearize_policy(mean_fn, states: np.ndarray, policy_cov: np.ndarray, ridge: float = 1e-6) -> LinearGaussianController:
@@ -27,9 +28,9 @@ def linearize_policy(mean_fn, states: np.ndarray, policy_cov: np.ndarray, ridge:
     """
     X = np.asarray(states, float)
     if X.ndim != 3 or X.shape[0] < 2:
-        raise ValueError(f"states must have shape (N >= 2, K, nx), got {X.shape}")
+        raise UsageError(f"states must have shape (N >= 2, K, nx), got {X.shape}")
     if not np.all(np.isfinite(X)):
-        raise ValueError("states contain NaN or infinite values")
+        raise UsageError("states contain NaN or infinite values")
     N, K, nx = X.shape
     mu = np.asarray(mean_fn(X.reshape(N * K, nx)), float).reshape(N, K, -1)
     nu = mu.shape[2]

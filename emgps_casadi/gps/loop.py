@@ -37,6 +37,7 @@ from . import mdgps, pigps, pilqr_gps
 from .linearize import linearize_policy
 from .settings import GPSSettings
 from .state import load_states, save_states
+from ..errors import UsageError
 
 ALGORITHM_MODULES = {"gps-pi": pigps, "gps-ilqg": pilqr_gps, "gps-md": mdgps}
 
@@ -92,7 +93,7 @@ def _check_resume(saved: dict, config: dict) -> None:
             if isinstance(value, dict) and isinstance(saved.get(key), dict):
                 differing = sorted(k for k in set(value) | set(saved[key]) if value.get(k) != saved[key].get(k))
                 key = f"{key}.{differing[0]}"
-            raise ValueError(f"the output folder holds a run with a different {key}; resume with the same "
+            raise UsageError(f"the output folder holds a run with a different {key}; resume with the same "
                              "settings or choose another output folder")
 
 
@@ -132,17 +133,17 @@ def run_gps(
     K = task.horizon
     iterations = task.iterations if iterations is None else int(iterations)
     if iterations < 1:
-        raise ValueError(f"iterations: must be at least 1, got {iterations}")
+        raise UsageError(f"iterations: must be at least 1, got {iterations}")
     conditions = list(range(len(task.conditions))) if conditions is None else [int(c) for c in conditions]
     if not conditions or any(not 0 <= c < len(task.conditions) for c in conditions):
-        raise ValueError(f"conditions: {conditions} is not a non-empty subset of the task's {len(task.conditions)}")
+        raise UsageError(f"conditions: {conditions} is not a non-empty subset of the task's {len(task.conditions)}")
     algo = ALGORITHM_MODULES[s.algorithm]
     dyn = dynamics_settings_for(task, s) if dynamics_settings is None else dynamics_settings
     if controller0 is None:
         controller0 = initial_controller(task, s)
     ctl0 = [controller0] * len(conditions) if isinstance(controller0, LinearGaussianController) else list(controller0)
     if len(ctl0) != len(conditions):
-        raise ValueError(f"controller0: {len(ctl0)} controllers for {len(conditions)} conditions")
+        raise UsageError(f"controller0: {len(ctl0)} controllers for {len(conditions)} conditions")
     states = [algo.initial_state(c, K) for c in ctl0]
     learner = PolicyLearner(K, s.policy)
     fitters = [DynamicsFitter(dyn) for _ in conditions] if algo.MODEL_BASED else None
@@ -161,7 +162,7 @@ def run_gps(
             _check_resume(saved, config)
             start = saved["completed_iterations"]
             if start > iterations:
-                raise ValueError(f"the output folder already holds {start} iterations, more than the {iterations} "
+                raise UsageError(f"the output folder already holds {start} iterations, more than the {iterations} "
                                  "asked for; ask for at least as many or choose another output folder")
             records = [GPSRecord(**r) for r in saved["records"]]
             policy_fits = saved["policy_fits"]

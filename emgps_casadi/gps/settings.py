@@ -7,6 +7,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from ..policy import PolicySettings
+from ..errors import UsageError
 
 ALGORITHMS = ("gps-pi", "gps-ilqg", "gps-md")
 """GPS:PI (PI²-GPS, Chebotar et al. 2017), GPS:iLQG (PILQR-GPS, the same paper) and GPS:MD
@@ -102,33 +103,33 @@ class GPSSettings:
         for name, options in (("algorithm", ALGORITHMS), ("identification", IDENTIFICATIONS),
                               ("initialisation", INITIALISATIONS + (None,))):
             if getattr(self, name) not in options:
-                raise ValueError(f"{name}: unknown option {getattr(self, name)!r} (choose one of {', '.join(options)})")
+                raise UsageError(f"{name}: unknown option {getattr(self, name)!r} (choose one of {', '.join(options)})")
         for name in ("rollouts_per_condition", "evaluation_rollouts"):
             v = getattr(self, name)
             if v is None and name == "rollouts_per_condition":
                 continue
             if isinstance(v, bool) or int(v) != v or v < 2:
-                raise ValueError(f"{name}: expected an integer of at least 2, got {v!r}")
+                raise UsageError(f"{name}: expected an integer of at least 2, got {v!r}")
         if self.initial_variance is not None and not self.initial_variance > 0:
-            raise ValueError(f"initial_variance: must be positive, got {self.initial_variance!r}")
+            raise UsageError(f"initial_variance: must be positive, got {self.initial_variance!r}")
         positive = ("kl_step", "pilqr_pi2_kl_threshold", "min_step_mult", "max_step_mult", "pi2_kl_threshold",
                     "min_temperature", "residual_ratio_increase", "residual_ratio_decrease")
         for name in positive:
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: must be positive, got {getattr(self, name)!r}")
+                raise UsageError(f"{name}: must be positive, got {getattr(self, name)!r}")
         if self.min_step_mult > self.max_step_mult:
-            raise ValueError(f"min_step_mult {self.min_step_mult} exceeds max_step_mult {self.max_step_mult}")
+            raise UsageError(f"min_step_mult {self.min_step_mult} exceeds max_step_mult {self.max_step_mult}")
         if self.linearization_ridge < 0 or self.covariance_damping < 0:
-            raise ValueError("linearization_ridge and covariance_damping must be non-negative")
+            raise UsageError("linearization_ridge and covariance_damping must be non-negative")
         for name in ("pilqr_kl_step", "pilqr_min_step_mult", "pilqr_max_step_mult"):
             pair = tuple(float(v) for v in getattr(self, name))
             if len(pair) != 2 or not all(v > 0 for v in pair):
-                raise ValueError(f"{name}: expected (first, last) positive values, got {getattr(self, name)!r}")
+                raise UsageError(f"{name}: expected (first, last) positive values, got {getattr(self, name)!r}")
             object.__setattr__(self, name, pair)
         if self.residual_ratio_increase >= self.residual_ratio_decrease:
-            raise ValueError("residual_ratio_increase must be below residual_ratio_decrease")
+            raise UsageError("residual_ratio_increase must be below residual_ratio_decrease")
         if not isinstance(self.policy, PolicySettings):
-            raise ValueError(f"policy: expected PolicySettings, got {type(self.policy).__name__}")
+            raise UsageError(f"policy: expected PolicySettings, got {type(self.policy).__name__}")
 
     def resolved(self, name: str):
         """Return the setting ``name``, the algorithm's default (:data:`ALGORITHM_DEFAULTS`) where it is ``None``."""
@@ -145,7 +146,7 @@ class GPSSettings:
         known = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(changes) - known)
         if unknown:
-            raise ValueError(f"{unknown[0]}: unknown GPS setting (known: {', '.join(sorted(known))})")
+            raise UsageError(f"{unknown[0]}: unknown GPS setting (known: {', '.join(sorted(known))})")
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
@@ -163,7 +164,7 @@ class GPSSettings:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"{unknown[0]}: unknown GPS setting (known: {', '.join(sorted(known))})")
+            raise UsageError(f"{unknown[0]}: unknown GPS setting (known: {', '.join(sorted(known))})")
         if "policy" in d and isinstance(d["policy"], dict):
             d["policy"] = PolicySettings.from_dict(d["policy"])
         return cls(**d)

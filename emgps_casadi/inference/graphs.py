@@ -46,6 +46,7 @@ from .kalman import Moments
 from .kernels import check_construction, closed_loop_sx, kf_step_sx, q_step_sx, rts_step_sx, scan_filter
 from .lgssm import TVLGModel
 from .packing import model_layout, moments_layout, pack_model, pack_moments, pack_sequences, unpack_covs, unpack_states
+from ..errors import UsageError
 
 GRAPH_CODE = (__file__, kernels.__file__, packing.__file__, controllers.__file__, numerics.__file__)
 """The source files that define the graphs (and the θ layout); their hash keys the disk cache."""
@@ -93,7 +94,7 @@ class SymbolicInference:
         check_construction(construction)
         for name, v in (("K", K), ("nx", nx), ("nu", nu), ("ny", ny), ("N", N)):
             if int(v) != v or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v}")
+                raise UsageError(f"{name} must be a positive integer, got {v}")
         self.K, self.nx, self.nu, self.ny, self.N = int(K), int(nx), int(nu), int(ny), int(N)
         self.construction = construction
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -412,7 +413,7 @@ class SymbolicInference:
         """
         Y = pack_sequences(y)
         if Y.shape != (self.ny, self.K * self.N):
-            raise ValueError(
+            raise UsageError(
                 f"y must hold N={self.N} sequences of shape (K, ny) = ({self.K}, {self.ny}); got {np.shape(y)}"
             )
         m1 = model.x1_mean if m1 is None else m1
@@ -423,7 +424,7 @@ class SymbolicInference:
         """Return ``[theta, model, moments]`` packed for :attr:`expected` and its derivatives."""
         mom = pack_moments(moments)
         if mom.shape != (self.moments_layout.size, self.K):
-            raise ValueError(
+            raise UsageError(
                 f"moments have the wrong shape for K={self.K}, nx={self.nx}, ny={self.ny}: packed {mom.shape}"
             )
         return [self._theta(theta), self._model(model), mom]
@@ -431,14 +432,14 @@ class SymbolicInference:
     def _theta(self, theta) -> np.ndarray:
         theta = np.asarray(theta.to_theta() if hasattr(theta, "to_theta") else theta, dtype=float).reshape(-1)
         if theta.shape != (self.n_theta,):
-            raise ValueError(
+            raise UsageError(
                 f"theta must have {self.n_theta} entries for K={self.K}, nx={self.nx}, nu={self.nu}; got {theta.size}"
             )
         return theta
 
     def _model(self, model: TVLGModel) -> np.ndarray:
         if (model.K, model.nx, model.nu, model.ny) != (self.K, self.nx, self.nu, self.ny):
-            raise ValueError(
+            raise UsageError(
                 f"model (K, nx, nu, ny) = {(model.K, model.nx, model.nu, model.ny)} does not match "
                 f"{(self.K, self.nx, self.nu, self.ny)}"
             )

@@ -24,6 +24,7 @@ from scipy.linalg import lapack as _lapack
 from ..numerics import LOG_2PI
 from ..numerics import symmetrise
 from .lgssm import LGSSM, TVLGModel, closed_loop_gamma, closed_loop_noise
+from ..errors import UsageError
 
 
 class FilterResult(NamedTuple):
@@ -94,7 +95,7 @@ def _chol_solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Return ``M⁻¹ B`` from the lower Cholesky factor ``L`` of ``M`` (``B`` 2-D)."""
     X, info = _lapack.dpotrs(L, B, lower=1)
     if info != 0:  # pragma: no cover - only on invalid arguments
-        raise ValueError(f"dpotrs failed with info = {info}")
+        raise UsageError(f"dpotrs failed with info = {info}")
     return X
 
 
@@ -121,25 +122,25 @@ def _prepare(lgssm: LGSSM, y, m1, P1, u):
         batched = True
         Y = y
     else:
-        raise ValueError(f"y must have shape (K, ny) or (N, K, ny), got {y.shape}")
+        raise UsageError(f"y must have shape (K, ny) or (N, K, ny), got {y.shape}")
     if Y.shape[1:] != (K, ny):
-        raise ValueError(f"y must have shape (K, ny) = {(K, ny)} (or (N, K, ny)), got {y.shape}")
+        raise UsageError(f"y must have shape (K, ny) = {(K, ny)} (or (N, K, ny)), got {y.shape}")
     if not np.all(np.isfinite(Y)):
-        raise ValueError("y contains NaN or infinite values")
+        raise UsageError("y contains NaN or infinite values")
     N = Y.shape[0]
     if lgssm.has_inputs:
         if u is None:
-            raise ValueError(f"the LGSSM has known inputs (nu = {lgssm.nu}): pass u of shape (K, nu) or (N, K, nu)")
+            raise UsageError(f"the LGSSM has known inputs (nu = {lgssm.nu}): pass u of shape (K, nu) or (N, K, nu)")
         u = np.asarray(u, dtype=float)
         U = u[None] if u.ndim == 2 else u
         if U.ndim != 3 or U.shape[1:] != (K, lgssm.nu) or U.shape[0] not in (1, N):
-            raise ValueError(f"u must have shape (K, nu) = {(K, lgssm.nu)} or (N, K, nu) with N = {N}, got {u.shape}")
+            raise UsageError(f"u must have shape (K, nu) = {(K, lgssm.nu)} or (N, K, nu) with N = {N}, got {u.shape}")
         if not np.all(np.isfinite(U)):
-            raise ValueError("u contains NaN or infinite values")
+            raise UsageError("u contains NaN or infinite values")
         U = np.broadcast_to(U, (N, K, lgssm.nu))
     else:
         if u is not None:
-            raise ValueError("u was given but the LGSSM has no input matrices B, D")
+            raise UsageError("u was given but the LGSSM has no input matrices B, D")
         U = None
     m1 = np.asarray(m1, dtype=float)
     if m1.shape == (nx,):
@@ -147,18 +148,18 @@ def _prepare(lgssm: LGSSM, y, m1, P1, u):
     elif m1.shape == (N, nx):
         M1 = m1
     else:
-        raise ValueError(f"m1 must have shape ({nx},) or ({N}, {nx}), got {m1.shape}")
+        raise UsageError(f"m1 must have shape ({nx},) or ({N}, {nx}), got {m1.shape}")
     P1 = np.asarray(P1, dtype=float)
     if P1.shape != (nx, nx):
-        raise ValueError(f"P1 must have shape ({nx}, {nx}), got {P1.shape}")
+        raise UsageError(f"P1 must have shape ({nx}, {nx}), got {P1.shape}")
     if not (np.all(np.isfinite(M1)) and np.all(np.isfinite(P1))):
-        raise ValueError("m1 or P1 contains NaN or infinite values")
+        raise UsageError("m1 or P1 contains NaN or infinite values")
     scale = max(1.0, float(np.max(np.abs(P1))))
     if np.max(np.abs(P1 - P1.T)) > 1e-9 * scale:
-        raise ValueError("P1 is not symmetric")
+        raise UsageError("P1 is not symmetric")
     P1 = symmetrise(P1)
     if np.linalg.eigvalsh(P1)[0] < -1e-10 * scale:
-        raise ValueError(f"P1 is not positive semi-definite (smallest eigenvalue {np.linalg.eigvalsh(P1)[0]:.3g})")
+        raise UsageError(f"P1 is not positive semi-definite (smallest eigenvalue {np.linalg.eigvalsh(P1)[0]:.3g})")
     return Y, U, M1, P1, batched
 
 
@@ -327,7 +328,7 @@ def expected_moments(result: SmootherResult, y, u=None) -> Moments:
     y = np.asarray(y, dtype=float)
     Y = y[None] if y.ndim == 2 else y
     if Y.ndim != 3 or Y.shape[:2] != (N, K):
-        raise ValueError(f"y must have shape (N, K, ny) = ({N}, {K}, ny) to match the smoother result, got {y.shape}")
+        raise UsageError(f"y must have shape (N, K, ny) = ({N}, {K}, ny) to match the smoother result, got {y.shape}")
     ny = Y.shape[2]
     parts = [means[:, :K]]
     if u is not None:
@@ -373,7 +374,7 @@ def expected_loglik(model: TVLGModel, controller, moments: Moments, per_step: bo
     """
     K, nx, ny = model.K, model.nx, model.ny
     if moments.Phi.shape != (K, nx + ny, nx + ny) or moments.S.shape != (K, nx + 1, nx + 1):
-        raise ValueError(
+        raise UsageError(
             f"moments must have Phi [K, nx+ny, nx+ny] = {(K, nx + ny, nx + ny)} and S [K, nx+1, nx+1]; "
             f"got {moments.Phi.shape} and {moments.S.shape}"
         )
@@ -386,7 +387,7 @@ def expected_loglik(model: TVLGModel, controller, moments: Moments, per_step: bo
         try:
             Lp = _chol(Pi[k])
         except np.linalg.LinAlgError:
-            raise ValueError(f"closed-loop noise covariance Π[{k}] is not positive definite") from None
+            raise UsageError(f"closed-loop noise covariance Π[{k}] is not positive definite") from None
         logdet = 2.0 * np.sum(np.log(np.diag(Lp)))
         tr = np.trace(_chol_solve(Lp, W[k]))
         terms[k] = -0.5 * (moments.N * ((nx + ny) * LOG_2PI + logdet) + tr)

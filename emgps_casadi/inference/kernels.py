@@ -12,6 +12,7 @@ import casadi as ca
 from ..controllers import theta_step_sx
 from ..numerics import LOG_2PI, symmetrise
 from .packing import model_layout, moments_layout
+from ..errors import UsageError
 
 CONSTRUCTIONS = ("mx", "sx")
 """``"mx"``: SX steps chained by an MX ``mapaccum``; ``"sx"``: the same steps inlined into one SX graph."""
@@ -20,7 +21,7 @@ CONSTRUCTIONS = ("mx", "sx")
 def check_construction(construction: str) -> str:
     """Return ``construction`` if it is one of :data:`CONSTRUCTIONS`; raise ``ValueError`` otherwise."""
     if construction not in CONSTRUCTIONS:
-        raise ValueError(f"construction must be one of {CONSTRUCTIONS}, got {construction!r}")
+        raise UsageError(f"construction must be one of {CONSTRUCTIONS}, got {construction!r}")
     return construction
 
 

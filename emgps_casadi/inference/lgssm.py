@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..numerics import symmetrise
+from ..errors import UsageError
 
 _SYM_RTOL = 1e-9
 """Relative asymmetry tolerated in covariances (rounding from products such as ``B Σ Bᵀ``)."""
@@ -31,10 +32,10 @@ _PSD_RTOL = 1e-10
 def _as_array(owner: str, name: str, value, shape: tuple) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != tuple(shape):
-        raise ValueError(f"{owner}.{name} must have shape {tuple(shape)}, got {arr.shape}")
+        raise UsageError(f"{owner}.{name} must have shape {tuple(shape)}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(arr))[0]
-        raise ValueError(f"{owner}.{name} contains NaN or infinite values (first at index {tuple(bad)})")
+        raise UsageError(f"{owner}.{name} contains NaN or infinite values (first at index {tuple(bad)})")
     return arr
 
 
@@ -44,14 +45,14 @@ def _check_psd(owner: str, name: str, mats: np.ndarray, strict: bool = False) ->
     for k, M in enumerate(mats):
         scale = max(1.0, float(np.max(np.abs(M))))
         if np.max(np.abs(M - M.T)) > _SYM_RTOL * scale:
-            raise ValueError(f"{owner}.{name}[{k}] is not symmetric (max |M - Mᵀ| = {np.max(np.abs(M - M.T)):.3g})")
+            raise UsageError(f"{owner}.{name}[{k}] is not symmetric (max |M - Mᵀ| = {np.max(np.abs(M - M.T)):.3g})")
         M = symmetrise(M)
         eig = np.linalg.eigvalsh(M)
         top = max(1.0, float(np.max(np.abs(eig))))
         if eig[0] < -_PSD_RTOL * top:
-            raise ValueError(f"{owner}.{name}[{k}] is not positive semi-definite (smallest eigenvalue {eig[0]:.3g})")
+            raise UsageError(f"{owner}.{name}[{k}] is not positive semi-definite (smallest eigenvalue {eig[0]:.3g})")
         if strict and eig[0] <= _PSD_RTOL * top:
-            raise ValueError(f"{owner}.{name}[{k}] is not positive definite (smallest eigenvalue {eig[0]:.3g})")
+            raise UsageError(f"{owner}.{name}[{k}] is not positive definite (smallest eigenvalue {eig[0]:.3g})")
         out[k] = M
     return out
 
@@ -113,9 +114,9 @@ class LGSSM:
         A = np.asarray(self.A, dtype=float)
         C = np.asarray(self.C, dtype=float)
         if A.ndim != 3 or A.shape[1] != A.shape[2]:
-            raise ValueError(f"LGSSM.A must have shape (K, nx, nx), got {A.shape}")
+            raise UsageError(f"LGSSM.A must have shape (K, nx, nx), got {A.shape}")
         if C.ndim != 3:
-            raise ValueError(f"LGSSM.C must have shape (K, ny, nx), got {C.shape}")
+            raise UsageError(f"LGSSM.C must have shape (K, ny, nx), got {C.shape}")
         K, nx, _ = A.shape
         ny = C.shape[1]
         arrays = {
@@ -131,7 +132,7 @@ class LGSSM:
         if B is not None or D is not None:
             ref = np.asarray(B if B is not None else D, dtype=float)
             if ref.ndim != 3:
-                raise ValueError(f"LGSSM.{'B' if B is not None else 'D'} must have 3 dimensions, got shape {ref.shape}")
+                raise UsageError(f"LGSSM.{'B' if B is not None else 'D'} must have 3 dimensions, got shape {ref.shape}")
             nu = ref.shape[2]
             B = np.zeros((K, nx, nu)) if B is None else B
             D = np.zeros((K, ny, nu)) if D is None else D
@@ -214,11 +215,11 @@ class TVLGModel:
         Bd = np.asarray(self.Bd, dtype=float)
         Ay = np.asarray(self.Ay, dtype=float)
         if Ad.ndim != 3 or Ad.shape[1] != Ad.shape[2]:
-            raise ValueError(f"TVLGModel.Ad must have shape (K, nx, nx), got {Ad.shape}")
+            raise UsageError(f"TVLGModel.Ad must have shape (K, nx, nx), got {Ad.shape}")
         if Bd.ndim != 3:
-            raise ValueError(f"TVLGModel.Bd must have shape (K, nx, nu), got {Bd.shape}")
+            raise UsageError(f"TVLGModel.Bd must have shape (K, nx, nu), got {Bd.shape}")
         if Ay.ndim != 3:
-            raise ValueError(f"TVLGModel.Ay must have shape (K, ny, nx), got {Ay.shape}")
+            raise UsageError(f"TVLGModel.Ay must have shape (K, ny, nx), got {Ay.shape}")
         K, nx, _ = Ad.shape
         nu, ny = Bd.shape[2], Ay.shape[1]
         arrays = {
@@ -236,7 +237,7 @@ class TVLGModel:
         arrays["x1_cov"] = _check_psd("TVLGModel", "x1_cov", arrays["x1_cov"][None])[0]
         w = np.asarray(self.measurement_noise, dtype=float)
         if w.ndim > 1 or w.size not in (1, nx) or not np.all(np.isfinite(w)) or np.any(w < 0):
-            raise ValueError(
+            raise UsageError(
                 f"TVLGModel.measurement_noise must be a non-negative variance or one per state ({nx}), got {self.measurement_noise!r}"
             )
         arrays["measurement_noise"] = np.broadcast_to(w.reshape(-1), (nx,)).copy()
@@ -291,7 +292,7 @@ class TVLGModel:
 def _check_controller(model: TVLGModel, controller) -> None:
     shape = (controller.K, controller.nu, controller.nx)
     if shape != (model.K, model.nu, model.nx):
-        raise ValueError(
+        raise UsageError(
             f"controller (K, nu, nx) = {shape} does not match the model's {(model.K, model.nu, model.nx)}"
         )
 

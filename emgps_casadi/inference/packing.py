@@ -13,6 +13,7 @@ import numpy as np
 
 from .kalman import Moments
 from .lgssm import LGSSM, TVLGModel
+from ..errors import UsageError
 
 
 def _edges(sizes) -> tuple[list[slice], int]:
@@ -109,7 +110,7 @@ def pack_moments(moments: Moments) -> np.ndarray:
     """Return the moments' per-step columns ``(vec Φ_k, vec Ψ_k, vec S_k, N)``, shape [n_moments, K]."""
     K = moments.Phi.shape[0]
     if moments.Psi.shape[2] != moments.S.shape[1]:
-        raise ValueError(f"moments.Psi {moments.Psi.shape} and moments.S {moments.S.shape} do not match")
+        raise UsageError(f"moments.Psi {moments.Psi.shape} and moments.S {moments.S.shape} do not match")
     return _columns([_vec(moments.Phi), _vec(moments.Psi), _vec(moments.S), np.full((K, 1), float(moments.N))])
 
 
@@ -128,7 +129,7 @@ def pack_sequences(y) -> np.ndarray:
     y = np.asarray(y, dtype=float)
     Y = y[None] if y.ndim == 2 else y
     if Y.ndim != 3:
-        raise ValueError(f"y must have shape (K, ny) or (N, K, ny), got {y.shape}")
+        raise UsageError(f"y must have shape (K, ny) or (N, K, ny), got {y.shape}")
     N, K, ny = Y.shape
     return np.ascontiguousarray(Y.transpose(2, 1, 0).reshape(ny, K * N))
 

@@ -19,13 +19,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import UsageError
+
 COVARIANCE_RULES = ("paper", "gps")
 
 
 def check_rule(rule: str) -> str:
     """Return ``rule`` after checking it names a covariance rule."""
     if rule not in COVARIANCE_RULES:
-        raise ValueError(f"covariance rule must be one of {COVARIANCE_RULES}, got {rule!r}")
+        raise UsageError(f"covariance rule must be one of {COVARIANCE_RULES}, got {rule!r}")
     return rule
 
 
@@ -50,11 +52,11 @@ def policy_covariance(local_covariances: np.ndarray, rule: str = "paper") -> np.
     if S.ndim == 3:
         S = S[None]
     if S.ndim != 4 or S.shape[-1] != S.shape[-2]:
-        raise ValueError(f"local_covariances must have shape (C, K, nu, nu), got {np.shape(local_covariances)}")
+        raise UsageError(f"local_covariances must have shape (C, K, nu, nu), got {np.shape(local_covariances)}")
     if not np.all(np.isfinite(S)):
-        raise ValueError("local_covariances contains NaN or infinite values")
+        raise UsageError("local_covariances contains NaN or infinite values")
     if np.linalg.eigvalsh(0.5 * (S + np.swapaxes(S, -1, -2))).min() <= 0:
-        raise ValueError("local_covariances must be positive definite")
+        raise UsageError("local_covariances must be positive definite")
     d = _diagonal_precisions(np.linalg.inv(S), rule)  # [C, K, nu]
     var = 1.0 / d.mean(axis=0)
     return var[:, :, None] * np.eye(S.shape[-1])

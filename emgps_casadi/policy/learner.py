@@ -20,6 +20,7 @@ from .loss import precision_weighted_loss
 from .network import DTYPE, GaussianMLPPolicy
 from .optimisers import train_adam, train_lbfgs
 from .settings import PolicySettings
+from ..errors import UsageError
 
 log = logging.getLogger(__name__)
 
@@ -28,19 +29,19 @@ log = logging.getLogger(__name__)
 def _finite(name: str, value, ndim: int, dtype=float) -> np.ndarray:
     arr = np.asarray(value, dtype=dtype)
     if arr.ndim != ndim:
-        raise ValueError(f"{name} must have {ndim} dimensions, got shape {arr.shape}")
+        raise UsageError(f"{name} must have {ndim} dimensions, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or infinite values")
+        raise UsageError(f"{name} contains NaN or infinite values")
     return arr
 
 
 def _index(name: str, value, n: int) -> np.ndarray:
     arr = np.asarray(value)
     if arr.shape != (n,):
-        raise ValueError(f"{name} must have shape ({n},), got {arr.shape}")
+        raise UsageError(f"{name} must have shape ({n},), got {arr.shape}")
     if arr.size and not np.issubdtype(arr.dtype, np.integer):
         if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
-            raise ValueError(f"{name} must hold integers")
+            raise UsageError(f"{name} must hold integers")
     return arr.astype(int)
 
 
@@ -87,7 +88,7 @@ class PolicyLearner:
 
     def __init__(self, horizon: int, settings: PolicySettings | None = None):
         if int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+            raise UsageError(f"horizon must be a positive integer, got {horizon!r}")
         self.horizon = int(horizon)
         self.settings = PolicySettings() if settings is None else settings
         # One (states, step_index, means, weighted precisions) per fit: raw observations and
@@ -99,37 +100,37 @@ class PolicyLearner:
         X = _finite("states", states, 2)
         N, nx = X.shape
         if N == 0:
-            raise ValueError("states must hold at least one sample")
+            raise UsageError("states must hold at least one sample")
         M = _finite("target_means", target_means, 2)
         if M.shape[0] != N:
-            raise ValueError(f"target_means must have {N} rows like states, got shape {M.shape}")
+            raise UsageError(f"target_means must have {N} rows like states, got shape {M.shape}")
         nu = M.shape[1]
         P = _finite("target_precisions", target_precisions, 3)
         if P.shape != (N, nu, nu):
-            raise ValueError(f"target_precisions must have shape {(N, nu, nu)}, got {P.shape}")
+            raise UsageError(f"target_precisions must have shape {(N, nu, nu)}, got {P.shape}")
         asym = np.abs(P - np.swapaxes(P, 1, 2)).max(axis=(1, 2))
         bad = np.flatnonzero(asym > 1e-8 * np.maximum(1.0, np.abs(P).max(axis=(1, 2))))
         if bad.size:
-            raise ValueError(f"target_precisions[{bad[0]}] is not symmetric")
+            raise UsageError(f"target_precisions[{bad[0]}] is not symmetric")
         P = 0.5 * (P + np.swapaxes(P, 1, 2))
         eig_min = np.linalg.eigvalsh(P).min(axis=1)
         bad = np.flatnonzero(eig_min <= 0)
         if bad.size:
-            raise ValueError(
+            raise UsageError(
                 f"target_precisions must be positive definite; target_precisions[{bad[0]}] "
                 f"has eigenvalue {eig_min[bad[0]]:g}"
             )
         k = _index("step_index", step_index, N)
         if k.min() < 0 or k.max() >= self.horizon:
-            raise ValueError(f"step_index must lie in [0, {self.horizon}), got values in [{k.min()}, {k.max()}]")
+            raise UsageError(f"step_index must lie in [0, {self.horizon}), got values in [{k.min()}, {k.max()}]")
         c = None if condition_index is None else _index("condition_index", condition_index, N)
         w = np.ones(N) if sample_weight is None else _finite("sample_weight", sample_weight, 1)
         if w.shape != (N,):
-            raise ValueError(f"sample_weight must have shape ({N},), got {w.shape}")
+            raise UsageError(f"sample_weight must have shape ({N},), got {w.shape}")
         if np.any(w < 0) or not w.sum() > 0:
-            raise ValueError("sample_weight must be non-negative with a positive sum")
+            raise UsageError("sample_weight must be non-negative with a positive sum")
         if hasattr(self, "policy_") and (nx, nu) != (self.policy_.nx, self.policy_.nu):
-            raise ValueError(
+            raise UsageError(
                 f"states/target_means have (nx, nu) = {(nx, nu)}, the policy was fitted with "
                 f"{(self.policy_.nx, self.policy_.nu)}"
             )
@@ -142,9 +143,9 @@ class PolicyLearner:
         Its ``step_input`` must match the settings'.
         """
         if policy.horizon != self.horizon:
-            raise ValueError(f"policy has horizon {policy.horizon}, the learner {self.horizon}")
+            raise UsageError(f"policy has horizon {policy.horizon}, the learner {self.horizon}")
         if policy.step_input != self.settings.step_input:
-            raise ValueError(
+            raise UsageError(
                 f"policy has step_input={policy.step_input}, the learner's settings step_input="
                 f"{self.settings.step_input}"
             )

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .network import DTYPE, GaussianMLPPolicy
+from ..errors import UsageError
 
 
 def weighted_sq(pred: torch.Tensor, target: torch.Tensor, precision: torch.Tensor) -> torch.Tensor:
@@ -38,7 +39,7 @@ def precision_weighted_loss(
     (it becomes part of the network input, :meth:`GaussianMLPPolicy.features`) and ignored otherwise.
     """
     if policy.step_input and step_index is None:
-        raise ValueError("step_index is required: this policy takes the step index k as an input")
+        raise UsageError("step_index is required: this policy takes the step index k as an input")
     X = torch.as_tensor(policy.features(states, step_index), dtype=DTYPE)
     M = torch.as_tensor(np.asarray(target_means, float), dtype=DTYPE)
     P = torch.as_tensor(np.asarray(target_precisions, float), dtype=DTYPE)

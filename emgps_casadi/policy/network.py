@@ -25,6 +25,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ..errors import UsageError
+
 DTYPE = torch.float64
 """All tensors are float64: the networks are tiny, and double precision makes full-batch L-BFGS
 converge cleanly and save → load round-trip bit for bit."""
@@ -50,13 +52,13 @@ STD_FLOOR = 1e-3
 
 def _check_activation(activation: str) -> str:
     if activation not in ACTIVATIONS:
-        raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+        raise UsageError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
     return activation
 
 
 def _check_init(init: str) -> str:
     if init not in INITIALISATIONS:
-        raise ValueError(f"init must be one of {INITIALISATIONS}, got {init!r}")
+        raise UsageError(f"init must be one of {INITIALISATIONS}, got {init!r}")
     return init
 
 
@@ -77,7 +79,7 @@ def build_mlp(
     _check_init(init)
     sizes = [int(n_in), *(int(h) for h in hidden_sizes), int(n_out)]
     if any(s < 1 for s in sizes):
-        raise ValueError(f"hidden_sizes must be positive integers, got {tuple(hidden_sizes)}")
+        raise UsageError(f"hidden_sizes must be positive integers, got {tuple(hidden_sizes)}")
     layers: list[torch.nn.Module] = []
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
         # skip_init: nn.Linear's own initialisation would draw from (and advance) the global RNG.
@@ -148,11 +150,11 @@ class GaussianMLPPolicy:
     ):
         for name, val in (("nx", nx), ("nu", nu), ("horizon", horizon)):
             if int(val) != val or val < 1:
-                raise ValueError(f"{name} must be a positive integer, got {val!r}")
+                raise UsageError(f"{name} must be a positive integer, got {val!r}")
         if not initial_variance > 0:
-            raise ValueError(f"initial_variance must be positive, got {initial_variance!r}")
+            raise UsageError(f"initial_variance must be positive, got {initial_variance!r}")
         if not isinstance(step_input, (bool, np.bool_)):
-            raise ValueError(f"step_input must be a bool, got {step_input!r}")
+            raise UsageError(f"step_input must be a bool, got {step_input!r}")
         self.nx, self.nu, self.horizon = int(nx), int(nu), int(horizon)
         self.step_input = bool(step_input)
         self.n_inputs = self.nx + int(self.step_input)
@@ -178,7 +180,7 @@ class GaussianMLPPolicy:
             return
         x = np.asarray(inputs, dtype=float)
         if x.shape[-1:] != (self.n_inputs,):
-            raise ValueError(f"inputs must end in dimension n_inputs = {self.n_inputs}, got shape {x.shape}")
+            raise UsageError(f"inputs must end in dimension n_inputs = {self.n_inputs}, got shape {x.shape}")
         x = x.reshape(-1, self.n_inputs)
         self.input_mean = torch.as_tensor(x.mean(axis=0), dtype=DTYPE).clone()
         self.input_scale = torch.as_tensor(1.0 / np.maximum(x.std(axis=0), STD_FLOOR), dtype=DTYPE).clone()
@@ -189,9 +191,9 @@ class GaussianMLPPolicy:
         """Set the diagonal of ``Σ^L_k``, ``variance [K, nu]`` (strictly positive)."""
         v = np.asarray(variance, dtype=float)
         if v.shape != (self.horizon, self.nu):
-            raise ValueError(f"variance must have shape (K, nu) = {(self.horizon, self.nu)}, got {v.shape}")
+            raise UsageError(f"variance must have shape (K, nu) = {(self.horizon, self.nu)}, got {v.shape}")
         if not np.all(np.isfinite(v)) or np.any(v <= 0):
-            raise ValueError("variance must be finite and strictly positive")
+            raise UsageError("variance must be finite and strictly positive")
         self.variance = torch.as_tensor(v, dtype=DTYPE).clone()
 
     @property
@@ -219,23 +221,23 @@ class GaussianMLPPolicy:
         """
         x = np.asarray(obs, dtype=float)
         if x.shape[-1:] != (self.nx,):
-            raise ValueError(f"obs must end in dimension nx = {self.nx}, got shape {x.shape}")
+            raise UsageError(f"obs must end in dimension nx = {self.nx}, got shape {x.shape}")
         if not self.step_input:
             return x
         if k is None:
-            raise ValueError("this policy takes the step index k as an input; pass k")
+            raise UsageError("this policy takes the step index k as an input; pass k")
         kk = np.asarray(k)
         if kk.dtype == bool or not (
             np.issubdtype(kk.dtype, np.integer)
             or (np.issubdtype(kk.dtype, np.floating) and np.all(np.isfinite(kk)) and np.all(kk == np.round(kk)))
         ):
-            raise ValueError(f"k must hold integers, got {k!r}")
+            raise UsageError(f"k must hold integers, got {k!r}")
         try:
             kk = np.broadcast_to(kk.astype(int), x.shape[:-1])
         except ValueError:
-            raise ValueError(f"k with shape {kk.shape} does not broadcast to obs.shape[:-1] = {x.shape[:-1]}") from None
+            raise UsageError(f"k with shape {kk.shape} does not broadcast to obs.shape[:-1] = {x.shape[:-1]}") from None
         if kk.size and (kk.min() < 0 or kk.max() >= self.horizon):
-            raise ValueError(f"k must lie in [0, {self.horizon}), got values in [{kk.min()}, {kk.max()}]")
+            raise UsageError(f"k must lie in [0, {self.horizon}), got values in [{kk.min()}, {kk.max()}]")
         # k/K in [0, 1): the same scale whatever the horizon (SPEC §9, step-input option).
         return np.concatenate([x, (kk / self.horizon)[..., None]], axis=-1)
 
@@ -259,7 +261,7 @@ class GaussianMLPPolicy:
     def act(self, k: int, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Return an action sampled from ``N(μ^L(obs[, k/K]), Σ^L_k)``."""
         if not 0 <= k < self.horizon:
-            raise ValueError(f"k must lie in [0, {self.horizon}), got {k}")
+            raise UsageError(f"k must lie in [0, {self.horizon}), got {k}")
         mu = self.mean(obs, k)
         return mu + rng.standard_normal(mu.shape) * np.sqrt(self.variance[k].numpy())
 
@@ -301,14 +303,14 @@ class GaussianMLPPolicy:
         own = {"input_mean", "input_scale", "variance", "standardisation_frozen"}
         missing = own - state.keys()
         if missing:
-            raise ValueError(f"state dict lacks {sorted(missing)}")
+            raise UsageError(f"state dict lacks {sorted(missing)}")
         net = {k[len("network.") :]: v for k, v in state.items() if k.startswith("network.")}
         extra = set(state) - own - {f"network.{k}" for k in net}
         if extra:
-            raise ValueError(f"state dict has unexpected keys {sorted(extra)}")
+            raise UsageError(f"state dict has unexpected keys {sorted(extra)}")
         for key in ("input_mean", "input_scale"):
             if tuple(state[key].shape) != (self.n_inputs,):
-                raise ValueError(
+                raise UsageError(
                     f"state dict {key} has shape {tuple(state[key].shape)}, the policy has {self.n_inputs} network inputs"
                 )
         self.network.load_state_dict(net, strict=True)
@@ -331,7 +333,7 @@ class GaussianMLPPolicy:
         path = Path(path)
         meta_path = self.metadata_path(path)
         if meta_path == path:
-            raise ValueError(f"path must not end in .json (the metadata goes there): {path}")
+            raise UsageError(f"path must not end in .json (the metadata goes there): {path}")
         tmp = path.with_name(path.name + ".tmp")
         torch.save(self.state_dict(), tmp)
         os.replace(tmp, path)
@@ -345,7 +347,7 @@ class GaussianMLPPolicy:
         path = Path(path)
         meta = json.loads(cls.metadata_path(path).read_text())
         if meta.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"unsupported policy format version {meta.get('format_version')!r} in {path}")
+            raise UsageError(f"unsupported policy format version {meta.get('format_version')!r} in {path}")
         policy = cls(
             nx=meta["nx"],
             nu=meta["nu"],

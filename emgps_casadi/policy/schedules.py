@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+from ..errors import UsageError
+
 OPTIMIZERS = ("adam", "lbfgs")
 
 SCHEDULES: dict[str, dict] = {
@@ -49,18 +51,18 @@ class TrainingSchedule(NamedTuple):
 def check_schedule(s: TrainingSchedule) -> TrainingSchedule:
     """Return ``s`` after checking every field; a bad one raises ``ValueError`` naming it."""
     if s.optimizer not in OPTIMIZERS:
-        raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {s.optimizer!r}")
+        raise UsageError(f"optimizer must be one of {OPTIMIZERS}, got {s.optimizer!r}")
     for name in ("epochs", "batches_per_epoch", "patience"):
         if int(getattr(s, name)) != getattr(s, name) or getattr(s, name) < 1:
-            raise ValueError(f"{name} must be a positive integer, got {getattr(s, name)!r}")
+            raise UsageError(f"{name} must be a positive integer, got {getattr(s, name)!r}")
     if s.batch_size is not None and (int(s.batch_size) != s.batch_size or s.batch_size < 1):
-        raise ValueError(f"batch_size must be a positive integer or None, got {s.batch_size!r}")
+        raise UsageError(f"batch_size must be a positive integer or None, got {s.batch_size!r}")
     if not s.learning_rate > 0:
-        raise ValueError(f"learning_rate must be positive, got {s.learning_rate!r}")
+        raise UsageError(f"learning_rate must be positive, got {s.learning_rate!r}")
     if not s.tolerance >= 0:
-        raise ValueError(f"tolerance must be non-negative, got {s.tolerance!r}")
+        raise UsageError(f"tolerance must be non-negative, got {s.tolerance!r}")
     if s.optimizer == "lbfgs" and s.batch_size is not None:
-        raise ValueError(f"batch_size must be None for L-BFGS (it always uses the full batch), got {s.batch_size!r}")
+        raise UsageError(f"batch_size must be None for L-BFGS (it always uses the full batch), got {s.batch_size!r}")
     return s
 
 

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from .covariance import check_rule
 from .network import ACTIVATIONS, INITIALISATIONS
 from .schedules import OPTIMIZERS, SCHEDULES, TrainingSchedule, check_schedule
+from ..errors import UsageError
 
 
 @dataclass(frozen=True)
@@ -61,24 +62,24 @@ class PolicySettings:
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
-            raise ValueError(f"unknown schedule {self.schedule!r}; choose one of {sorted(SCHEDULES)}")
+            raise UsageError(f"unknown schedule {self.schedule!r}; choose one of {sorted(SCHEDULES)}")
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
         if not self.hidden_sizes or any(h < 1 for h in self.hidden_sizes):
-            raise ValueError(f"hidden_sizes must be a non-empty tuple of positive ints, got {self.hidden_sizes}")
+            raise UsageError(f"hidden_sizes must be a non-empty tuple of positive ints, got {self.hidden_sizes}")
         if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
+            raise UsageError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
         if not isinstance(self.step_input, bool):
-            raise ValueError(f"step_input must be a bool, got {self.step_input!r}")
+            raise UsageError(f"step_input must be a bool, got {self.step_input!r}")
         if self.init not in INITIALISATIONS:
-            raise ValueError(f"init must be one of {INITIALISATIONS}, got {self.init!r}")
+            raise UsageError(f"init must be one of {INITIALISATIONS}, got {self.init!r}")
         if self.optimizer is not None and self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+            raise UsageError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if self.weight_decay < 0:
-            raise ValueError(f"weight_decay must be non-negative, got {self.weight_decay}")
+            raise UsageError(f"weight_decay must be non-negative, got {self.weight_decay}")
         if self.num_threads is not None and (int(self.num_threads) != self.num_threads or self.num_threads < 1):
-            raise ValueError(f"num_threads must be a positive integer or None, got {self.num_threads!r}")
+            raise UsageError(f"num_threads must be a positive integer or None, got {self.num_threads!r}")
         if not self.initial_variance > 0:
-            raise ValueError(f"initial_variance must be positive, got {self.initial_variance}")
+            raise UsageError(f"initial_variance must be positive, got {self.initial_variance}")
         check_rule(self.covariance_rule)
         self.resolved_schedule()  # validates the numbers
 
@@ -100,5 +101,5 @@ class PolicySettings:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
-            raise ValueError(f"unknown PolicySettings fields {sorted(unknown)}")
+            raise UsageError(f"unknown PolicySettings fields {sorted(unknown)}")
         return cls(**d)

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..controllers import LinearGaussianController
 from ..rollouts import Trajectories
+from ..errors import UsageError
 
 
 class PolicyTargets(NamedTuple):
@@ -60,7 +61,7 @@ def targets_from_controllers(
     inputs : ``"observations"`` (default) or ``"states"``
     """
     if inputs not in INPUTS:
-        raise ValueError(f"inputs must be one of {INPUTS}, got {inputs!r}")
+        raise UsageError(f"inputs must be one of {INPUTS}, got {inputs!r}")
     K = trajectories.K
     X = (trajectories.observations if inputs == "observations" else trajectories.states)[:, :K]
     N, _, nx = X.shape
@@ -72,9 +73,9 @@ def targets_from_controllers(
         try:
             ctrl = controllers[c]
         except (KeyError, IndexError):
-            raise ValueError(f"controllers has no controller for condition {c}") from None
+            raise UsageError(f"controllers has no controller for condition {c}") from None
         if (ctrl.K, ctrl.nu, ctrl.nx) != (K, nu, nx):
-            raise ValueError(
+            raise UsageError(
                 f"controllers[{c}] has (K, nu, nx) = {(ctrl.K, ctrl.nu, ctrl.nx)}, trajectories have {(K, nu, nx)}"
             )
         means[n] = np.einsum("kux,kx->ku", ctrl.F, X[n]) + ctrl.e

@@ -27,6 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .covariance import policy_covariance
+from ..errors import UsageError
 
 
 class Theorem1Bound(NamedTuple):
@@ -56,13 +57,13 @@ def _covariances(name: str, value, ndim: int) -> np.ndarray:
     if S.ndim == ndim - 1 and ndim == 4:
         S = S[None]
     if S.ndim != ndim or S.shape[-1] != S.shape[-2]:
-        raise ValueError(f"{name} must have {ndim} dimensions ending in (nu, nu), got shape {np.shape(value)}")
+        raise UsageError(f"{name} must have {ndim} dimensions ending in (nu, nu), got shape {np.shape(value)}")
     if not np.all(np.isfinite(S)):
-        raise ValueError(f"{name} contains NaN or infinite values")
+        raise UsageError(f"{name} contains NaN or infinite values")
     if not np.allclose(S, np.swapaxes(S, -1, -2), rtol=1e-10, atol=1e-12):
-        raise ValueError(f"{name} must be symmetric")
+        raise UsageError(f"{name} must be symmetric")
     if np.linalg.eigvalsh(S).min() <= 0:
-        raise ValueError(f"{name} must be positive definite")
+        raise UsageError(f"{name} must be positive definite")
     return S
 
 
@@ -90,15 +91,15 @@ def theorem1_bound(
     C, K, nu, _ = S0.shape
     SI = None if final_covariances is None else _covariances("final_covariances", final_covariances, 4)
     if SI is not None and SI.shape != S0.shape:
-        raise ValueError(f"final_covariances must have shape {S0.shape} like initial_covariances, got {SI.shape}")
+        raise UsageError(f"final_covariances must have shape {S0.shape} like initial_covariances, got {SI.shape}")
     if global_covariances is None:
         if SI is None:
-            raise ValueError("global_covariances is None: pass final_covariances to compute it by eq. 22")
+            raise UsageError("global_covariances is None: pass final_covariances to compute it by eq. 22")
         SL = policy_covariance(SI, rule)
     else:
         SL = _covariances("global_covariances", global_covariances, 3)
         if SL.shape != (K, nu, nu):
-            raise ValueError(f"global_covariances must have shape {(K, nu, nu)}, got {SL.shape}")
+            raise UsageError(f"global_covariances must have shape {(K, nu, nu)}, got {SL.shape}")
     lhs = float(np.trace(np.linalg.inv(SL), axis1=1, axis2=2).sum())
     scale = nu**2 * K**2 / C
     tr0 = np.trace(S0, axis1=2, axis2=3).sum(axis=1)

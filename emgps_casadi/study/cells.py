@@ -24,6 +24,7 @@ from ..gps import EMGPS_ALGORITHMS, EMGPSSettings, GPSSettings, run_emgps, run_g
 from ..policy import GaussianMLPPolicy, theorem1_bound
 from .config import StudyConfig
 from .variants import variant
+from ..errors import UsageError
 
 
 def cell_folder(out: Path, name: str, seed: int) -> Path:
@@ -65,7 +66,7 @@ def run_cell(task: Task, name: str, seed: int, config: StudyConfig, out: Path) -
         source = cell_folder(out, v.start_from, seed)
         base_hist = json.loads((source / "history.json").read_text())
         if base_hist["algorithm"] != EMGPS_ALGORITHMS[v.algorithm]:
-            raise ValueError(f"{name}: {source} holds a {base_hist['algorithm']} run")
+            raise UsageError(f"{name}: {source} holds a {base_hist['algorithm']} run")
         controllers0 = load_controllers(source / "controllers.npz")
         em = EMSettings.paper if v.step_rule == "paper" else EMSettings
         em = em(rollouts_per_condition=config.em_rollouts, evaluation_rollouts=config.evaluation_rollouts)

@@ -6,6 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from .variants import PAPER_VARIANTS, VARIANTS, variant
+from ..errors import UsageError
 
 
 @dataclass(frozen=True)
@@ -38,19 +39,19 @@ class StudyConfig:
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
         object.__setattr__(self, "variants", tuple(self.variants))
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
-            raise ValueError(f"seeds: need distinct seeds, got {self.seeds}")
+            raise UsageError(f"seeds: need distinct seeds, got {self.seeds}")
         for name in self.variants:
             v = variant(name)
             if v.is_emgps and v.start_from not in self.variants:
-                raise ValueError(f"variants: {name!r} starts from {v.start_from!r}, which is not in the study")
+                raise UsageError(f"variants: {name!r} starts from {v.start_from!r}, which is not in the study")
         for name in ("baseline_iterations", "em_iterations", "em_rollouts", "n_dists"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name}: must be at least 1, got {getattr(self, name)}")
+                raise UsageError(f"{name}: must be at least 1, got {getattr(self, name)}")
         for name in ("evaluation_rollouts", "n_rollouts"):
             if getattr(self, name) < 2:
-                raise ValueError(f"{name}: must be at least 2, got {getattr(self, name)}")
+                raise UsageError(f"{name}: must be at least 2, got {getattr(self, name)}")
         if self.test_spread < 0:
-            raise ValueError(f"test_spread: must be non-negative, got {self.test_spread}")
+            raise UsageError(f"test_spread: must be non-negative, got {self.test_spread}")
 
     @classmethod
     def quick(cls, **changes) -> "StudyConfig":

@@ -30,6 +30,7 @@ from .cells import cell_folder, run_cell
 from .config import StudyConfig
 from .report import write_figures, write_report
 from .variants import variant
+from ..errors import UsageError
 
 DEFAULT_TASK = Path(__file__).resolve().parents[2] / "models" / "pointmass.toml"
 PACKAGES = ("emgps-casadi", "numpy", "scipy", "casadi", "torch", "scikit-learn", "pymunk", "gymnasium", "matplotlib")
@@ -145,7 +146,7 @@ def reproduce(out, config: StudyConfig | None = None, task: Task | None = None, 
     task = load_task(DEFAULT_TASK) if task is None else task
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out: {out} exists and is not a folder")
+        raise UsageError(f"--out: {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     meta = {"config": {k: v for k, v in config.to_dict().items() if k not in ("seeds", "variants")},
             "task": to_dict(task)}
@@ -155,7 +156,7 @@ def reproduce(out, config: StudyConfig | None = None, task: Task | None = None, 
         for key in ("config", "task"):
             diff = sorted(k for k in set(saved[key]) | set(meta[key]) if saved[key].get(k) != meta[key].get(k))
             if diff:
-                raise ValueError(f"--out: {out} holds a study with a different {key}.{diff[0]}; use another folder")
+                raise UsageError(f"--out: {out} holds a study with a different {key}.{diff[0]}; use another folder")
     write_json(meta_path, meta)
     t_start = time.perf_counter()
     test_set = make_test_set(task, config.n_dists, config.test_spread, config.test_seed)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..errors import UsageError
+
 
 @dataclass(frozen=True)
 class Variant:
@@ -57,4 +59,4 @@ def variant(name: str) -> Variant:
     for v in VARIANTS:
         if v.name == name:
             return v
-    raise ValueError(f"unknown study variant {name!r} (known: {', '.join(v.name for v in VARIANTS)})")
+    raise UsageError(f"unknown study variant {name!r} (known: {', '.join(v.name for v in VARIANTS)})")

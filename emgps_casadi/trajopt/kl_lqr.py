@@ -25,6 +25,7 @@ import numpy as np
 from ..controllers import LinearGaussianController
 from ..costs import QuadraticCost
 from ..numerics import symmetrise
+from ..errors import UsageError
 
 ETA_MIN, ETA_MAX = 1e-8, 1e16
 
@@ -122,7 +123,7 @@ def _problem(A, B, c, W, cost):
     """Return ``(A, B, c, W, C, c_cost)`` time-major, the cost as its expansion in ``y = [x; u]``."""
     A = np.asarray(A, float)
     if A.ndim != 3:
-        raise ValueError("A must be time-varying [K, nx, nx]; broadcast a time-invariant A first")
+        raise UsageError("A must be time-varying [K, nx, nx]; broadcast a time-invariant A first")
     K = A.shape[0]
     B, c, W = _time_varying(B, K, 2), _time_varying(c, K, 1), _time_varying(W, K, 2)
     C, cvec = quadratic_cost_terms(cost) if isinstance(cost, QuadraticCost) else (np.asarray(cost[0], float),
@@ -151,11 +152,11 @@ def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = Non
     if prev is None:
         res = backward_pass(A, B, c, C, cvec, None, 1.0)
         if res is None:
-            raise ValueError("the cost is not convex in the action (Quu not positive definite) and there is no "
+            raise UsageError("the cost is not convex in the action (Quu not positive definite) and there is no "
                              "previous controller to regularise it")
         return KLLQRResult(LinearGaussianController.from_covariance(*res), 1.0, 0.0, "unconstrained", 1)
     if epsilon is None or not (np.isfinite(epsilon) and epsilon > 0):
-        raise ValueError(f"epsilon: a positive KL bound is needed with a previous controller, got {epsilon!r}")
+        raise UsageError(f"epsilon: a positive KL bound is needed with a previous controller, got {epsilon!r}")
     lo, hi = ETA_MIN, ETA_MAX
     eta = float(np.clip(eta0, ETA_MIN, ETA_MAX))
     best = None
@@ -194,7 +195,7 @@ def step_multiplier(predicted: float, actual: float, multiplier: float, low: flo
     that made things worse (``act < 0``) shrinks it.
     """
     if not (np.isfinite(predicted) and np.isfinite(actual)):
-        raise ValueError(f"step_multiplier: predicted and actual improvements must be finite, got {predicted}, {actual}")
+        raise UsageError(f"step_multiplier: predicted and actual improvements must be finite, got {predicted}, {actual}")
     new = predicted / (2.0 * max(1e-4, predicted - actual))
     return float(np.clip(np.clip(new, 0.1, 5.0) * multiplier, low, high))
 
@@ -242,7 +243,7 @@ def kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev: LinearGaussianController, ep
     K = A.shape[0]
     eps = np.broadcast_to(np.asarray(epsilon, float), (K,)).copy()
     if not np.all(np.isfinite(eps) & (eps > 0)):
-        raise ValueError(f"epsilon: per-step KL bounds must be positive, got {epsilon!r}")
+        raise UsageError(f"epsilon: per-step KL bounds must be positive, got {epsilon!r}")
     eta = np.broadcast_to(np.clip(np.asarray(eta0, float), ETA_MIN, ETA_MAX), (K,)).copy()
     lo, hi = np.full(K, ETA_MIN), np.full(K, ETA_MAX)
     result = None

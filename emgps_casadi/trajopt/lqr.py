@@ -7,6 +7,7 @@ import numpy as np
 from ..controllers import LinearGaussianController
 from ..costs import QuadraticCost
 from ..numerics import symmetrise
+from ..errors import UsageError
 
 
 def _time_varying(name: str, M, K: int, ndim: int) -> np.ndarray:
@@ -15,7 +16,7 @@ def _time_varying(name: str, M, K: int, ndim: int) -> np.ndarray:
         return np.broadcast_to(M, (K,) + M.shape)
     if M.ndim == ndim + 1 and M.shape[0] == K:
         return M
-    raise ValueError(f"{name} must have {ndim} dimensions (time-invariant) or {ndim + 1} with K={K} first, got {M.shape}")
+    raise UsageError(f"{name} must have {ndim} dimensions (time-invariant) or {ndim + 1} with K={K} first, got {M.shape}")
 
 
 def finite_horizon_lqr(A, B, c, cost: QuadraticCost, K: int, variance: float = 1e-6) -> LinearGaussianController:
@@ -27,13 +28,13 @@ def finite_horizon_lqr(A, B, c, cost: QuadraticCost, K: int, variance: float = 1
     first. The returned controller has covariance ``variance·I`` at every step.
     """
     if K < 1:
-        raise ValueError(f"K must be positive, got {K}")
+        raise UsageError(f"K must be positive, got {K}")
     A = _time_varying("A", A, K, 2)
     B = _time_varying("B", B, K, 2)
     c = _time_varying("c", c, K, 1)
     nx, nu = B.shape[1], B.shape[2]
     if A.shape[1:] != (nx, nx) or c.shape[1:] != (nx,) or (cost.nx, cost.nu) != (nx, nu):
-        raise ValueError(f"inconsistent shapes: A {A.shape}, B {B.shape}, c {c.shape}, cost nx={cost.nx} nu={cost.nu}")
+        raise UsageError(f"inconsistent shapes: A {A.shape}, B {B.shape}, c {c.shape}, cost nx={cost.nx} nu={cost.nu}")
     Qx, Qu = cost.Qx, cost.Qu
     F = np.zeros((K, nu, nx))
     e = np.zeros((K, nu))

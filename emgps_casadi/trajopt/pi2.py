@@ -22,6 +22,7 @@ from scipy.optimize import minimize_scalar
 
 from ..controllers import LinearGaussianController
 from ..numerics import symmetrise
+from ..errors import UsageError
 
 
 class PI2Result(NamedTuple):
@@ -80,11 +81,11 @@ def pi2_update(controller: LinearGaussianController, states: np.ndarray, actions
     X, U, Y = np.asarray(states, float), np.asarray(actions, float), np.asarray(costs, float)
     N, K = Y.shape
     if U.shape[:2] != (N, K) or X.shape[0] != N or X.shape[1] < K:
-        raise ValueError(f"states [N, K, nx], actions [N, K, nu] and costs [N, K] disagree: {X.shape}, {U.shape}, {Y.shape}")
+        raise UsageError(f"states [N, K, nx], actions [N, K, nu] and costs [N, K] disagree: {X.shape}, {U.shape}, {Y.shape}")
     if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U)) and np.all(np.isfinite(Y))):
-        raise ValueError("PI²: the rollouts contain NaN or infinite values")
+        raise UsageError("PI²: the rollouts contain NaN or infinite values")
     if N < 2:
-        raise ValueError(f"PI² needs at least 2 rollouts, got {N}")
+        raise UsageError(f"PI² needs at least 2 rollouts, got {N}")
     nu = controller.nu
     S = np.cumsum(Y[:, ::-1], axis=1)[:, ::-1]  # cost-to-go from each step
     ffw = U - np.einsum("kux,nkx->nku", controller.F, X[:, :K])

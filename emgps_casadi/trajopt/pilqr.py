@@ -28,6 +28,7 @@ from ..controllers import LinearGaussianController
 from ..costs import QuadraticCost
 from .kl_lqr import KLLQRResult, _time_varying, kl_lqr_per_step
 from .pi2 import reward_weighted, temperature
+from ..errors import UsageError
 
 
 class PILQRResult(NamedTuple):
@@ -94,9 +95,9 @@ def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController
     B, c, W = _time_varying(B, K, 2), _time_varying(c, K, 1), _time_varying(W, K, 2)
     X, U, Y = np.asarray(states, float), np.asarray(actions, float), np.asarray(costs, float)
     if Y.shape[1] != K or U.shape[:2] != Y.shape or X.shape[0] != Y.shape[0]:
-        raise ValueError(f"states, actions and costs disagree with K = {K}: {X.shape}, {U.shape}, {Y.shape}")
+        raise UsageError(f"states, actions and costs disagree with K = {K}: {X.shape}, {U.shape}, {Y.shape}")
     if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U)) and np.all(np.isfinite(Y))):
-        raise ValueError("PILQR: the rollouts contain NaN or infinite values")
+        raise UsageError("PILQR: the rollouts contain NaN or infinite values")
     eps = np.broadcast_to(np.asarray(epsilon, float), (K,))
     lqr = kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev if kl_reference is None else kl_reference, eps, eta0=eta0)
     q = lqr.controller

@@ -29,6 +29,7 @@ from ..controllers import LinearGaussianController
 from ..envs import exact_linear_dynamics
 from ..numerics import symmetrise
 from .lqr import finite_horizon_lqr
+from ..errors import UsageError
 
 
 class ReferenceController(NamedTuple):
@@ -131,7 +132,7 @@ def _parameters(task: Task, condition: int, action_cov: np.ndarray, measurement_
 
 def _action_chol(K: int, nu: int, action_variance: float) -> np.ndarray:
     if not (np.isfinite(action_variance) and action_variance > 0):
-        raise ValueError(f"action_variance: must be a positive number, got {action_variance!r}")
+        raise UsageError(f"action_variance: must be a positive number, got {action_variance!r}")
     return np.broadcast_to(np.sqrt(action_variance) * np.eye(nu), (K, nu, nu)).copy()
 
 
