@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import UsageError
+
 
 @contextmanager
 def atomic_path(path):
@@ -41,3 +43,18 @@ def save_npz(path, **arrays) -> None:
     """Write ``arrays`` to the ``.npz`` file ``path`` atomically (``np.savez``)."""
     with atomic_path(path) as tmp, open(tmp, "wb") as f:  # a file object: savez appends no ".npz"
         np.savez(f, **arrays)
+
+
+def check_same_run(saved: dict, config: dict, what: str = "run") -> None:
+    """Refuse to resume a folder whose stored configuration differs from ``config``.
+
+    Raises :class:`~emgps_casadi.errors.UsageError` naming the first differing key, down to the
+    field of a settings dict (``settings.kl_step``), so the CLI can name the user's flag.
+    """
+    for key, value in config.items():
+        if saved.get(key) != value:
+            if isinstance(value, dict) and isinstance(saved.get(key), dict):
+                differing = sorted(k for k in set(value) | set(saved[key]) if value.get(k) != saved[key].get(k))
+                key = f"{key}.{differing[0]}"
+            raise UsageError(f"the output folder holds a {what} with a different {key}; resume with the same "
+                             "settings or choose another output folder")

@@ -58,6 +58,12 @@ def test_the_residual_step_corrects_a_biased_model():
     assert j_plain > j_exact + 1.0  # the bias costs the LQR step (measured 10.9 against 8.7) …
     assert j_pilqr < j_plain - 0.33 * (j_plain - j_exact)  # … and the residual recovers part of it (measured 57 %)
     np.testing.assert_array_equal(res.controller.F, plain.F)  # the gains are the LQR step's
+    # a residual the caller already computed (GPS:iLQG's step rule needs it first) gives the same step
+    given = pilqr_update(A, B, c_model, W, COST, prev, X, U, Y, eps, M1, P1,
+                         residual=Y - replayed_costs(A, B, c_model, prev, X, U, COST))
+    np.testing.assert_array_equal(given.controller.e, res.controller.e)
+    with pytest.raises(ValueError, match="residual: must have shape"):
+        pilqr_update(A, B, c_model, W, COST, prev, X, U, Y, eps, M1, P1, residual=Y[:, :-1])
 
 
 def test_pilqr_rejects_bad_input():

@@ -28,7 +28,7 @@ import numpy as np
 from ..config import UsageError, to_dict
 from ..controllers import LinearGaussianController, load_controllers, save_controllers, with_exploration
 from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values
-from ..files import write_json
+from ..files import check_same_run, write_json
 from ..metrics import SuccessTest, summarize
 from ..rollouts import Trajectories, sample_rollouts
 from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
@@ -96,17 +96,6 @@ def _plain(value):
     if isinstance(value, (np.generic, np.ndarray)):
         return value.tolist()
     raise TypeError(f"{type(value).__name__} is not JSON data")
-
-
-def _check_resume(saved: dict, config: dict) -> None:
-    # the first differing key, down to the field of a settings dict, as the GPS loop names it
-    for key, value in config.items():
-        if saved.get(key) != value:
-            if isinstance(value, dict) and isinstance(saved.get(key), dict):
-                differing = sorted(k for k in set(value) | set(saved[key]) if value.get(k) != saved[key].get(k))
-                key = f"{key}.{differing[0]}"
-            raise UsageError(f"the output folder holds a run with a different {key}; resume with the same "
-                             "settings or choose another output folder")
 
 
 _RECORD_FIELDS = {f.name for f in dataclasses.fields(LoopRecord)}
@@ -223,7 +212,7 @@ def run_em_loop(
         hist_path = out / "history.json"
         if hist_path.exists():
             saved = _read_history(hist_path)
-            _check_resume(saved, config)
+            check_same_run(saved, config)
             start = saved["completed_iterations"]
             if start > iterations:
                 # keeping the later controllers would report a longer run than the one asked for

@@ -37,7 +37,6 @@ from ..em import EMSettings, EMTrajectoryOptimizer, evaluate_controller
 from ..em.loop import LoopRecord
 from ..files import write_json
 from ..policy import GaussianMLPPolicy, PolicyLearner, PolicySettings, targets_from_controllers
-from ..policy.targets import PolicyTargets
 from ..rollouts import Trajectories
 from ..errors import UsageError
 
@@ -98,11 +97,6 @@ class EMGPSResult(NamedTuple):
     """Per EM iteration and condition: the global policy's true cost, success and distance, and its fit."""
 
 
-def policy_pairs(samples: dict[int, Trajectories], controllers: dict[int, LinearGaussianController]) -> PolicyTargets:
-    """Return the pairs of one iteration: each condition's rollouts labelled by that condition's controller."""
-    return PolicyTargets.concatenate([targets_from_controllers(samples[c], {c: controllers[c]}) for c in samples])
-
-
 def run_emgps(
     env,
     controllers0,
@@ -157,7 +151,8 @@ def run_emgps(
         for i in steps:
             labels = load_controllers(em_dir / f"controllers_it{i + 1:02d}.npz")
             samples = {c: Trajectories.load(em_dir / f"rollouts_it{i:02d}_c{c}.npz") for c in conditions}
-            learner.fit(*policy_pairs(samples, dict(zip(conditions, labels))))
+            batch = Trajectories.concatenate([samples[c] for c in conditions])
+            learner.fit(*targets_from_controllers(batch, dict(zip(conditions, labels))))
             fit = learner.history_[-1]._asdict()
             for j, c in enumerate(conditions):
                 ev = evaluate_controller(env, learner.policy_, c, s.evaluation_rollouts,

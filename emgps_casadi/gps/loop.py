@@ -29,9 +29,8 @@ from ..config import Task, to_dict
 from ..controllers import LinearGaussianController, drift_controller, save_controllers
 from ..dynamics import DynamicsFitter, DynamicsSettings
 from ..em.loop import evaluate_controller, reference_costs
-from ..files import write_json
+from ..files import check_same_run, write_json
 from ..policy import GaussianMLPPolicy, PolicyLearner, targets_from_controllers
-from ..policy.targets import PolicyTargets
 from ..rollouts import Trajectories, sample_rollouts
 from . import mdgps, pigps, pilqr_gps
 from .linearize import linearize_policy
@@ -85,20 +84,6 @@ def initial_controller(task: Task, settings: GPSSettings) -> LinearGaussianContr
     """Return the initial local controller of the settings' ``initialisation`` and ``initial_variance``."""
     ctl = drift_controller(task, float(settings.resolved("initial_variance")))
     return ctl if settings.resolved("initialisation") == "drift" else ctl.with_params(e=np.zeros_like(ctl.e))
-
-
-def _check_resume(saved: dict, config: dict) -> None:
-    for key, value in config.items():
-        if saved.get(key) != value:
-            if isinstance(value, dict) and isinstance(saved.get(key), dict):
-                differing = sorted(k for k in set(value) | set(saved[key]) if value.get(k) != saved[key].get(k))
-                key = f"{key}.{differing[0]}"
-            raise UsageError(f"the output folder holds a run with a different {key}; resume with the same "
-                             "settings or choose another output folder")
-
-
-def _policy_targets(samples: dict[int, Trajectories], controllers: dict[int, LinearGaussianController]) -> PolicyTargets:
-    return PolicyTargets.concatenate([targets_from_controllers(samples[c], {c: controllers[c]}) for c in samples])
 
 
 def run_gps(
@@ -159,7 +144,7 @@ def run_gps(
         out.mkdir(parents=True, exist_ok=True)
         if (out / "history.json").exists():
             saved = json.loads((out / "history.json").read_text())
-            _check_resume(saved, config)
+            check_same_run(saved, config)
             start = saved["completed_iterations"]
             if start > iterations:
                 raise UsageError(f"the output folder already holds {start} iterations, more than the {iterations} "
@@ -226,10 +211,11 @@ def run_gps(
                 seconds[j]["fit"] = time.perf_counter() - t0
             if out is not None:
                 samples[c].save(out / f"rollouts_it{i:02d}_c{c}.npz")
+        batch = Trajectories.concatenate([samples[c] for c in conditions])  # the S-step's inputs
         if not hasattr(learner, "policy_"):
             # iteration 0: the policy first imitates the initial controllers (GPS)
             t0 = time.perf_counter()
-            learner.fit(*_policy_targets(samples, {c: st.controller for c, st in zip(conditions, states)}))
+            learner.fit(*targets_from_controllers(batch, {c: st.controller for c, st in zip(conditions, states)}))
             policy_fits.append({"iteration": i, "stage": "imitation", **learner.history_[-1]._asdict()})
             for sec in seconds:
                 sec["imitation"] = (time.perf_counter() - t0) / len(conditions)
@@ -250,7 +236,7 @@ def run_gps(
             events.append(ev)
             seconds[j]["cstep"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        learner.fit(*_policy_targets(samples, {c: st.controller for c, st in zip(conditions, states)}))
+        learner.fit(*targets_from_controllers(batch, {c: st.controller for c, st in zip(conditions, states)}))
         policy_fits.append({"iteration": i, "stage": "s-step", **learner.history_[-1]._asdict()})
         for sec in seconds:
             sec["sstep"] = (time.perf_counter() - t0) / len(conditions)

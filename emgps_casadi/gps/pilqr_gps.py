@@ -42,7 +42,8 @@ def c_step(state: ConditionState, samples: Trajectories, settings: GPSSettings, 
     eps = linear_schedule(settings.pilqr_kl_step, K) * mult
     res = pilqr_update(A, B, c, W, cost, state.controller, X, U, Y, eps, m1, P1,
                        covariance_damping=settings.covariance_damping, eta_min=settings.min_temperature,
-                       kl_reference=linearization, eta0=state.eta, pi2_epsilon=settings.pilqr_pi2_kl_threshold)
+                       kl_reference=linearization, eta0=state.eta, pi2_epsilon=settings.pilqr_pi2_kl_threshold,
+                       residual=residual)
     info = {"kl_bound": float(eps.sum()), "kl": float(np.sum(res.lqr.kl)), "eta": np.asarray(res.lqr.eta).tolist(),
             "step_mult": mult.tolist(), "status": res.lqr.status,
             "residual_share": float(np.abs(residual).sum() / max(np.abs(Y).sum(), 1e-300))}

@@ -25,7 +25,7 @@ from scipy import stats
 from ..config import Task, load_task, to_dict
 from ..evaluation import make_test_set, reference_evaluations
 from ..evaluation.protocol import Evaluation
-from ..files import write_json
+from ..files import check_same_run, write_json
 from .cells import cell_folder, run_cell
 from .config import StudyConfig
 from .report import write_figures, write_report
@@ -152,11 +152,7 @@ def reproduce(out, config: StudyConfig | None = None, task: Task | None = None, 
             "task": to_dict(task)}
     meta_path = out / "study.json"
     if meta_path.exists():
-        saved = json.loads(meta_path.read_text())
-        for key in ("config", "task"):
-            diff = sorted(k for k in set(saved[key]) | set(meta[key]) if saved[key].get(k) != meta[key].get(k))
-            if diff:
-                raise UsageError(f"--out: {out} holds a study with a different {key}.{diff[0]}; use another folder")
+        check_same_run(json.loads(meta_path.read_text()), meta, what="study")
     write_json(meta_path, meta)
     t_start = time.perf_counter()
     test_set = make_test_set(task, config.n_dists, config.test_spread, config.test_seed)

@@ -72,7 +72,7 @@ def replayed_costs(A, B, c, prev: LinearGaussianController, states, actions, cos
 def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController, states, actions, costs,
                  epsilon, m1, P1, covariance_damping: float = 2.0, eta_min: float = 1e-3,
                  kl_reference: LinearGaussianController | None = None, eta0=1.0,
-                 pi2_epsilon: float = 1.0) -> PILQRResult:
+                 pi2_epsilon: float = 1.0, residual=None) -> PILQRResult:
     """Return the PILQR update of ``prev`` from its rollouts (see the module docstring).
 
     Parameters
@@ -89,6 +89,7 @@ def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController
     pi2_epsilon : the KL bound of PI²'s weights, which sets its temperatures (GPS's PI² ``kl_threshold``,
         1 by default). It is not the LQR step's bound: that one grows with the step multiplier, and
         once it reaches ``log N`` the weights may sit on one rollout and the covariance collapses.
+    residual : [N, K] ``Y − Ŷ`` if the caller has it already (the step rule needs it first)
     """
     A = np.asarray(A, float)
     K = A.shape[0]
@@ -101,7 +102,9 @@ def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController
     eps = np.broadcast_to(np.asarray(epsilon, float), (K,))
     lqr = kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev if kl_reference is None else kl_reference, eps, eta0=eta0)
     q = lqr.controller
-    R = Y - replayed_costs(A, B, c, prev, X, U, cost)
+    R = Y - replayed_costs(A, B, c, prev, X, U, cost) if residual is None else np.asarray(residual, float)
+    if R.shape != Y.shape:
+        raise UsageError(f"residual: must have shape {Y.shape} like costs, got {R.shape}")
     S_total = np.cumsum(Y[:, ::-1], axis=1)[:, ::-1]
     S_res = np.cumsum(R[:, ::-1], axis=1)[:, ::-1]
     nu = prev.nu
