@@ -27,6 +27,7 @@ test: install
 	$(BIN)/python -m pytest --nbmake tests notebooks
 
 bench: install
+	$(BIN)/emgps bench --out results/bench.json
 	for f in benchmarks/bench_*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done
 
 clean:

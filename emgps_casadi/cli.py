@@ -348,6 +348,23 @@ def cmd_reproduce(args) -> int:
     return 1 if summary["failed_cells"] else 0
 
 
+def cmd_bench(args) -> int:
+    from .bench import markdown, run_bench, write_results
+
+    out = Path(args.out)
+    if out.exists() and not out.is_file():
+        raise UsageError(f"--out: {out} exists and is not a file")
+    if out.suffix != ".json":
+        raise UsageError(f"--out: {out} must name a .json file (the table goes beside it as .md)")
+    print(f"emgps bench{' --quick' if args.quick else ''}: measuring (each figure side by side, one process) …",
+          flush=True)
+    results = run_bench(quick=args.quick, study=not args.no_study, progress=lambda m: print(f"  {m}", flush=True))
+    paths = write_results(results, out)
+    print(markdown(results))
+    print("written: " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="emgps", description="EM-based Guided Policy Search on the noisy point mass (emgps-casadi)."
@@ -480,6 +497,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default results/reproduce[-quick])")
     p.add_argument("--quiet", action="store_true", help="no line per finished cell")
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser(
+        "bench",
+        help="time every stage of an EM-GPS iteration side by side (graph builds, E-step, M-step, fit, ...)",
+        description="Measure, in one process so that the ratios hold on a noisy machine: the graph builds, "
+        "the E-step (NumPy, symbolic, pykalman), the M-step (IPOPT against SciPy with finite differences), "
+        "the covariance update, one EM iteration, a dynamics fit, environment steps, a policy training, "
+        "emgps reproduce --quick, and how E-step, M-step and fit grow with the horizon and the rollouts. "
+        "Writes FILE.json, FILE.md and FILE_scaling.png.",
+    )
+    p.add_argument("--quick", action="store_true",
+                   help="fewer repetitions, a smaller scaling grid, a 20 s SciPy budget, no study run (about 2 min)")
+    p.add_argument("--no-study", action="store_true", help="skip the emgps reproduce --quick run")
+    p.add_argument("--out", default="results/bench.json", help="results file (default results/bench.json)")
+    p.set_defaults(func=cmd_bench)
     return parser
 
 

@@ -301,6 +301,7 @@ def test_a_failing_newton_step_falls_back_to_the_em_step(problem, monkeypatch):
     assert it.newton["decision"] == "em"
     assert any(e.startswith("newton-fallback") for e in it.events)
     assert it.loglik_new > it.loglik  # the ECM step still made progress
+    assert it.aux_mstep >= it.aux_before  # the raw M-step kept the ECM guarantee
 
 
 def test_noise_aware_paper_rule_is_monotone(problem):

@@ -56,8 +56,13 @@ def test_newton_rule_reaches_the_maximiser_ipopt_finds(noise_aware):
     assert hist[-1].loglik_new == pytest.approx(L_ref, rel=1e-10, abs=1e-9)
     mean = np.setdiff1d(np.arange(theta_ref.size), sig)
     np.testing.assert_allclose(new.to_theta()[mean], theta_ref[mean], rtol=0, atol=1e-6)
-    # the raw M-step kept the ECM guarantee, before any safeguard looked at it
-    assert np.all(hist.column("aux_mstep") >= hist.column("aux_before") - 1e-9 * np.abs(hist.column("aux_before")))
+    # Newton's step was taken every iteration; the EM step ran only once Newton had converged
+    # (no rise left), and then kept the ECM guarantee before any safeguard looked at it
+    assert all(it.newton["decision"] == "newton" for it in hist)
+    for it in hist:
+        assert (it.aux_mstep is None) == (it.newton["loglik_em"] is None)
+        if it.aux_mstep is not None:
+            assert it.aux_mstep >= it.aux_before - 1e-9 * abs(it.aux_before)
 
 
 def test_levenberg_marquardt_on_a_quadratic_is_one_newton_step():

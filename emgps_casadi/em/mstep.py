@@ -125,7 +125,9 @@ class MStepSolver:
         q_all, _, tr_all = self._kernel(ca.reshape(theta, p, K), ca.reshape(params, self.n_params, K))
         nlp = {"x": theta, "p": params, "f": -ca.sum2(q_all), "g": tr_all.T}
         opts = {
-            "expand": True,
+            # not expanded: the Hessian stays a map of the kernel's, built in about 1 s instead of
+            # 3.6 s for the expanded graph's (K = 30), for a solve about 10 % slower (measured)
+            "expand": False,
             "print_time": False,
             "ipopt.print_level": 0,
             "ipopt.sb": "yes",

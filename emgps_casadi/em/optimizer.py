@@ -18,7 +18,7 @@ import numpy as np
 
 from ..controllers import LinearGaussianController
 from ..costs import QuadraticCost
-from ..inference import closed_loop, expected_moments, kalman_filter, kalman_smoother, symbolic_inference
+from ..inference import closed_loop, expected_moments, filter_hessian, kalman_filter, kalman_smoother
 from .closed_form import action_moments
 from .cost_to_go import predicted_cost_to_go
 from .information import information_update
@@ -44,7 +44,7 @@ class EMIteration:
     aux_before: float
     """``𝓛(θ^i, θ^i)``."""
     aux_after: float
-    """``𝓛(θ^{i+1}_M, θ^i)`` at the M-step's solution."""
+    """``𝓛(θ^{i+1}_M, θ^i)`` at the M-step's solution (``"newton"``: at the step taken)."""
     predicted_cost: float
     """Predicted cost-to-go of ``θ^{i+1}`` under the model (closed form)."""
     trace_sum_before: float
@@ -59,10 +59,12 @@ class EMIteration:
     info_eigenvalues: list | None = None
     """Eigenvalues (real parts) of the raw ``𝓘_Σ``."""
     aux_mstep: float | None = None
-    """``𝓛`` at the M-step's raw solution, before any safeguard (ECM: ``≥ aux_before``)."""
+    """``𝓛`` at the M-step's raw solution, before any safeguard (ECM: ``≥ aux_before``); ``None`` when
+    the ``"newton"`` rule did not need the EM step."""
     step_rule: str = "paper"
     newton: dict | None = None
-    """``"newton"``: the decision (``"newton"`` or the ``"em"`` fallback), both likelihoods, the damping, step counts."""
+    """``"newton"``: the decision (``"newton"`` or the ``"em"`` fallback), both likelihoods (the EM
+    step's ``None`` when Newton rose and it was not run), the damping, step counts."""
     events: list = field(default_factory=list)
     """Every safeguard that fired this iteration, in one line each (none: an empty list)."""
     solver: dict = field(default_factory=dict)
@@ -166,9 +168,10 @@ class EMTrajectoryOptimizer:
         pm, Y = problem.model, problem.y
         K, nx, nu, ny = pm.K, pm.nx, pm.nu, pm.ny
         t0 = time.perf_counter()
-        solver = mstep_solver(K, nx, nu, ny, s.latent, s.iw_prior_dof, s.iw_prior_scale, s.ipopt_tol, s.ipopt_max_iter)
-        t_build = time.perf_counter() - t0  # the M-step NLP, built on the first call per shape
         newton_rule = s.step_rule == "newton"
+        tol = s.newton_fallback_tol if newton_rule else s.ipopt_tol
+        solver = mstep_solver(K, nx, nu, ny, s.latent, s.iw_prior_dof, s.iw_prior_scale, tol, s.ipopt_max_iter)
+        t_build = time.perf_counter() - t0  # the M-step NLP, built on the first call per shape
         executed = controller
         if newton_rule:
             # plan (F, e) with Σ held at the noise the controller converges to (SPEC §7b): held, so a
@@ -207,18 +210,31 @@ class EMTrajectoryOptimizer:
         aux0 = solver.objective(theta_i, params)
         tr_i = np.sum(executed.chol**2, axis=(1, 2))
         bound = tr_i if (s.covariance_update == "trace-constrained" and not newton_rule) else None
-        theta_m, stats = solver.solve(theta_i, params, s.chol_floor, fix_covariance=newton_rule, trace_bound=bound)
-        aux_raw = float(stats["objective"])
-        if not np.isfinite(aux_raw) or aux_raw < aux0:
-            # EM's guarantee needs 𝓛(θ^{i+1}) ≥ 𝓛(θ^i); never take a step that lowers it.
-            # At convergence the gain is at rounding level, and keeping θ^i is the answer.
-            if not np.isfinite(aux_raw) or aux0 - aux_raw > 1e-8 * max(1.0, abs(aux0)):
-                events.append(f"mstep-rejected: 𝓛 fell from {aux0:.6g} to {aux_raw:.6g} ({stats['status']}); kept θ^i")
-                log.warning("M-step did not improve the auxiliary function (%s); keeping θ^i", stats["status"])
-            theta_m, stats["objective"] = theta_i.copy(), aux0
+
+        def em_step():
+            theta_m, stats = solver.solve(theta_i, params, s.chol_floor, fix_covariance=newton_rule, trace_bound=bound)
+            aux_raw = float(stats["objective"])
+            if not np.isfinite(aux_raw) or aux_raw < aux0:
+                # EM's guarantee needs 𝓛(θ^{i+1}) ≥ 𝓛(θ^i); never take a step that lowers it.
+                # At convergence the gain is at rounding level, and keeping θ^i is the answer.
+                if not np.isfinite(aux_raw) or aux0 - aux_raw > 1e-8 * max(1.0, abs(aux0)):
+                    events.append(f"mstep-rejected: 𝓛 fell from {aux0:.6g} to {aux_raw:.6g} ({stats['status']}); "
+                                  "kept θ^i")
+                    log.warning("M-step did not improve the auxiliary function (%s); keeping θ^i", stats["status"])
+                theta_m, stats["objective"] = theta_i.copy(), aux0
+            return theta_m, stats, aux_raw
+
         newton_info = None
         if newton_rule:
-            theta_m, newton_info = self._newton(problem, solver, theta_i, theta_m, L, m1, P1, state, events)
+            theta_m, newton_info, em = self._newton(problem, solver, theta_i, L, L0, em_step, m1, P1, state, events)
+            if em is None:  # Newton rose: the EM step was not needed
+                stats = {"status": "not run (Newton rose)", "success": True, "iterations": 0, "seconds": 0.0,
+                         "objective": solver.objective(theta_m, params)}
+                aux_raw = None
+            else:
+                stats, aux_raw = em
+        else:
+            theta_m, stats, aux_raw = em_step()
         t_m = time.perf_counter() - t0
 
         # -- covariance update (SPEC §7) -----------------------------------------------------------
@@ -264,22 +280,28 @@ class EMTrajectoryOptimizer:
         )
         return new, record
 
-    def _newton(self, problem, solver, theta_i, theta_em, L, m1, P1, state, events):
-        """Return ``(θ, info)``: damped Newton on ``(F, e)`` with the EM step as fallback (SPEC §7b)."""
+    def _newton(self, problem, solver, theta_i, L, L0, em_step, m1, P1, state, events):
+        """Return ``(θ, info, em)``: damped Newton on ``(F, e)``, the EM step if Newton does not rise (SPEC §7b).
+
+        ``em`` is ``None`` when Newton raised ``L``, else ``(stats, aux_raw)`` of the EM step
+        ``em_step()`` it fell back to. Levenberg–Marquardt accepts only steps that raise ``L``,
+        so ``L`` never falls; the EM step (monotone by the ECM guarantee) is run only when
+        Newton is stuck at ``θ^i``: in the full study Newton rose in every one of 216 iterations,
+        while the EM step's IPOPT solve hit its iteration cap in 33 of them (8 s each).
+        """
         s = self.settings
         pm, Y = problem.model, problem.y
-        sym = symbolic_inference(pm.K, pm.nx, pm.nu, pm.ny, N=Y.shape[0])
-        index = sym.mean_index  # the complement of solver.sigma_index: the same θ layout
+        hess = filter_hessian(pm.K, pm.nx, pm.nu, pm.ny)
+        index = np.setdiff1d(np.arange(theta_i.size), solver.sigma_index)  # F and e of every step
 
         def grad_hess(theta):
             # the prior acts on Σ only, which is held: it shifts L, not its (F, e) derivatives
             try:
-                out = sym.loglik_hess_mean(*sym.inputs(theta, pm, Y, m1, P1))
+                L, g, H = hess(theta, pm, Y, m1, P1, index=index)
             except RuntimeError as err:
-                # a graph evaluation fails only on bad input, never on a numerical condition: no fallback
-                raise RuntimeError(f"Newton step (CasADi Hessian of L_θ(Y)) failed at K={pm.K}: {err}") from err
-            return (float(np.asarray(out[0]).ravel()[0]) + solver.log_prior(theta),
-                    np.asarray(out[1]).ravel()[index], np.asarray(out[2]))
+                # an evaluation fails only on bad input, never on a numerical condition: no fallback
+                raise RuntimeError(f"Newton step (Hessian of L_θ(Y)) failed at K={pm.K}: {err}") from err
+            return L + solver.log_prior(theta), g, H
 
         t0 = time.perf_counter()
         res = levenberg_marquardt(theta_i, index, grad_hess, L, state.get("mu", s.newton_damping), s.newton_steps)
@@ -287,18 +309,18 @@ class EMTrajectoryOptimizer:
             # converged (no rise left): the next iteration starts from the initial damping again
             res = res._replace(mu=s.newton_damping)
         state["mu"] = res.mu
-        L_em = L(theta_em)
-        decision = "newton"
-        theta = res.theta
-        if res.loglik < L_em:
-            # the EM step (monotone by the ECM guarantee) is the fallback that keeps L from falling
-            decision, theta = "em", theta_em
-            events.append(f"newton-fallback: Newton reached L = {res.loglik:.8g}, the EM step {L_em:.8g}")
+        decision, theta, em, L_em = "newton", res.theta, None, None
+        if not res.loglik > L0:
+            theta_em, stats, aux_raw = em_step()
+            em, L_em = (stats, aux_raw), L(theta_em)
+            if L_em > res.loglik:
+                decision, theta = "em", theta_em
+                events.append(f"newton-fallback: Newton reached L = {res.loglik:.8g}, the EM step {L_em:.8g}")
         info = {"decision": decision, "loglik_newton": res.loglik, "loglik_em": L_em, "mu": res.mu,
                 "hessians": res.hessians,
                 "accepted_steps": sum(1 for st in res.steps if st["accepted"]), "tries": len(res.steps),
                 "seconds": time.perf_counter() - t0}
-        return theta, info
+        return theta, info, em
 
     def _information_step(self, problem, solver, params, theta_i, theta_m, L0, L, m1, P1, events):
         """Apply ``σ ← clip(𝓘_Σ) σ^i`` on top of the M-step, with the SPEC §7 safeguards.
@@ -313,12 +335,11 @@ class EMTrajectoryOptimizer:
         pm, Y = problem.model, problem.y
         K, nx, nu, ny = pm.K, pm.nx, pm.nu, pm.ny
         sig_idx = solver.sigma_index
-        sym = symbolic_inference(K, nx, nu, ny, N=Y.shape[0])
         H_aux = solver.hessian(theta_m, params)
         try:
-            H_obs = np.asarray(sym.loglik_hess_cov(*sym.inputs(theta_i, pm, Y, m1, P1)))
+            H_obs = filter_hessian(K, nx, nu, ny)(theta_i, pm, Y, m1, P1)[2][:, sig_idx]
         except RuntimeError as err:
-            raise RuntimeError(f"information update (CasADi Hessian of L_θ(Y)) failed at K={K}: {err}") from err
+            raise RuntimeError(f"information update (Hessian of L_θ(Y)) failed at K={K}: {err}") from err
         H_obs = H_obs + solver.prior_hessian(theta_i)[:, sig_idx]
         upd = information_update(H_aux, H_obs, sig_idx, theta_i[sig_idx])
         if upd.singular_directions:

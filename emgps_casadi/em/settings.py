@@ -114,7 +114,12 @@ class EMSettings:
     for its standard error)."""
 
     ipopt_tol: float = 1e-10
-    """IPOPT's ``tol`` for the M-step."""
+    """IPOPT's ``tol`` for the M-step of ``step_rule="paper"``."""
+
+    newton_fallback_tol: float = 1e-6
+    """``"newton"``: IPOPT's ``tol`` for the EM step that is only the fallback, compared with the
+    Newton step by ``L``. Measured from the noise-blind LQR (K = 30, N = 10): 3 IPOPT iterations
+    at 1e-6 against 17 at 1e-10, the same ``L`` to 1e-9."""
 
     ipopt_max_iter: int = 200
     """IPOPT's ``max_iter`` for the M-step."""
@@ -138,7 +143,7 @@ class EMSettings:
         if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))
                                       or self.seed < 0):
             raise UsageError(f"seed: must be a non-negative integer or None, got {self.seed!r}")
-        for name in ("temperature", "chol_floor", "iw_prior_scale", "ipopt_tol", "newton_damping"):
+        for name in ("temperature", "chol_floor", "iw_prior_scale", "ipopt_tol", "newton_fallback_tol", "newton_damping"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise UsageError(f"{name}: must be a positive number, got {v!r}")

@@ -1,7 +1,7 @@
 """E-step machinery: the closed loop, Kalman filter and RTS smoother, numeric and symbolic (SPEC §3–§5).
 
 Numeric (NumPy, the reference): :mod:`.lgssm` (containers, closed loop), :mod:`.kalman`
-(filter, smoother, EM statistics). Symbolic (casadi): :mod:`.packing`, :mod:`.kernels`,
+(filter, smoother, EM statistics). The exact Hessian of ``L_θ(Y)``: :mod:`.filter_hessian`. Symbolic (casadi): :mod:`.packing`, :mod:`.kernels`,
 :mod:`.graphs`, :mod:`.function_cache`, :mod:`.lgssm_graph`, gathered in :mod:`.symbolic`.
 """
 
@@ -14,6 +14,7 @@ from .kalman import (
     kalman_filter,
     kalman_smoother,
 )
+from .filter_hessian import FilterHessian, filter_hessian
 from .lgssm import LGSSM, TVLGModel, closed_loop, closed_loop_gamma, closed_loop_noise
 from .symbolic import (
     SymbolicInference,
@@ -40,6 +41,8 @@ __all__ = [
     "expected_loglik",
     "SymbolicInference",
     "symbolic_inference",
+    "FilterHessian",
+    "filter_hessian",
     "symbolic_lgssm_loglik",
     "pack_model",
     "pack_moments",

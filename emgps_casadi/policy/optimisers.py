@@ -80,7 +80,10 @@ def train_lbfgs(policy: GaussianMLPPolicy, data, sched: TrainingSchedule, weight
         policy.parameters(),
         lr=sched.learning_rate,
         max_iter=sched.batches_per_epoch,
-        history_size=100,
+        # a short memory: the two-loop recursion is Python-level torch code, and with 100 pairs
+        # it took 2/3 of each step for no better fit (measured on 600 point-mass pairs: 3.2 s →
+        # 1.2 s, J 0.794 → 0.819, held-out loss 1.37 → 1.35; 10 pairs needed more epochs)
+        history_size=20,
         line_search_fn="strong_wolfe",
         tolerance_grad=1e-12,
         tolerance_change=1e-15,

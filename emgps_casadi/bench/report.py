@@ -1,0 +1,108 @@
+"""The benchmark's outputs: JSON (written atomically), a markdown table and the scaling plot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..files import write_json
+from .timing import fmt_seconds
+
+TARGETS = {
+    "build.mstep": "< 1 s cold", "build.smoother_warm": "< 0.2 s warm", "estep.pykalman": "≥ 100× the symbolic",
+    "mstep.scipy_fd": "≥ 100× IPOPT", "em.iteration_newton": "< 20 ms", "em.iteration_paper": "< 20 ms",
+    "pipeline.fit": "< 0.25 s", "pipeline.reproduce_quick": "< 90 s",
+}
+"""The performance targets the table shows beside the figures they apply to."""
+
+
+def _value(fig: dict) -> str:
+    if fig["key"] == "pipeline.env_steps":
+        return f"{fig['seconds']:,.0f} /s"
+    return fmt_seconds(fig["seconds"])
+
+
+def markdown(results: dict) -> str:
+    """Return the figures as markdown tables (one per section, then the scaling grid)."""
+    m = results["machine"]
+    lines = [f"Measured {'(quick mode) ' if results['quick'] else ''}on {m['cpus']} CPUs, {m['machine']}, "
+             f"Python {m['python']}, " + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v)
+             + f"; {results['seconds']:.0f} s in all.", ""]
+    for name, figs in results["sections"].items():
+        lines += [f"**{name}**", "", "| figure | median | repeats | target | notes |", "|---|---:|---:|---|---|"]
+        for f in figs:
+            lines.append(f"| {f['label']} | {_value(f)} | {f['repeats']}×{f['calls']} | {TARGETS.get(f['key'], '')} "
+                         f"| {f['detail']} |")
+        lines.append("")
+    rows = results["scaling"]
+    if rows:
+        lines += ["**scaling** (one condition; the fit is a fresh fit, its NLP built beforehand)", "",
+                  "| K | N | E-step | M-step | fit | Newton Hessian |", "|---:|---:|---:|---:|---:|---:|"]
+        for r in rows:
+            lines.append(f"| {r['K']} | {r['N']} | {fmt_seconds(r['estep'])} | {fmt_seconds(r['mstep'])} | "
+                         f"{fmt_seconds(r['fit'])} | {fmt_seconds(r['newton_hessian'])} |")
+        lines += ["", growth_note(rows)]
+    return "\n".join(lines) + "\n"
+
+
+def growth(rows: list[dict], along: str, stage: str) -> float | None:
+    """Return the fitted exponent ``b`` of ``seconds ∝ along^b`` (the other size held at its first value)."""
+    other = "N" if along == "K" else "K"
+    base = rows[0][other]
+    pts = [(r[along], r[stage]) for r in rows if r[other] == base]
+    pts = sorted(set(pts))
+    if len(pts) < 2:
+        return None
+    x, y = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def growth_note(rows: list[dict]) -> str:
+    """Return one line per stage saying how its time grows with K and N (an exponent of 1 is linear)."""
+    parts = []
+    for stage in ("estep", "mstep", "fit", "newton_hessian"):
+        bk, bn = growth(rows, "K", stage), growth(rows, "N", stage)
+        parts.append(f"{stage} ∝ K^{bk:.2f} N^{bn:.2f}" if bk is not None and bn is not None else stage)
+    return "Growth (log-log slopes): " + "; ".join(parts) + "."
+
+
+def plot_scaling(rows: list[dict], path) -> None:
+    """Write the scaling plot: seconds against K (left) and N (right), log-log, one line per stage."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
+    labels = {"estep": "E-step", "mstep": "M-step", "fit": "dynamics fit", "newton_hessian": "Newton Hessian"}
+    for ax, along in zip(axes, ("K", "N")):
+        other = "N" if along == "K" else "K"
+        base = rows[0][other]
+        sel = sorted((r for r in rows if r[other] == base), key=lambda r: r[along])
+        for stage, label in labels.items():
+            ax.loglog([r[along] for r in sel], [r[stage] for r in sel], "o-", label=label)
+        x = np.array([r[along] for r in sel], float)
+        ax.loglog(x, 1e-2 * x / x[0], "k:", lw=1, label="linear")
+        ax.set_xlabel(f"{'horizon K' if along == 'K' else 'rollouts N'} ({other} = {base})")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("seconds")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_results(results: dict, out) -> dict:
+    """Write ``out`` (JSON), ``out`` with ``.md`` and ``_scaling.png``; return the paths written."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_json(out, results)
+    md = out.with_suffix(".md")
+    md.write_text(markdown(results))
+    paths = {"json": out, "markdown": md}
+    if results["scaling"]:
+        png = out.with_name(out.stem + "_scaling.png")
+        plot_scaling(results["scaling"], png)
+        paths["plot"] = png
+    return paths
