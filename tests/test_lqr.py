@@ -2,7 +2,9 @@
 
 import control
 import numpy as np
+import pytest
 
+from emgps_casadi.config import Task
 from emgps_casadi.costs import QuadraticCost
 from emgps_casadi.envs import PointMass, exact_linear_dynamics
 from emgps_casadi.trajopt import finite_horizon_lqr
@@ -57,3 +59,29 @@ def test_point_mass_reaches_target_without_noise():
     for k in range(env.horizon):
         _, _, _, _, info = env.step(ctl.mean(k, info["state"]))
     assert np.linalg.norm(info["state"][:2] - [5.0, 20.0]) < 0.05
+
+
+def test_the_oracle_hessian_equals_casadis_hessian_of_the_expected_cost():
+    """The moment recursion's second-order adjoint (IPOPT's hess_lag for the oracle) against casadi's own Hessian."""
+    import casadi as ca
+
+    from emgps_casadi.trajopt import reference
+
+    task = Task(horizon=6)
+    nlp = reference._oracle_nlp(6, 4, 2)
+    ctl = reference.noise_blind_lqr(task, 1).controller
+    rng = np.random.default_rng(0)
+    ctl = ctl.with_params(F=ctl.F + 0.3 * rng.standard_normal(ctl.F.shape), e=ctl.e + rng.standard_normal(ctl.e.shape))
+    p = reference._parameters(task, 1, ctl.cov, reference.measurement_variances(task))
+    x = nlp.pack(ctl)
+    J, g, H = nlp.hessian(x, p)
+    xs, ps = ca.MX.sym("x", x.size), ca.MX.sym("p", p.size)
+    Hr, gr = ca.hessian(nlp.cost(xs, ps), xs)
+    ref = ca.Function("ref", [xs, ps], [nlp.cost(xs, ps), gr, Hr])
+    Jr, gr, Hr = (np.asarray(v, float) for v in ref(x, p))
+    assert J == pytest.approx(float(Jr.ravel()[0]), rel=1e-12)
+    np.testing.assert_allclose(g, gr.ravel(), atol=1e-9 * np.abs(gr).max())
+    np.testing.assert_allclose(H, Hr, atol=1e-9 * np.abs(Hr).max())
+    # IPOPT's callback hands over the upper triangle of λ_f ∇²J
+    up = np.asarray(ca.densify(nlp._hess_lag(x, p, 2.0, ca.DM(0, 1))))
+    np.testing.assert_allclose(up, np.triu(2.0 * H), atol=1e-9 * np.abs(Hr).max())

@@ -30,41 +30,12 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from ..casadi_buffers import BufferedCall
 from ..controllers import theta_step_layout
 from ..errors import UsageError
 from .kernels import closed_loop_sx, kf_step_sx
 from .lgssm import TVLGModel
 from .packing import model_layout, pack_model, pack_sequences
-
-
-class _BufferedCall:
-    """Evaluate a Function on NumPy arrays through casadi's FunctionBuffer (no DM conversion).
-
-    Converting to and from ``DM`` costs about 60 ns per entry, which for the mapped Hessian
-    calls here was ten times the evaluation itself.
-    """
-
-    def __init__(self, fn: ca.Function):
-        self.fn = fn
-        self.buffer, self._evaluate = fn.buffer()
-        self.out_shapes = [fn.size_out(i) for i in range(fn.n_out())]
-        for i in range(fn.n_out()):
-            if fn.nnz_out(i) != fn.numel_out(i):
-                raise ValueError(f"{fn.name()}: output {i} must be dense")  # a programming error
-
-    def __call__(self, *args) -> list[np.ndarray]:
-        flat = [np.ascontiguousarray(np.asarray(a, dtype=float).ravel(order="F")) for a in args]
-        for i, a in enumerate(flat):
-            if a.size != self.fn.nnz_in(i):
-                raise ValueError(f"{self.fn.name()}: input {i} has {a.size} entries, expected {self.fn.nnz_in(i)}")
-            self.buffer.set_arg(i, memoryview(a))
-        out = [np.empty(r * c) for r, c in self.out_shapes]
-        for i, r in enumerate(out):
-            self.buffer.set_res(i, memoryview(r))
-        self._evaluate()
-        if self.buffer.ret() != 0:
-            raise RuntimeError(f"{self.fn.name()}: evaluation failed (casadi return code {self.buffer.ret()})")
-        return [r.reshape(shape, order="F") for r, shape in zip(out, self.out_shapes)]
 
 
 class FilterHessian:
@@ -107,12 +78,12 @@ class FilterHessian:
         self._cov_hess = ca.Function("cov_hess", [Pv, th, mod, lam_P], [ca.densify(H_cov)], opts)
         self._maps: dict = {}
 
-    def _mapped(self, name: str, n: int, shared=()) -> _BufferedCall:
+    def _mapped(self, name: str, n: int, shared=()) -> BufferedCall:
         """``name`` mapped over ``n`` columns; the inputs ``shared`` are given once, not repeated."""
         key = (name, n, tuple(shared))
         if key not in self._maps:
             fn = getattr(self, name)
-            self._maps[key] = _BufferedCall(fn.map(f"{fn.name()}_{n}", "serial", n, list(shared), []))
+            self._maps[key] = BufferedCall(fn.map(f"{fn.name()}_{n}", "serial", n, list(shared), []))
         return self._maps[key]
 
     def __call__(self, theta, model: TVLGModel, y, m1=None, P1=None, index=None):

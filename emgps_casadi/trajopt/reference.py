@@ -29,6 +29,7 @@ from ..controllers import LinearGaussianController
 from ..envs import exact_linear_dynamics
 from ..numerics import symmetrise
 from .lqr import finite_horizon_lqr
+from .moment_hessian import MomentHessian, OracleHessian
 from ..errors import UsageError
 
 
@@ -94,9 +95,13 @@ class _OracleNLP:
         t0 = time.perf_counter()
         p = ca.vertcat(ca.vec(par), m1, ca.vec(P1))
         self.cost = ca.Function("expected_cost", [x, p], [J[-1]])
+        # the exact Hessian from the moment recursion's second-order adjoint (0.3 s to build)
+        # instead of casadi's of the expanded graph (7 s at K = 30); the same iterates
+        self.hessian = MomentHessian(step, K, nx, nu, n_par)
+        self._hess_lag = OracleHessian(self.hessian, p.numel())
         try:
             self.solver = ca.nlpsol("oracle", "ipopt", {"x": x, "p": p, "f": J[-1]}, {
-                "expand": True, "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+                "hess_lag": self._hess_lag, "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
                 "ipopt.tol": 1e-12, "ipopt.max_iter": 500,
             })
         except RuntimeError as err:
