@@ -15,7 +15,7 @@ import subprocess
 import time
 import traceback
 import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from importlib import metadata
 from pathlib import Path
 
@@ -160,29 +160,15 @@ def reproduce(out, config: StudyConfig | None = None, task: Task | None = None, 
     jobs = max(1, min(4, os.cpu_count() or 1)) if jobs is None else int(jobs)
     results: dict = {}
     failures = []
-    stages = [[v for v in config.variants if not variant(v).is_emgps], [v for v in config.variants if variant(v).is_emgps]]
-    for names in stages:
-        todo = [(to_dict(task), name, seed, config.to_dict(), str(out)) for name in names for seed in config.seeds]
-        if not todo:
-            continue
-        if jobs > 1 and len(todo) > 1:
-            # spawn: fresh workers, no torch or CasADi state forked from the parent
-            with ProcessPoolExecutor(min(jobs, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
-                finished = pool.map(_cell_job, todo)
-                finished = list(_report(finished, progress))
+    finished, refs, ref_seconds = _run_cells(task, config, out, test_set, jobs, progress)
+    for name, seed, result, error in finished:
+        if error is None:
+            results.setdefault(name, {})[seed] = result
         else:
-            finished = list(_report(map(_cell_job, todo), progress))
-        for name, seed, result, error in finished:
-            if error is None:
-                results.setdefault(name, {})[seed] = result
-            else:
-                failures.append({"variant": name, "seed": seed, "error": error.strip().splitlines()[-1]})
-                (cell_folder(out, name, seed)).mkdir(parents=True, exist_ok=True)
-                (cell_folder(out, name, seed) / "error.txt").write_text(error)
-    t0 = time.perf_counter()
-    refs = reference_evaluations(task, test_set, config.n_rollouts, seed=config.test_seed)
+            failures.append({"variant": name, "seed": seed, "error": error.strip().splitlines()[-1]})
+            (cell_folder(out, name, seed)).mkdir(parents=True, exist_ok=True)
+            (cell_folder(out, name, seed) / "error.txt").write_text(error)
     references = {"exact-model optimum": refs["oracle"], "noise-blind LQR": refs["lqr"]}
-    ref_seconds = time.perf_counter() - t0
     summary = {
         "variants": aggregate(results, references, config),
         "failed_cells": failures,
@@ -197,6 +183,64 @@ def reproduce(out, config: StudyConfig | None = None, task: Task | None = None, 
     figures = write_figures(out, summary, config, references)
     write_report(out, summary, figures)
     return summary
+
+
+def _references_job(task_dict, test_set_dict, n_rollouts, seed):
+    from ..config import task_from_dict
+    from ..evaluation.protocol import TestSet
+
+    t0 = time.perf_counter()
+    refs = reference_evaluations(task_from_dict(task_dict), TestSet.from_dict(test_set_dict), n_rollouts, seed=seed)
+    return refs, time.perf_counter() - t0
+
+
+def _run_cells(task, config, out, test_set, jobs, progress):
+    """Run every cell and the references; return ``(finished cells, references, their seconds)``.
+
+    With ``jobs > 1``, one pool of spawned workers (fresh: no torch or CasADi state forked from
+    the parent) runs everything: the references and the baselines from the start, and each
+    EM-GPS cell as soon as the baseline it starts from has finished, so no core waits for a
+    stage to end and each worker builds its graphs once.
+    """
+    args = lambda name, seed: (to_dict(task), name, seed, config.to_dict(), str(out))  # noqa: E731
+    names = list(config.variants)
+    first = [(n, s) for n in names for s in config.seeds if variant(n).start_from not in names]
+    after = {}  # (baseline, seed) -> the EM-GPS cells that start from it
+    for n in names:
+        if variant(n).start_from in names:
+            for s in config.seeds:
+                after.setdefault((variant(n).start_from, s), []).append((n, s))
+    ref_args = (to_dict(task), test_set.to_dict(), config.n_rollouts, config.test_seed)
+    if jobs == 1 or len(first) + sum(map(len, after.values())) == 1:
+        done = list(_report(map(_cell_job, [args(*c) for c in first]), progress))
+        ok = {(n, s) for n, s, _, err in done if err is None}
+        for key, cells in after.items():
+            for c in cells:
+                done += list(_report([_cell_job(args(*c)) if key in ok else _baseline_failed(c)], progress))
+        refs, ref_seconds = _references_job(*ref_args)
+        return done, refs, ref_seconds
+    done = []
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        ref_future = pool.submit(_references_job, *ref_args)
+        pending = {pool.submit(_cell_job, args(*c)) for c in first}
+        while pending:
+            complete, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in complete:
+                item = fut.result()
+                done += list(_report([item], progress))
+                name, seed, _, error = item
+                for cell in after.get((name, seed), []):
+                    if error is None:
+                        pending.add(pool.submit(_cell_job, args(*cell)))
+                    else:
+                        done += list(_report([_baseline_failed(cell)], progress))
+        refs, ref_seconds = ref_future.result()
+    return done, refs, ref_seconds
+
+
+def _baseline_failed(cell):
+    name, seed = cell
+    return name, seed, None, f"not run: its baseline {variant(name).start_from} (seed {seed}) failed"
 
 
 def _report(finished, progress: bool):
