@@ -14,6 +14,7 @@ import os
 import subprocess
 import time
 import traceback
+from contextlib import contextmanager
 import multiprocessing
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from importlib import metadata
@@ -21,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy import stats
+from threadpoolctl import threadpool_limits
 
 from ..config import Task, load_task, to_dict
 from ..evaluation import make_test_set, reference_evaluations
@@ -60,19 +62,27 @@ def _cell_job(args):
     task_dict, name, seed, config_dict, out = args
     from ..config import task_from_dict
 
-    # one BLAS/torch thread per worker: the algebra is small, and threads fight on 2 cores
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover
-        pass
     try:
         cfg = dict(config_dict)
         cfg["seeds"], cfg["variants"] = tuple(cfg["seeds"]), tuple(cfg["variants"])
-        return name, seed, run_cell(task_from_dict(task_dict), name, seed, StudyConfig(**cfg), Path(out)), None
+        with _one_thread():
+            return name, seed, run_cell(task_from_dict(task_dict), name, seed, StudyConfig(**cfg), Path(out)), None
     except Exception:  # a failed cell is reported in the summary; the other cells go on
         return name, seed, None, traceback.format_exc()
+
+
+@contextmanager
+def _one_thread():
+    """One BLAS and one torch thread: the algebra is small, and the workers already use every core."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(limits=1):
+            yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _confidence_interval(values, n: int) -> list | None:
@@ -190,7 +200,8 @@ def _references_job(task_dict, test_set_dict, n_rollouts, seed):
     from ..evaluation.protocol import TestSet
 
     t0 = time.perf_counter()
-    refs = reference_evaluations(task_from_dict(task_dict), TestSet.from_dict(test_set_dict), n_rollouts, seed=seed)
+    with _one_thread():
+        refs = reference_evaluations(task_from_dict(task_dict), TestSet.from_dict(test_set_dict), n_rollouts, seed=seed)
     return refs, time.perf_counter() - t0
 
 
