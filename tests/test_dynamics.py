@@ -606,3 +606,25 @@ def test_gmm_non_convergence_is_recorded_and_the_report_is_json():
     assert record["events"] == list(fitter.fit_report_.events) and record["n_rollouts"] == 20
     relaxed = DynamicsFitter(settings.replace(gmm_max_iter=500)).fit(simulate_ltv(20, 0.05, seed=34))
     assert relaxed.prior_.converged_ and not any("GMM" in e for e in relaxed.report_["events"])
+
+
+@pytest.mark.parametrize("method", ["latent-ipopt", "bcls"])
+def test_a_fit_on_identical_rollouts_survives_and_says_what_happened(method):
+    """Fault injection: every rollout the same (no excitation across rollouts) is fitted, not a crash."""
+    import dataclasses
+
+    from emgps_casadi.config import Task
+
+    task = Task(horizon=10)
+    env = PointMass(task)
+    traj = sample_rollouts(env, proportional_controller(task), [0], 1, seed=0)
+    same = dataclasses.replace(traj, **{f.name: np.repeat(getattr(traj, f.name), 6, axis=0)
+                                        for f in dataclasses.fields(traj)})
+    fitter = DynamicsFitter(DynamicsSettings.for_task(task, method=method)).fit(same)
+    model = fitter.model_
+    for M in (model.Ad, model.Bd, model.cd, model.Sigma_P):
+        assert np.all(np.isfinite(M))
+    assert np.all(np.linalg.eigvalsh(model.Sigma_P) > 0)
+    report = fitter.report_
+    assert report["method_requested"] == method
+    assert report["converged"] or report["events"]  # an unconverged fit says so
