@@ -291,3 +291,39 @@ def test_run_refuses_an_impossible_flag_by_its_name(tmp_path, capsys, flag, valu
     assert main(args) == 2
     assert message in one_line_error(capsys, "run")
     assert not out.exists()
+
+
+def test_a_killed_em_run_resumes_to_the_uninterrupted_result(tmp_path):
+    """A real SIGKILL midway through ``emgps em``; the resumed run equals the uninterrupted one."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from emgps_casadi.controllers import load_controllers
+
+    task = Path(__file__).resolve().parents[1] / "models" / "pointmass.toml"
+    base = [sys.executable, "-m", "emgps_casadi.cli", "em", str(task), "--iterations", "4", "--condition", "0",
+            "--rollouts", "5", "--eval-rollouts", "4", "--newton-steps", "2", "--quiet"]
+    full, killed = tmp_path / "full", tmp_path / "killed"
+    subprocess.run(base + ["--out", str(full)], check=True, capture_output=True)
+    proc = subprocess.Popen(base + ["--out", str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    hist = killed / "history.json"
+    deadline = time.monotonic() + 300
+    while not (hist.exists() and json.loads(hist.read_text())["completed_iterations"] >= 1):
+        assert proc.poll() is None and time.monotonic() < deadline, "the run ended before it could be killed"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = json.loads(hist.read_text())["completed_iterations"]  # written atomically: always whole
+    assert 1 <= done < 4
+    subprocess.run(base + ["--out", str(killed)], check=True, capture_output=True)
+    a, b = (json.loads((d / "history.json").read_text()) for d in (full, killed))
+    assert b["completed_iterations"] == 4
+    # equal to rounding: the resumed fitter's warm start is refitted from the saved rollouts, which
+    # IPOPT reproduces to its tolerance, not bit for bit (measured: 4e-14 relative in the costs)
+    np.testing.assert_allclose([r["true_cost"] for r in b["records"]], [r["true_cost"] for r in a["records"]],
+                               rtol=1e-9)
+    for ca_, cb in zip(load_controllers(full / "controllers.npz"), load_controllers(killed / "controllers.npz")):
+        np.testing.assert_allclose(cb.F, ca_.F, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(cb.e, ca_.e, rtol=1e-7, atol=1e-9)
