@@ -55,7 +55,7 @@ class StudyConfig:
 
     @classmethod
     def quick(cls, **changes) -> "StudyConfig":
-        """A small study for demos (about 3 minutes on 2 cores): one seed, the six paper rows, short
+        """A small study for demos (about 70 s on 2 cores): one seed, the six paper rows, short
         runs and a small test set. Its numbers show the pipeline working, not the study's result.
 
         Five baseline iterations leave the baselines far from the target (GPS:MD with the GPS-style
