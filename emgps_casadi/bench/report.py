@@ -42,7 +42,9 @@ def markdown(results: dict) -> str:
         for r in rows:
             lines.append(f"| {r['K']} | {r['N']} | {fmt_seconds(r['estep'])} | {fmt_seconds(r['mstep'])} | "
                          f"{fmt_seconds(r['fit'])} | {fmt_seconds(r['newton_hessian'])} |")
-        lines += ["", growth_note(rows)]
+        lines += ["", growth_note(rows) + " In the default quadratic mode EM observes one pseudo-observation "
+                  "sequence, so E-step, M-step and Newton Hessian depend on N only through the fitted model; "
+                  "the Newton Hessian is dense, (K·p)², and its assembly costs K³."]
     return "\n".join(lines) + "\n"
 
 
@@ -73,6 +75,7 @@ def plot_scaling(rows: list[dict], path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
     labels = {"estep": "E-step", "mstep": "M-step", "fit": "dynamics fit", "newton_hessian": "Newton Hessian"}
@@ -84,6 +87,8 @@ def plot_scaling(rows: list[dict], path) -> None:
             ax.loglog([r[along] for r in sel], [r[stage] for r in sel], "o-", label=label)
         x = np.array([r[along] for r in sel], float)
         ax.loglog(x, 1e-2 * x / x[0], "k:", lw=1, label="linear")
+        ax.set_xticks(x, [str(int(v)) for v in x])
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel(f"{'horizon K' if along == 'K' else 'rollouts N'} ({other} = {base})")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("seconds")

@@ -171,7 +171,12 @@ def mstep_figures(repeat: int, scipy_budget: float, tol: float = 1e-6, K: int = 
         pass
     t_sp = time.perf_counter() - t0
     reached = state["best"] >= target
-    note = "reached IPOPT's objective" if reached else f"stopped at the {scipy_budget:g} s budget: the ratio is a lower bound"
+    if reached:
+        note = "reached IPOPT's objective"
+    elif t_sp > scipy_budget:
+        note = f"stopped at the {scipy_budget:g} s budget short of IPOPT's objective: the ratio is a lower bound"
+    else:
+        note = f"CG stopped by itself {aux_ip - state['best']:.2g} short of IPOPT's objective"
     return [Figure("mstep.ipopt", "M-step, IPOPT, exact Hessian", t_ip, repeat, 1,
                    f"{st['iterations']} iterations, {st['status']}"),
             Figure("mstep.scipy_fd", "M-step, SciPy CG, finite differences", t_sp, 1, 1,
@@ -180,6 +185,8 @@ def mstep_figures(repeat: int, scipy_budget: float, tol: float = 1e-6, K: int = 
 
 # -- EM ------------------------------------------------------------------------------------------
 def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
+    """EM on the model fitted to N rollouts; in the default quadratic mode EM observes one
+    pseudo-observation sequence of the cost, so N enters only through the fit."""
     out = []
     prob = em_problem(K, N)
     pm, Y = prob.problem.model, prob.problem.y
@@ -192,7 +199,7 @@ def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
     args = si.inputs(prob.controller, pm, Y, m1, P1)
     t_b, _ = once(lambda: si.loglik_hess_mean)
     t_ad, *_ = measure(lambda: si.loglik_hess_mean(*args), max(3, repeat // 2), min_time=0.0)
-    out += [Figure("em.newton_hessian", f"Newton Hessian [{index.size}²], second-order adjoint (N = {N})", t_fh,
+    out += [Figure("em.newton_hessian", f"Newton Hessian [{index.size}²], second-order adjoint", t_fh,
                    repeat, 1, f"{t_ad / t_fh:.0f}× faster than casadi's"),
             Figure("em.newton_hessian_casadi", "Newton Hessian, casadi forward-over-reverse", t_ad, max(3, repeat // 2),
                    1, f"graph built in {t_b:.2f} s")]
@@ -212,7 +219,7 @@ def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
         if rule == "paper":
             out.append(Figure("em.covariance_update", "covariance update (information matrix)", med["covariance"],
                               repeat, 1))
-        out.append(Figure(f"em.iteration_{rule}", f"one EM iteration, step rule {rule!r} (N = {N})",
+        out.append(Figure(f"em.iteration_{rule}", f"one EM iteration, step rule {rule!r}",
                           float(np.median(totals)), repeat, 1, detail))
     return out
 
