@@ -348,6 +348,27 @@ def cmd_reproduce(args) -> int:
     return 1 if summary["failed_cells"] else 0
 
 
+def cmd_study(args) -> int:
+    from .study.sweep import load_sweep, run_sweep
+
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs: must be at least 1, got {args.jobs}")
+    if args.address and args.executor != "dask":
+        raise UsageError("--address: only with --executor dask")
+    sweep = load_sweep(args.sweep)
+    out = Path(args.out) if args.out else Path("results") / Path(args.sweep).stem
+    jobs = args.jobs or max(1, min(4, os.cpu_count() or 1))
+    n = len(sweep.points()) * len(sweep.config.variants) * len(sweep.config.seeds)
+    where = args.address or ("a local Dask cluster" if args.executor == "dask" else "a local process pool")
+    print(f"sweep {args.sweep}: {len(sweep.points())} grid points, {n} cells on {where} into {out}/", flush=True)
+    summary = run_sweep(sweep, out, args.executor, jobs, args.address,
+                        progress=None if args.quiet else (lambda m: print(f"  {m}", flush=True)))
+    print((out / "sweep.md").read_text())
+    if summary["failed"]:
+        print(f"{len(summary['failed'])} cells failed (after a retry): see {out}/sweep.json")
+    return 1 if summary["failed"] else 0
+
+
 def cmd_bench(args) -> int:
     from .bench import markdown, run_bench, write_results
 
@@ -497,6 +518,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default results/reproduce[-quick])")
     p.add_argument("--quiet", action="store_true", help="no line per finished cell")
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser(
+        "study",
+        help="run a sweep of studies (task files × noise levels × horizons) on a process pool or a Dask cluster",
+        description="Run the grid a sweep file names (see emgps_casadi.study.sweep): every grid point a study "
+        "folder, every cell an independent job; finished cells are skipped on a re-run, a failed cell is "
+        "retried once. Writes DIR/sweep.json and DIR/sweep.md.",
+    )
+    p.add_argument("sweep", help="sweep file (TOML)")
+    p.add_argument("--executor", choices=("local", "dask"), default="local",
+                   help="local: a process pool (default); dask: a Dask distributed cluster")
+    p.add_argument("--address", default=None,
+                   help="the Dask scheduler, e.g. tcp://HOST:8786 (default: a LocalCluster on loopback)")
+    p.add_argument("--jobs", type=int, default=None, help="local workers (default: the cores, at most 4)")
+    p.add_argument("--out", default=None, help="output folder (default results/<sweep file name>)")
+    p.add_argument("--quiet", action="store_true", help="no line per finished job")
+    p.set_defaults(func=cmd_study)
 
     p = sub.add_parser(
         "bench",
