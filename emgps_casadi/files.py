@@ -58,3 +58,21 @@ def check_same_run(saved: dict, config: dict, what: str = "run") -> None:
                 key = f"{key}.{differing[0]}"
             raise UsageError(f"the output folder holds a {what} with a different {key}; resume with the same "
                              "settings or choose another output folder")
+
+
+VERSIONED_PACKAGES = ("emgps-casadi", "numpy", "scipy", "casadi", "torch", "scikit-learn", "pymunk", "gymnasium",
+                      "matplotlib")
+"""The packages whose versions every run stores beside its results."""
+
+
+def package_versions() -> dict:
+    """Return ``{package: version}`` of :data:`VERSIONED_PACKAGES` (``None`` for one not installed)."""
+    from importlib import metadata
+
+    out = {}
+    for name in VERSIONED_PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out

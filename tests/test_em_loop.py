@@ -61,6 +61,9 @@ def test_loop_resumes_where_it_stopped(env, tmp_path):
     opt.run(env, weak_controller(30), iterations=1, conditions=[0], out_dir=tmp_path)
     saved = json.loads((tmp_path / "history.json").read_text())
     assert saved["completed_iterations"] == 1
+    import casadi
+
+    assert saved["versions"]["casadi"] == casadi.__version__  # stored beside the results
     ctls, resumed = opt.run(env, weak_controller(30), iterations=2, conditions=[0], out_dir=tmp_path)
     assert [r.iteration for r in resumed] == [0, 1, 2]
     for a, b in zip(once, resumed):

@@ -28,7 +28,7 @@ import numpy as np
 from ..config import UsageError, to_dict
 from ..controllers import LinearGaussianController, load_controllers, save_controllers, with_exploration
 from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values
-from ..files import check_same_run, write_json
+from ..files import check_same_run, package_versions, write_json
 from ..metrics import SuccessTest, summarize
 from ..rollouts import Trajectories, sample_rollouts
 from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
@@ -235,7 +235,7 @@ def run_em_loop(
         save_controllers(out / "controllers_it00.npz", controllers)
 
     def history(completed):
-        return {**config, "iterations": iterations, "completed_iterations": completed,
+        return {**config, "versions": package_versions(), "iterations": iterations, "completed_iterations": completed,
                 "records": [r.__dict__ for r in records]}
 
     def failed(err, i, c=None):

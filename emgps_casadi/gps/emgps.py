@@ -35,7 +35,7 @@ from ..controllers import LinearGaussianController, load_controllers, save_contr
 from ..dynamics import DynamicsSettings
 from ..em import EMSettings, EMTrajectoryOptimizer, evaluate_controller
 from ..em.loop import LoopRecord
-from ..files import write_json
+from ..files import package_versions, write_json
 from ..policy import GaussianMLPPolicy, PolicyLearner, PolicySettings, targets_from_controllers
 from ..rollouts import Trajectories
 from ..errors import UsageError
@@ -164,6 +164,7 @@ def run_emgps(
             learner.policy_.save(out / "policy.pt")
             write_json(out / "history.json", {
                 "algorithm": "emgps", "settings": s.to_dict(), "task": to_dict(task), "conditions": conditions,
+                "versions": package_versions(),
                 "iterations": iterations, "completed_iterations": iterations, "em_seconds": em_seconds,
                 "em_records": [r.__dict__ for r in em_records], "policy_records": policy_records})
         return EMGPSResult(controllers, learner.policy_, em_records, policy_records)

@@ -29,7 +29,7 @@ from ..config import Task, to_dict
 from ..controllers import LinearGaussianController, drift_controller, save_controllers
 from ..dynamics import DynamicsFitter, DynamicsSettings
 from ..em.loop import evaluate_controller, reference_costs
-from ..files import check_same_run, write_json
+from ..files import check_same_run, package_versions, write_json
 from ..policy import GaussianMLPPolicy, PolicyLearner, targets_from_controllers
 from ..rollouts import Trajectories, sample_rollouts
 from . import mdgps, pigps, pilqr_gps
@@ -183,7 +183,8 @@ def run_gps(
         save_states(out / "state.npz", states)
         if hasattr(learner, "policy_"):
             learner.policy_.save(out / "policy.pt")
-        write_json(out / "history.json", {**config, "iterations": iterations, "completed_iterations": i,
+        write_json(out / "history.json", {**config, "versions": package_versions(), "iterations": iterations,
+                                          "completed_iterations": i,
                                           "records": [r.__dict__ for r in records], "policy_fits": policy_fits})
 
     if start == 0 and not records:

@@ -17,7 +17,6 @@ import traceback
 from contextlib import contextmanager
 import multiprocessing
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +26,7 @@ from threadpoolctl import threadpool_limits
 from ..config import Task, load_task, to_dict
 from ..evaluation import make_test_set, reference_evaluations
 from ..evaluation.protocol import Evaluation
-from ..files import check_same_run, write_json
+from ..files import check_same_run, package_versions, write_json
 from .cells import cell_folder, run_cell
 from .config import StudyConfig
 from .report import write_figures, write_report
@@ -35,19 +34,6 @@ from .variants import variant
 from ..errors import UsageError
 
 DEFAULT_TASK = Path(__file__).resolve().parents[2] / "models" / "pointmass.toml"
-PACKAGES = ("emgps-casadi", "numpy", "scipy", "casadi", "torch", "scikit-learn", "pymunk", "gymnasium", "matplotlib")
-
-
-def package_versions() -> dict:
-    out = {}
-    for name in PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
 def git_revision() -> str | None:
     """Return the source tree's git revision (``None`` outside a git checkout)."""
     try:
