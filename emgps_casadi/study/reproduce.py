@@ -16,7 +16,7 @@ import time
 import traceback
 from contextlib import contextmanager
 import multiprocessing
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +30,7 @@ from ..files import check_same_run, package_versions, write_json
 from .cells import cell_folder, run_cell
 from .config import StudyConfig
 from .report import write_figures, write_report
+from .schedule import run_jobs
 from .variants import variant
 from ..errors import UsageError
 
@@ -191,60 +192,68 @@ def _references_job(task_dict, test_set_dict, n_rollouts, seed):
     return refs, time.perf_counter() - t0
 
 
+def study_job(kind, *args):
+    """Run one job of a study or a sweep in a worker: ``("cell", *cell args)`` or ``("refs", *reference args)``.
+
+    Returns ``(result, traceback or None)``, the references' result ``(evaluations, seconds)``: a
+    failure is reported (and retried) by the scheduler.
+    """
+    if kind == "cell":
+        _, _, result, error = _cell_job(args)
+        return result, error
+    try:
+        return _references_job(*args), None
+    except Exception:
+        return None, traceback.format_exc()
+
+
+def cell_jobs(task, config, out) -> tuple[dict, dict]:
+    """Return ``(jobs, depends)`` of a study's cells for :func:`~.schedule.run_jobs`, keyed ``("cell", variant, seed)``.
+
+    An EM-GPS cell depends on its baseline's cell when the baseline is one of the variants.
+    """
+    jobs, depends = {}, {}
+    for name in config.variants:
+        for seed in config.seeds:
+            jobs[("cell", name, seed)] = ("cell", to_dict(task), name, seed, config.to_dict(), str(out))
+            if variant(name).start_from in config.variants:
+                depends[("cell", name, seed)] = ("cell", variant(name).start_from, seed)
+    return jobs, depends
+
+
+@contextmanager
+def process_pool(jobs: int):
+    """A pool of ``jobs`` spawned workers (fresh: no torch or CasADi state forked from the parent), or
+    ``None`` (run in this process) for one job."""
+    if jobs == 1:
+        yield None
+        return
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield pool
+
+
 def _run_cells(task, config, out, test_set, jobs, progress):
     """Run every cell and the references; return ``(finished cells, references, their seconds)``.
 
-    With ``jobs > 1``, one pool of spawned workers (fresh: no torch or CasADi state forked from
-    the parent) runs everything: the references and the baselines from the start, and each
-    EM-GPS cell as soon as the baseline it starts from has finished, so no core waits for a
-    stage to end and each worker builds its graphs once.
+    One pool runs everything: the references and the baselines from the start, and each EM-GPS
+    cell as soon as the baseline it starts from has finished, so no core waits for a stage to end
+    and each worker builds its graphs once; a failed cell is retried once.
     """
-    args = lambda name, seed: (to_dict(task), name, seed, config.to_dict(), str(out))  # noqa: E731
-    names = list(config.variants)
-    first = [(n, s) for n in names for s in config.seeds if variant(n).start_from not in names]
-    after = {}  # (baseline, seed) -> the EM-GPS cells that start from it
-    for n in names:
-        if variant(n).start_from in names:
-            for s in config.seeds:
-                after.setdefault((variant(n).start_from, s), []).append((n, s))
-    ref_args = (to_dict(task), test_set.to_dict(), config.n_rollouts, config.test_seed)
-    if jobs == 1 or len(first) + sum(map(len, after.values())) == 1:
-        done = list(_report(map(_cell_job, [args(*c) for c in first]), progress))
-        ok = {(n, s) for n, s, _, err in done if err is None}
-        for key, cells in after.items():
-            for c in cells:
-                done += list(_report([_cell_job(args(*c)) if key in ok else _baseline_failed(c)], progress))
-        refs, ref_seconds = _references_job(*ref_args)
-        return done, refs, ref_seconds
-    done = []
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        ref_future = pool.submit(_references_job, *ref_args)
-        pending = {pool.submit(_cell_job, args(*c)) for c in first}
-        while pending:
-            complete, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in complete:
-                item = fut.result()
-                done += list(_report([item], progress))
-                name, seed, _, error = item
-                for cell in after.get((name, seed), []):
-                    if error is None:
-                        pending.add(pool.submit(_cell_job, args(*cell)))
-                    else:
-                        done += list(_report([_baseline_failed(cell)], progress))
-        refs, ref_seconds = ref_future.result()
-    return done, refs, ref_seconds
+    jobs_, depends = cell_jobs(task, config, out)
+    jobs_[("refs",)] = ("refs", to_dict(task), test_set.to_dict(), config.n_rollouts, config.test_seed)
 
-
-def _baseline_failed(cell):
-    name, seed = cell
-    return name, seed, None, f"not run: its baseline {variant(name).start_from} (seed {seed}) failed"
-
-
-def _report(finished, progress: bool):
-    for item in finished:
-        if progress:
-            name, seed, result, error = item
-            state = "failed: " + error.strip().splitlines()[-1] if error else \
-                f"policy success {result['policy']['summary']['success']}/{result['policy']['summary']['n_experiments']}"
+    def report(o):
+        if progress and o.key[0] == "cell":
+            _, name, seed = o.key
+            summary = None if o.error else o.result["policy"]["summary"]
+            state = "failed: " + o.error.strip().splitlines()[-1] if o.error else \
+                f"policy success {summary['success']}/{summary['n_experiments']}"
             print(f"  {name} (seed {seed}): {state}", flush=True)
-        yield item
+
+    with process_pool(min(jobs, len(jobs_))) as pool:
+        outcomes = run_jobs(pool, study_job, jobs_, depends, retries=1, report=report)
+    refs = outcomes.pop(("refs",))
+    if refs.error:
+        raise RuntimeError(f"the references (exact-model optimum, noise-blind LQR) failed:\n{refs.error}")
+    done = [(name, seed, o.result, o.error) for (_, name, seed), o in outcomes.items()]
+    return done, *refs.result

@@ -25,9 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing
-import traceback
-from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -36,9 +33,9 @@ from ..errors import UsageError
 from ..evaluation import make_test_set
 from ..files import check_same_run, write_json
 from .config import StudyConfig
-from .reproduce import _cell_job, _references_job, aggregate
+from .reproduce import aggregate, cell_jobs, process_pool, study_job
 from .schedule import run_jobs
-from .variants import VARIANTS, variant
+from .variants import VARIANTS
 
 SWEEP_KEYS = {"seeds", "variants", "tasks", "noise", "horizons", "quick", "study"}
 EXECUTORS = ("local", "dask")
@@ -114,26 +111,12 @@ def load_sweep(path) -> Sweep:
     return Sweep(tasks, noise, horizons, config)
 
 
-def _job(kind, *args):
-    """Run one job in a worker; return ``(result, traceback or None)``."""
-    if kind == "cell":
-        _, _, result, error = _cell_job(args)
-        return result, error
-    try:
-        return _references_job(*args)[0], None
-    except Exception:  # reported (and retried) by the scheduler; the other jobs go on
-        return None, traceback.format_exc()
-
-
 @contextmanager
 def _executor(kind: str, jobs: int, address: str | None):
     if kind not in EXECUTORS:
         raise UsageError(f"--executor: unknown executor {kind!r} (choose from {', '.join(EXECUTORS)})")
     if kind == "local":
-        if jobs == 1:
-            yield None
-            return
-        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with process_pool(jobs) as pool:
             yield pool
         return
     try:
@@ -169,12 +152,9 @@ def run_sweep(sweep: Sweep, out, executor: str = "local", jobs: int = 2, address
         write_json(folder / "test_set.json", test_set.to_dict())
         points[name] = (task, stem)
         jobs_[("refs", name)] = ("refs", to_dict(task), test_set.to_dict(), config.n_rollouts, config.test_seed)
-        for v in config.variants:
-            for seed in config.seeds:
-                jobs_[("cell", name, v, seed)] = ("cell", to_dict(task), v, seed, config.to_dict(), str(folder))
-                start = variant(v).start_from
-                if start in config.variants:
-                    depends[("cell", name, v, seed)] = ("cell", name, start, seed)
+        cells, deps = cell_jobs(task, config, folder)
+        jobs_.update({("cell", name, v, seed): args for (_, v, seed), args in cells.items()})
+        depends.update({("cell", name, v, seed): ("cell", name, d[1], d[2]) for (_, v, seed), d in deps.items()})
 
     def report(o):
         if progress is not None:
@@ -183,7 +163,7 @@ def run_sweep(sweep: Sweep, out, executor: str = "local", jobs: int = 2, address
             progress(f"{' '.join(str(k) for k in o.key[1:])}: {state}{retried}")
 
     with _executor(executor, int(jobs), address) as ex:
-        outcomes = run_jobs(ex, _job, jobs_, depends, retries=1, report=report)
+        outcomes = run_jobs(ex, study_job, jobs_, depends, retries=1, report=report)
     rows, failures = [], []
     for name, (task, stem) in points.items():
         results = {}
@@ -197,8 +177,8 @@ def run_sweep(sweep: Sweep, out, executor: str = "local", jobs: int = 2, address
                 failures.append({"point": name, "variant": v, "seed": seed, "error": o.error.strip().splitlines()[-1],
                                  "attempts": o.attempts})
         refs = outcomes[("refs", name)]
-        references = {} if refs.error else {"exact-model optimum": refs.result["oracle"],
-                                            "noise-blind LQR": refs.result["lqr"]}
+        references = {} if refs.error else {"exact-model optimum": refs.result[0]["oracle"],
+                                            "noise-blind LQR": refs.result[0]["lqr"]}
         for v, row in aggregate(results, references, config).items():
             if row.get("failed"):
                 rows.append({"point": name, "variant": v, "failed": True})
