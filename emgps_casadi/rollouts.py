@@ -93,6 +93,19 @@ class Trajectories:
             return cls(**{f.name: data[f.name] for f in fields(cls)})
 
 
+def drop_nonfinite(trajectories: Trajectories) -> tuple[Trajectories, list[int]]:
+    """Return ``(the rollouts whose states, observations, actions and costs are all finite, the dropped indices)``.
+
+    A controller that drives the simulator to overflow gives infinite states with finite
+    actions; a loop fits on the other rollouts and records which ones it dropped.
+    """
+    t = trajectories
+    ok = (np.all(np.isfinite(t.states), axis=(1, 2)) & np.all(np.isfinite(t.observations), axis=(1, 2))
+          & np.all(np.isfinite(t.actions), axis=(1, 2)) & np.all(np.isfinite(t.costs), axis=1))
+    dropped = [int(i) for i in np.flatnonzero(~ok)]
+    return (t if not dropped else t.select(ok)), dropped
+
+
 def sample_rollouts(
     env,
     policy: Policy,

@@ -194,3 +194,28 @@ def test_an_ipopt_error_in_the_exact_model_optimum_says_where(monkeypatch):
     monkeypatch.setattr(nlp, "solver", broken)
     with pytest.raises(RuntimeError, match=r"exact-model optimum \(IPOPT\) failed for condition 1 at K=10"):
         reference.exact_model_optimum(task, 1, start=reference.noise_blind_lqr(task, 1).controller)
+
+
+def test_a_rollout_batch_with_non_finite_states_is_fitted_without_them_and_recorded(env, monkeypatch):
+    """Fault injection: one sampled rollout overflows (inf states, NaN costs); the loop drops it and goes on."""
+    import emgps_casadi.em.loop as loop_module
+
+    real = loop_module.sample_rollouts
+    calls = {"n": 0}
+
+    def overflowing(env_, policy, conditions, n, seed=None, **kw):
+        traj = real(env_, policy, conditions, n, seed=seed, **kw)
+        calls["n"] += 1
+        if calls["n"] == 2:  # the first fit batch (call 1 is the evaluation)
+            traj.states[1, 5:] = np.inf
+            traj.costs[1, 5:] = np.nan
+        return traj
+
+    monkeypatch.setattr(loop_module, "sample_rollouts", overflowing)
+    opt = EMTrajectoryOptimizer(env.cost, quick_settings())
+    ctls, records = opt.run(env, weak_controller(30), iterations=1, conditions=[0])
+    first = records[0]
+    assert first.events and first.events[0].startswith("rollouts-dropped: 1 of")
+    assert "(rollouts [1])" in first.events[0]
+    assert first.fit_report["n_rollouts"] == quick_settings().rollouts_per_condition - 1
+    assert np.all(np.isfinite(ctls[0].F)) and records[-1].iteration == 1

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,8 +31,10 @@ from ..controllers import LinearGaussianController, load_controllers, save_contr
 from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values
 from ..files import check_same_run, package_versions, write_json
 from ..metrics import SuccessTest, summarize
-from ..rollouts import Trajectories, sample_rollouts
+from ..rollouts import Trajectories, drop_nonfinite, sample_rollouts
 from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -58,6 +61,8 @@ class LoopRecord:
     """Expected costs of the exact-model optimum and the noise-blind LQR from this condition."""
     seconds: dict = field(default_factory=dict)
     """Wall time of sampling, fitting, E-step, M-step and covariance update (graph builds included)."""
+    events: list = field(default_factory=list)
+    """What the loop itself had to do this iteration (rollouts dropped), one line each."""
 
 
 def evaluate_controller(env, controller, condition: int, n: int, seed) -> dict:
@@ -275,6 +280,15 @@ def run_em_loop(
                 t0 = time.perf_counter()
                 traj = sample_rollouts(env, explorer, [c], s.rollouts_per_condition, seed=int(seeds[i, j, 1]))
                 t_sample = time.perf_counter() - t0
+                traj, dropped = drop_nonfinite(traj)
+                events = []
+                if dropped:
+                    if traj.N < 2:
+                        raise FloatingPointError(f"condition {c}: {len(dropped)} of {s.rollouts_per_condition} rollouts "
+                                                 "have non-finite states or costs; too few are left to fit on")
+                    events.append(f"rollouts-dropped: {len(dropped)} of {s.rollouts_per_condition} rollouts had "
+                                  f"non-finite states or costs (rollouts {dropped}); fitted on the other {traj.N}")
+                    log.warning("%s", events[-1])
                 t0 = time.perf_counter()
                 fitted = fitters[j].fit(traj)
                 model = fitted.model_
@@ -295,7 +309,7 @@ def run_em_loop(
                 records.append(
                     LoopRecord(
                         i, c, trace_sum=float(np.sum(ctl.chol**2)), em=em_dicts, fit_report=report,
-                        reference=refs.get(c), seconds=seconds, **ev,
+                        reference=refs.get(c), seconds=seconds, events=events, **ev,
                     )
                 )
                 if out is not None:
