@@ -123,3 +123,25 @@ def test_md_gps_learns_the_noise_free_point_mass():
     assert first.controller["true_cost"] > 10 * optimum
     assert last.policy["true_cost"] < 2.0 * optimum, (last.policy, optimum)
     assert last.policy["final_distance"] < 1.0
+
+
+def test_a_rollout_batch_with_non_finite_states_is_used_without_them_and_recorded(monkeypatch):
+    """Fault injection: one sampled rollout overflows; the baseline's loop drops it, goes on, and says so."""
+    import emgps_casadi.gps.loop as loop_module
+
+    real = loop_module.sample_rollouts
+    calls = {"n": 0}
+
+    def overflowing(env_, policy, conditions, n, seed=None, **kw):
+        traj = real(env_, policy, conditions, n, seed=seed, **kw)
+        calls["n"] += 1
+        if calls["n"] == 1:  # the first iteration's samples
+            traj.states[2, 3:] = np.inf
+            traj.costs[2, 3:] = np.nan
+        return traj
+
+    monkeypatch.setattr(loop_module, "sample_rollouts", overflowing)
+    res = run_gps(small_task(), GPSSettings(algorithm="gps-md", **FAST), iterations=1, conditions=[0])
+    first = [r for r in res.records if r.iteration == 1][0]
+    assert any(e.startswith("rollouts-dropped: 1 of") and "(rollouts [2])" in e for e in first.events)
+    assert np.all(np.isfinite(res.controllers[0].F))

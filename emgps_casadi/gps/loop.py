@@ -31,7 +31,7 @@ from ..dynamics import DynamicsFitter, DynamicsSettings
 from ..em.loop import evaluate_controller, reference_costs
 from ..files import check_same_run, package_versions, write_json
 from ..policy import GaussianMLPPolicy, PolicyLearner, targets_from_controllers
-from ..rollouts import Trajectories, sample_rollouts
+from ..rollouts import Trajectories, drop_nonfinite, sample_rollouts
 from . import mdgps, pigps, pilqr_gps
 from .linearize import linearize_policy
 from .settings import GPSSettings
@@ -198,6 +198,7 @@ def run_gps(
         steps = tqdm(steps, desc=s.algorithm, initial=start, total=iterations)
     for i in steps:
         samples, models, reports, seconds = {}, {}, [None] * len(conditions), [{} for _ in conditions]
+        dropped_events = [[] for _ in conditions]
         for j, c in enumerate(conditions):
             # GPS:PI samples the global policy once it exists (GPS's sample_on_policy)
             sampler = learner.policy_ if algo.ON_POLICY and hasattr(learner, "policy_") else states[j].controller
@@ -205,6 +206,14 @@ def run_gps(
             samples[c] = sample_rollouts(env, sampler, [c], int(s.resolved("rollouts_per_condition")),
                                          seed=int(seeds[i, j, 0]))
             seconds[j]["sampling"] = time.perf_counter() - t0
+            n = samples[c].N
+            samples[c], dropped = drop_nonfinite(samples[c])
+            if dropped:  # a simulator overflow: fit and step on the other rollouts, and say so
+                if samples[c].N < 2:
+                    raise FloatingPointError(f"condition {c}: {len(dropped)} of {n} rollouts have non-finite states "
+                                             "or costs; too few are left")
+                dropped_events[j].append(f"rollouts-dropped: {len(dropped)} of {n} rollouts had non-finite states "
+                                         f"or costs (rollouts {dropped}); used the other {samples[c].N}")
             if fitters:
                 t0 = time.perf_counter()
                 fitted = fitters[j].fit(samples[c])
@@ -230,7 +239,7 @@ def run_gps(
                 lin = linearize_policy(lambda x: policy.mean(x, steps), X, policy.cov, s.linearization_ridge)
             states[j], info = algo.c_step(states[j], samples[c], s, model=models.get(c), linearization=lin,
                                           cost=cost, iteration=i)
-            ev = []
+            ev = list(dropped_events[j])
             if info.get("status") not in (None, "converged", "inactive", "pi2"):
                 ev.append(f"kl-lqr: the η search ended with status {info['status']!r}")
             infos.append(info)
