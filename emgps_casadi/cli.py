@@ -349,6 +349,7 @@ def cmd_reproduce(args) -> int:
 
 
 def cmd_study(args) -> int:
+    from .study.reproduce import default_jobs
     from .study.sweep import load_sweep, run_sweep
 
     if args.jobs is not None and args.jobs < 1:
@@ -357,7 +358,7 @@ def cmd_study(args) -> int:
         raise UsageError("--address: only with --executor dask")
     sweep = load_sweep(args.sweep)
     out = Path(args.out) if args.out else Path("results") / Path(args.sweep).stem
-    jobs = args.jobs or max(1, min(4, os.cpu_count() or 1))
+    jobs = args.jobs or default_jobs()
     n = len(sweep.points()) * len(sweep.config.variants) * len(sweep.config.seeds)
     where = args.address or ("a local Dask cluster" if args.executor == "dask" else "a local process pool")
     print(f"sweep {args.sweep}: {len(sweep.points())} grid points, {n} cells on {where} into {out}/", flush=True)

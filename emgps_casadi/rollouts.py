@@ -93,17 +93,26 @@ class Trajectories:
             return cls(**{f.name: data[f.name] for f in fields(cls)})
 
 
-def drop_nonfinite(trajectories: Trajectories) -> tuple[Trajectories, list[int]]:
-    """Return ``(the rollouts whose states, observations, actions and costs are all finite, the dropped indices)``.
+def drop_nonfinite(trajectories: Trajectories, min_left: int = 2) -> tuple[Trajectories, str | None]:
+    """Return ``(the rollouts whose states, observations, actions and costs are all finite, an event or None)``.
 
     A controller that drives the simulator to overflow gives infinite states with finite
-    actions; a loop fits on the other rollouts and records which ones it dropped.
+    actions; a loop fits on the other rollouts and records the event (which rollouts it
+    dropped). Fewer than ``min_left`` left is a ``FloatingPointError`` naming the condition(s).
     """
     t = trajectories
     ok = (np.all(np.isfinite(t.states), axis=(1, 2)) & np.all(np.isfinite(t.observations), axis=(1, 2))
           & np.all(np.isfinite(t.actions), axis=(1, 2)) & np.all(np.isfinite(t.costs), axis=1))
     dropped = [int(i) for i in np.flatnonzero(~ok)]
-    return (t if not dropped else t.select(ok)), dropped
+    if not dropped:
+        return t, None
+    where = "condition" + ("s " if len(set(t.condition.tolist())) > 1 else " ") + \
+        ", ".join(str(c) for c in sorted(set(t.condition.tolist())))
+    if int(ok.sum()) < min_left:
+        raise FloatingPointError(f"{where}: {len(dropped)} of {t.N} rollouts have non-finite states or costs; "
+                                 f"fewer than {min_left} are left")
+    return t.select(ok), (f"rollouts-dropped: {len(dropped)} of {t.N} rollouts had non-finite states or costs "
+                          f"(rollouts {dropped}, {where}); used the other {int(ok.sum())}")
 
 
 def sample_rollouts(

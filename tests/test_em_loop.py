@@ -216,6 +216,6 @@ def test_a_rollout_batch_with_non_finite_states_is_fitted_without_them_and_recor
     ctls, records = opt.run(env, weak_controller(30), iterations=1, conditions=[0])
     first = records[0]
     assert first.events and first.events[0].startswith("rollouts-dropped: 1 of")
-    assert "(rollouts [1])" in first.events[0]
+    assert "(rollouts [1], condition 0)" in first.events[0]
     assert first.fit_report["n_rollouts"] == quick_settings().rollouts_per_condition - 1
     assert np.all(np.isfinite(ctls[0].F)) and records[-1].iteration == 1

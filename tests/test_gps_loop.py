@@ -143,5 +143,5 @@ def test_a_rollout_batch_with_non_finite_states_is_used_without_them_and_recorde
     monkeypatch.setattr(loop_module, "sample_rollouts", overflowing)
     res = run_gps(small_task(), GPSSettings(algorithm="gps-md", **FAST), iterations=1, conditions=[0])
     first = [r for r in res.records if r.iteration == 1][0]
-    assert any(e.startswith("rollouts-dropped: 1 of") and "(rollouts [2])" in e for e in first.events)
+    assert any(e.startswith("rollouts-dropped: 1 of") and "(rollouts [2], condition 0)" in e for e in first.events)
     assert np.all(np.isfinite(res.controllers[0].F))

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import scipy.optimize
 
-from ..controllers import LinearGaussianController
+from ..controllers import LinearGaussianController, theta_step_layout
 from ..dynamics import DynamicsFitter
 from ..dynamics.identification import _solver as identification_solver
 from ..em import EMSettings, mstep_solver
@@ -191,8 +191,7 @@ def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
     prob = em_problem(K, N)
     pm, Y = prob.problem.model, prob.problem.y
     m1, P1 = prob.model.x1_mean, prob.model.x1_cov
-    index = np.setdiff1d(np.arange(prob.controller.to_theta().size),
-                         mstep_solver(K, pm.nx, pm.nu, pm.ny).sigma_index)
+    index = np.setdiff1d(np.arange(prob.controller.to_theta().size), theta_step_layout(pm.nx, pm.nu).sigma_index(K))
     fh = filter_hessian(K, pm.nx, pm.nu, pm.ny)
     t_fh, *_ = measure(lambda: fh(prob.controller, pm, Y, m1, P1, index=index), repeat)
     si = SymbolicInference(K, pm.nx, pm.nu, pm.ny, N=Y.shape[0])

@@ -281,14 +281,9 @@ def run_em_loop(
                 traj = sample_rollouts(env, explorer, [c], s.rollouts_per_condition, seed=int(seeds[i, j, 1]))
                 t_sample = time.perf_counter() - t0
                 traj, dropped = drop_nonfinite(traj)
-                events = []
+                events = [] if dropped is None else [dropped]
                 if dropped:
-                    if traj.N < 2:
-                        raise FloatingPointError(f"condition {c}: {len(dropped)} of {s.rollouts_per_condition} rollouts "
-                                                 "have non-finite states or costs; too few are left to fit on")
-                    events.append(f"rollouts-dropped: {len(dropped)} of {s.rollouts_per_condition} rollouts had "
-                                  f"non-finite states or costs (rollouts {dropped}); fitted on the other {traj.N}")
-                    log.warning("%s", events[-1])
+                    log.warning("%s", dropped)
                 t0 = time.perf_counter()
                 fitted = fitters[j].fit(traj)
                 model = fitted.model_

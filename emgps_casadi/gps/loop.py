@@ -206,14 +206,9 @@ def run_gps(
             samples[c] = sample_rollouts(env, sampler, [c], int(s.resolved("rollouts_per_condition")),
                                          seed=int(seeds[i, j, 0]))
             seconds[j]["sampling"] = time.perf_counter() - t0
-            n = samples[c].N
-            samples[c], dropped = drop_nonfinite(samples[c])
-            if dropped:  # a simulator overflow: fit and step on the other rollouts, and say so
-                if samples[c].N < 2:
-                    raise FloatingPointError(f"condition {c}: {len(dropped)} of {n} rollouts have non-finite states "
-                                             "or costs; too few are left")
-                dropped_events[j].append(f"rollouts-dropped: {len(dropped)} of {n} rollouts had non-finite states "
-                                         f"or costs (rollouts {dropped}); used the other {samples[c].N}")
+            samples[c], dropped = drop_nonfinite(samples[c])  # a simulator overflow: go on without them
+            if dropped:
+                dropped_events[j].append(dropped)
             if fitters:
                 t0 = time.perf_counter()
                 fitted = fitters[j].fit(samples[c])

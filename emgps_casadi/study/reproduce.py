@@ -45,6 +45,11 @@ def git_revision() -> str | None:
     return res.stdout.strip() or None if res.returncode == 0 else None
 
 
+def default_jobs() -> int:
+    """Worker processes when none are asked for: the machine's cores, at most 4."""
+    return max(1, min(4, os.cpu_count() or 1))
+
+
 def _cell_job(args):
     task_dict, name, seed, config_dict, out = args
     from ..config import task_from_dict
@@ -154,7 +159,7 @@ def reproduce(out, config: StudyConfig | None = None, task: Task | None = None, 
     t_start = time.perf_counter()
     test_set = make_test_set(task, config.n_dists, config.test_spread, config.test_seed)
     write_json(out / "test_set.json", test_set.to_dict())
-    jobs = max(1, min(4, os.cpu_count() or 1)) if jobs is None else int(jobs)
+    jobs = default_jobs() if jobs is None else int(jobs)
     results: dict = {}
     failures = []
     finished, refs, ref_seconds = _run_cells(task, config, out, test_set, jobs, progress)

@@ -33,7 +33,7 @@ from ..errors import UsageError
 from ..evaluation import make_test_set
 from ..files import check_same_run, write_json
 from .config import StudyConfig
-from .reproduce import aggregate, cell_jobs, process_pool, study_job
+from .reproduce import aggregate, cell_jobs, default_jobs, process_pool, study_job
 from .schedule import run_jobs
 from .variants import VARIANTS
 
@@ -132,9 +132,12 @@ def _executor(kind: str, jobs: int, address: str | None):
         yield client.get_executor()
 
 
-def run_sweep(sweep: Sweep, out, executor: str = "local", jobs: int = 2, address: str | None = None,
+def run_sweep(sweep: Sweep, out, executor: str = "local", jobs: int | None = None, address: str | None = None,
               progress=None) -> dict:
-    """Run every grid point's cells and references; write and return ``OUT/sweep.json``'s content."""
+    """Run every grid point's cells and references; write and return ``OUT/sweep.json``'s content.
+
+    ``jobs``: local workers, or the LocalCluster's (default: the cores, at most 4).
+    """
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a folder")
@@ -162,7 +165,7 @@ def run_sweep(sweep: Sweep, out, executor: str = "local", jobs: int = 2, address
             retried = " (after a retry)" if o.attempts > 1 else ""
             progress(f"{' '.join(str(k) for k in o.key[1:])}: {state}{retried}")
 
-    with _executor(executor, int(jobs), address) as ex:
+    with _executor(executor, default_jobs() if jobs is None else int(jobs), address) as ex:
         outcomes = run_jobs(ex, study_job, jobs_, depends, retries=1, report=report)
     rows, failures = [], []
     for name, (task, stem) in points.items():
