@@ -153,3 +153,110 @@ def test_per_step_with_loose_bounds_is_the_lqr():
     assert res.status == "converged"
     np.testing.assert_allclose(res.controller.F, lqr.F, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(res.controller.e, lqr.e, rtol=1e-5, atol=1e-5)
+
+
+def concave_step_system(seed=0, K=10, concavity=10.0):
+    """A random system whose cost rewards large actions at one step (step 4): its Quu is PD only for large η_4."""
+    A, B, c, W, cost = random_system(np.random.default_rng(seed), K=K)
+    C, cv = quadratic_cost_terms(cost)
+    C, cv = np.repeat(C[None], K, 0), np.repeat(cv[None], K, 0)
+    C[4, 3:, 3:] -= concavity * np.eye(2)
+    return A, B, c, W, (C, cv), LinearGaussianController.constant(K, 3, 2, variance=1.0)
+
+
+def test_one_concave_step_raises_only_its_own_eta_and_every_step_meets_its_bound():
+    from emgps_casadi.trajopt.kl_lqr import kl_lqr_per_step
+
+    # before: a non-PD step raised η and the lower bracket of every step, and the search ended
+    # at max-iterations with KL/ε = 0.03 at some steps
+    A, B, c, W, cost, prev = concave_step_system()
+    eps = np.full(A.shape[0], 0.1)
+    res = kl_lqr_per_step(A, B, c, W, cost, np.zeros(3), 0.5 * np.eye(3), prev, eps)
+    assert res.status == "converged", (res.status, res.kl / eps)
+    assert np.all(np.abs(res.kl / eps - 1) < 0.1), res.kl / eps
+    # the KL is measured independently by the rewrite of GPS's formulas
+    from gps_reference import _kl
+
+    np.testing.assert_allclose(_kl(A, B, c, W, res.controller.F, res.controller.e, res.controller.cov, prev.F,
+                                   prev.e, prev.cov, np.zeros(3), 0.5 * np.eye(3)), res.kl, rtol=1e-8)
+
+
+def test_over_many_concave_systems_it_converges_where_gps_search_does_not():
+    from gps_reference import gps_per_step_search
+    from emgps_casadi.trajopt.kl_lqr import kl_lqr_per_step
+
+    ours = theirs = 0
+    for seed in range(4):
+        for concavity in (2.0, 10.0):
+            A, B, c, W, cost, prev = concave_step_system(seed, concavity=concavity)
+            eps = np.full(A.shape[0], 0.1)
+            res = kl_lqr_per_step(A, B, c, W, cost, np.zeros(3), 0.5 * np.eye(3), prev, eps)
+            ours += res.status == "converged" and bool(np.all(np.abs(res.kl / eps - 1) < 0.1))
+            theirs += gps_per_step_search(A, B, c, W, *cost, np.zeros(3), 0.5 * np.eye(3), prev, eps)[5]
+    assert ours == 8 and theirs <= 4, (ours, theirs)
+
+
+def test_a_stale_bracket_is_reopened_on_the_point_mass_from_gps_init_pd():
+    from emgps_casadi.trajopt.kl_lqr import kl_lqr_per_step
+
+    # before: step 28's bracket locked at η = 1 while its KL was 83× its bound
+    task, A, B, c, _, cost = point_mass()
+    K = A.shape[0]
+    m1, P1 = task.initial_moments(0)
+    prev = LinearGaussianController.constant(K, 4, 2, variance=5.0)  # GPS's init_pd: zero mean, variance 5
+    eps = np.full(K, 2.0 / K)
+    res = kl_lqr_per_step(A, B, c, 1e-6 * np.eye(4), cost, m1, P1, prev, eps)
+    assert res.status == "converged"
+    assert np.all(np.abs(res.kl / eps - 1) < 0.1), res.kl / eps
+
+
+@pytest.mark.parametrize("seed", [3, 4, 6])
+def test_per_step_search_takes_gps_route_where_no_bracket_goes_stale(seed):
+    """Same η per step as the rewrite of GPS's search (with the same frozen-step rule), to 1e-6."""
+    from gps_reference import gps_per_step_search
+    from emgps_casadi.trajopt.kl_lqr import kl_lqr_per_step
+
+    A, B, c, W, cost = random_system(np.random.default_rng(seed), K=10)
+    K = A.shape[0]
+    C, cv = quadratic_cost_terms(cost)
+    prev = LinearGaussianController.constant(K, 3, 2, variance=1.0)
+    eps = np.linspace(0.05, 0.4, K)
+    res = kl_lqr_per_step(A, B, c, W, cost, np.zeros(3), 0.5 * np.eye(3), prev, eps)
+    F, e, S, eta, kl, converged = gps_per_step_search(A, B, c, W, np.repeat(C[None], K, 0), np.repeat(cv[None], K, 0),
+                                                      np.zeros(3), 0.5 * np.eye(3), prev, eps, freeze_converged=True)
+    assert converged and res.status == "converged"
+    np.testing.assert_allclose(res.eta, eta, rtol=1e-6)
+    np.testing.assert_allclose(res.controller.F, F, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(res.kl, kl, rtol=1e-6)
+
+
+def test_run_to_a_tight_tolerance_each_step_solves_its_own_kl_equation():
+    from emgps_casadi.trajopt.kl_lqr import kl_lqr_per_step
+
+    A, B, c, W, cost = random_system(np.random.default_rng(1), K=10)
+    K = A.shape[0]
+    prev = LinearGaussianController.constant(K, 3, 2, variance=1.0)
+    eps = np.linspace(0.05, 0.4, K)
+    res = kl_lqr_per_step(A, B, c, W, cost, np.zeros(3), 0.5 * np.eye(3), prev, eps, tol=1e-9)
+    assert res.status == "converged"
+    np.testing.assert_allclose(res.kl, eps, rtol=1e-9)
+
+
+def test_the_total_kl_retry_after_a_non_pd_quu_adds_a_doubling_increment_to_the_start(monkeypatch):
+    """GPS's total-KL branch retries at η0 + δ, η0 + 2δ, η0 + 4δ, … (not cumulatively)."""
+    import importlib
+
+    module = importlib.import_module("emgps_casadi.trajopt.kl_lqr")  # the package re-exports a function of that name
+    A, B, c, W, cost = random_system(np.random.default_rng(5))
+    K = A.shape[0]
+    tried = []
+    real = module.backward_pass
+
+    def failing_three_times(*args):
+        tried.append(args[-1])
+        return None if len(tried) <= 3 else real(*args)
+
+    monkeypatch.setattr(module, "backward_pass", failing_three_times)
+    prev = LinearGaussianController.constant(K, 3, 2, variance=1.0)
+    kl_lqr(A, B, c, W, cost, np.zeros(3), np.eye(3), prev=prev, epsilon=1.0, eta0=2.0, max_iterations=1)
+    np.testing.assert_allclose(tried, [2.0, 2.0 + 1e-4, 2.0 + 2e-4, 2.0 + 4e-4])

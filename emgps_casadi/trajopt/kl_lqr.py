@@ -28,6 +28,10 @@ from ..numerics import symmetrise
 from ..errors import UsageError
 
 ETA_MIN, ETA_MAX = 1e-8, 1e16
+DELTA0 = 1e-4
+"""The first increment of ``η`` after a non-PD ``Quu`` (GPS's ``del0``); it doubles on each retry."""
+STALE_BRACKET = 1e-3
+"""A per-step bracket narrower than this (relative) whose step has not converged is reopened."""
 
 
 class KLLQRResult(NamedTuple):
@@ -162,10 +166,10 @@ def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = Non
     best = None
     for it in range(1, max_iterations + 1):
         res = backward_pass(A, B, c, C, cvec, prev, eta)
-        delta = 1e-4
+        start, delta = eta, DELTA0
         while res is None and eta < ETA_MAX:  # Quu indefinite: more weight on p̄ (GPS: η0 + δ, δ doubling)
             lo = max(lo, eta)
-            eta = min(ETA_MAX, eta + delta)
+            eta = min(ETA_MAX, start + delta)
             delta *= 2.0
             res = backward_pass(A, B, c, C, cvec, prev, eta)
         if res is None:
@@ -200,12 +204,13 @@ def step_multiplier(predicted: float, actual: float, multiplier: float, low: flo
     return float(np.clip(np.clip(new, 0.1, 5.0) * multiplier, low, high))
 
 
-def backward_pass_per_step(A, B, c, C, cvec, prev: LinearGaussianController, eta: np.ndarray) -> _Pass | None:
-    """Return the controller of the per-step problem (one ``η_k`` per step, GPS's ``cons_per_step``), or ``None``.
+def backward_pass_per_step(A, B, c, C, cvec, prev: LinearGaussianController, eta: np.ndarray) -> _Pass | int:
+    """Return the controller of the per-step problem (one ``η_k`` per step, GPS's ``cons_per_step``).
 
     The value function stays in cost units: at each step ``p(u|x) ∝ exp(−Q(x, u)/η_k) p̄(u|x)``,
     so ``Σ_k = (Quu/η_k + P̄_k)⁻¹``, ``F_k = −Σ_k (Qux/η_k − P̄_k F̄_k)``, ``e_k = −Σ_k (qu/η_k − P̄_k ē_k)``,
-    and ``V_k`` is the expected cost-to-go of the new controller.
+    and ``V_k`` is the expected cost-to-go of the new controller. If ``Quu/η_k + P̄_k`` is not
+    positive definite at some step, that step's index is returned instead (the pass stops there).
     """
     K, nx, nu = A.shape[0], A.shape[1], B.shape[2]
     V, v = np.zeros((nx, nx)), np.zeros(nx)
@@ -220,7 +225,7 @@ def backward_pass_per_step(A, B, c, C, cvec, prev: LinearGaussianController, eta
         try:
             L = np.linalg.cholesky(M)
         except np.linalg.LinAlgError:
-            return None
+            return k
         solve = lambda X: np.linalg.solve(L.T, np.linalg.solve(L, X))  # noqa: E731
         F[k] = -solve(Qux / eta[k] - P @ prev.F[k])
         e[k] = -solve(qu / eta[k] - P @ prev.e[k])
@@ -231,30 +236,71 @@ def backward_pass_per_step(A, B, c, C, cvec, prev: LinearGaussianController, eta
     return _Pass(F, e, cov)
 
 
-def kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev: LinearGaussianController, epsilon, eta0=1.0,
-                    tol: float = 0.1, max_iterations: int = 50) -> KLLQRResult:
-    """Return the controller with ``KL_k(p ‖ prev) ≤ ε_k`` at every step (PILQR's constraint), each ``η_k`` bracketed.
+def _per_step_pd_pass(A, B, c, C, cvec, prev, eta, floor):
+    """Return ``(pass or None, η, floor)``: the backward pass, raising ``η_k`` only at a step whose ``Quu/η_k + P̄_k`` is not PD.
 
-    ``epsilon`` is a scalar or [K]; the result's ``eta`` and ``kl`` are arrays [K]. The steps'
-    searches run side by side (a step's KL depends on the earlier steps only through its state
-    marginal); ``status`` is ``"converged"`` when every step is within ``tol·ε_k`` or inactive.
+    GPS retries the failing step at ``η_k0 + δ_k`` with ``δ_k`` doubling from ``1e-4`` (its array
+    aliasing makes the increment cumulative; ``η_k0 + δ_k`` is what its total-KL branch does and
+    what the code intends). The failing ``η_k`` also becomes that step's ``floor``, which the
+    dual search never goes back below (GPS does, and cycles).
+    """
+    eta, floor = eta.copy(), floor.copy()
+    start, delta = eta.copy(), np.full(eta.shape, DELTA0)
+    while True:
+        res = backward_pass_per_step(A, B, c, C, cvec, prev, eta)
+        if not isinstance(res, (int, np.integer)):
+            return res, eta, floor
+        k = int(res)
+        floor[k] = max(floor[k], eta[k])
+        if eta[k] >= ETA_MAX:
+            return None, eta, floor
+        eta[k] = min(ETA_MAX, start[k] + delta[k])
+        delta[k] *= 2.0
+
+
+def kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev: LinearGaussianController, epsilon, eta0=1.0,
+                    tol: float = 0.1, bracket_iterations: int = 50, secant_iterations: int = 200) -> KLLQRResult:
+    """Return the controller with ``KL_k(p ‖ prev) ≤ ε_k`` at every step (PILQR's constraint), each ``η_k`` searched.
+
+    ``epsilon`` is a scalar or [K]; the result's ``eta`` and ``kl`` are arrays [K]; ``status`` is
+    ``"converged"`` when every step is within ``tol·ε_k`` or inactive (its bound holds at
+    ``ETA_MIN``). The search follows GPS's ``traj_opt_lqr_python`` (``cons_per_step``) in two phases:
+
+    1. up to ``bracket_iterations`` rounds of GPS's per-step geometric bracketing of ``η_k``, the
+       steps side by side (GPS: 20 rounds);
+    2. then, for the steps still off their bound, up to ``secant_iterations`` secant steps on
+       ``log η_k`` against ``log(KL_k/ε_k)``, each step on its own (GPS: 200 Adam steps on ``η_k``
+       with the gradient ``KL_k − ε_k`` at a fixed rate 0.005, which moves an ``η`` of order
+       10–100 by about 1 in 200 steps).
+
+    Departures from GPS, each measured in ``tests/test_kl_lqr.py`` against a rewrite of GPS's search
+    (``tests/gps_reference.py``), which it agrees with to 1e-6 in ``η`` where both are run to
+    convergence:
+
+    - a non-PD ``Quu/η_k + P̄_k`` raises ``η_k`` at the failing step only (as GPS) and also that
+      step's lower bracket (GPS cycles there), :func:`_per_step_pd_pass`;
+    - a step within its tolerance is left where it is (GPS moves every step each round);
+    - a bracket that has collapsed without converging is reopened: the steps are coupled through
+      the state marginals and the value function, so an end set under earlier marginals can
+      exclude the solution (on the point mass from GPS's ``init_pd`` with per-step bounds summing
+      to 2, one step's bracket locked at ``η = 1`` with its KL 83× its bound);
+    - the secant phase instead of Adam: with one concave step in a random 10-step system (48
+      cases) it converges in 47 where GPS's search converges in 13.
     """
     A, B, c, W, C, cvec = _problem(A, B, c, W, cost)
     K = A.shape[0]
     eps = np.broadcast_to(np.asarray(epsilon, float), (K,)).copy()
     if not np.all(np.isfinite(eps) & (eps > 0)):
         raise UsageError(f"epsilon: per-step KL bounds must be positive, got {epsilon!r}")
+    for name, n in (("bracket_iterations", bracket_iterations), ("secant_iterations", secant_iterations)):
+        if isinstance(n, bool) or int(n) != n or n < 0:
+            raise UsageError(f"{name}: expected a non-negative integer, got {n!r}")
     eta = np.broadcast_to(np.clip(np.asarray(eta0, float), ETA_MIN, ETA_MAX), (K,)).copy()
     lo, hi = np.full(K, ETA_MIN), np.full(K, ETA_MAX)
+    last = None
     result = None
-    for it in range(1, max_iterations + 1):
-        res = backward_pass_per_step(A, B, c, C, cvec, prev, eta)
-        delta = 1e-4
-        while res is None and np.all(eta < ETA_MAX):
-            lo = np.maximum(lo, eta)
-            eta = np.minimum(ETA_MAX, eta + delta)
-            delta *= 2.0
-            res = backward_pass_per_step(A, B, c, C, cvec, prev, eta)
+    for it in range(1, bracket_iterations + secant_iterations + 1):
+        res, eta, lo = _per_step_pd_pass(A, B, c, C, cvec, prev, eta, lo)
         if res is None:
             return KLLQRResult(prev, eta, np.zeros(K), "no-pd-solution", it)
         new = LinearGaussianController.from_covariance(*res)
@@ -264,10 +310,25 @@ def kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev: LinearGaussianController, ep
         done = (np.abs(kl - eps) < tol * eps) | inactive
         if np.all(done):
             return result._replace(status="converged")
-        small = (kl < eps) & ~done
-        big = (kl >= eps) & ~done
-        hi[small] = eta[small]
-        eta[small] = np.maximum(np.sqrt(lo[small] * hi[small]), 0.1 * hi[small])
-        lo[big] = eta[big]
-        eta[big] = np.minimum(np.sqrt(lo[big] * hi[big]), 10.0 * lo[big])
+        if it <= bracket_iterations:
+            small, big = (kl < eps) & ~done, (kl >= eps) & ~done
+            stale = ~done & (hi <= lo * (1.0 + STALE_BRACKET))
+            hi[stale & big], lo[stale & small] = ETA_MAX, ETA_MIN
+            hi[small] = eta[small]
+            eta[small] = np.maximum(np.sqrt(lo[small] * hi[small]), 0.1 * hi[small])
+            lo[big] = eta[big]
+            eta[big] = np.minimum(np.sqrt(lo[big] * hi[big]), 10.0 * lo[big])
+        else:
+            # secant steps on log η_k against log(KL_k/ε_k), each step on its own (the coupling is weak)
+            g = np.log(np.maximum(kl, 1e-300) / eps)
+            log_eta = np.log(eta)
+            slope = np.full(K, -1.0)
+            if last is not None:
+                d = log_eta - last[0]
+                moved = np.abs(d) > 1e-12
+                slope[moved] = (g[moved] - last[1][moved]) / d[moved]
+            slope = np.where(slope < -0.05, slope, -1.0)  # KL falls as η grows; else assume KL ∝ 1/η
+            step = np.clip(-g / slope, -np.log(10.0), np.log(10.0))
+            last = (log_eta, g)
+            eta = np.where(done, eta, np.clip(np.exp(log_eta + step), ETA_MIN, ETA_MAX))
     return result
