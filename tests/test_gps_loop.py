@@ -9,7 +9,9 @@ from emgps_casadi.config import Task
 from emgps_casadi.controllers import LinearGaussianController, load_controllers
 from emgps_casadi.dynamics.exact import exact_model
 from emgps_casadi.gps import ConditionState, GPSSettings, load_states, run_gps, save_states
-from emgps_casadi.gps.step_rules import laplace_step_multiplier, residual_step_multipliers
+from emgps_casadi.em.cost_to_go import predicted_cost_to_go
+from emgps_casadi.gps import mdgps
+from emgps_casadi.gps.step_rules import laplace_improvements, laplace_step_multipliers, residual_step_multipliers
 from emgps_casadi.trajopt import finite_horizon_lqr
 from emgps_casadi.envs import exact_linear_dynamics
 
@@ -37,12 +39,83 @@ def test_laplace_rule_grows_the_step_when_the_policy_delivers_what_was_promised(
     weak = lqr.with_params(e=lqr.e + 1.0)
     previous = {"model": model, "linearization": weak, "controller": lqr}
     # the new policy linearisation is the promised controller: actual = predicted, multiplier x5 (clipped to high)
-    mult, predicted, actual = laplace_step_multiplier(cost, previous, lqr, model, 1.0, 0.01, 3.0)
+    predicted, actual = laplace_improvements(cost, previous, lqr, model)
     assert predicted > 0 and actual == pytest.approx(predicted)
-    assert mult == 3.0
+    assert laplace_step_multipliers([predicted], [actual], [1.0], 0.01, 3.0).multipliers[0] == 3.0
     # the policy did not move at all: no actual gain, the multiplier halves
-    mult, predicted, actual = laplace_step_multiplier(cost, previous, weak, model, 1.0, 0.01, 3.0)
-    assert actual == pytest.approx(0.0, abs=1e-9) and mult == pytest.approx(0.5)
+    predicted, actual = laplace_improvements(cost, previous, weak, model)
+    assert actual == pytest.approx(0.0, abs=1e-9)
+    assert laplace_step_multipliers([predicted], [actual], [1.0], 0.01, 3.0).multipliers[0] == pytest.approx(0.5)
+
+
+def gps_laplace_factor(predicted, actual):
+    """GPS's ``_set_new_mult`` factor from the improvements averaged over the conditions, by hand."""
+    p, a = np.mean(predicted), np.mean(actual)
+    return min(5.0, max(0.1, p / (2.0 * max(1e-4, p - a))))
+
+
+def two_condition_states():
+    """Two conditions of MD-GPS: the policy delivered all it was promised at the first, nothing at the second."""
+    task = small_task(noise=0.0)
+    cost = task.make_cost()
+    A, B, c = exact_linear_dynamics(task)
+    states, models, lins = [], [], []
+    for cond, (shift, delivered) in enumerate(((1.0, True), (2.0, False))):
+        model = exact_model(task, cond)
+        lqr = finite_horizon_lqr(A, B, c, cost, task.horizon, variance=0.1)
+        weak = lqr.with_params(e=lqr.e + shift)
+        previous = {"model": model, "linearization": weak, "controller": lqr}
+        states.append(ConditionState(lqr, np.array(1.0), np.array(1.0), previous))
+        models.append(model)
+        lins.append(lqr if delivered else weak)
+    return task, cost, states, models, lins
+
+
+def test_laplace_rule_gives_every_condition_one_multiplier_from_the_averaged_improvements():
+    task, cost, states, models, lins = two_condition_states()
+    settings = GPSSettings(algorithm="gps-md", min_step_mult=0.01, max_step_mult=10.0)
+    # the improvements, from the Laplace costs written out (the base is the previous linearisation's)
+    predicted, actual = [], []
+    for st, model, lin in zip(states, models, lins):
+        base = predicted_cost_to_go(st.previous["model"], st.previous["linearization"], cost)
+        predicted.append(base - predicted_cost_to_go(st.previous["model"], st.previous["controller"], cost))
+        actual.append(base - predicted_cost_to_go(model, lin, cost))
+    assert actual[0] == pytest.approx(predicted[0]) and actual[1] == pytest.approx(0.0, abs=1e-9)
+    factor = gps_laplace_factor(predicted, actual)
+    # each condition alone would have grown fivefold and halved: the shared factor lies between
+    assert 0.5 < factor < 5.0
+    new, infos = mdgps.adjust_steps(states, models, lins, cost, settings)
+    got = [float(st.step_mult) for st in new]
+    assert got[0] == got[1] == pytest.approx(factor, rel=1e-12)
+    for info, p, a in zip(infos, predicted, actual):
+        assert info["predicted_improvement"] == pytest.approx(p) and info["actual_improvement"] == pytest.approx(a)
+        assert info["step_factor"] == pytest.approx(factor, rel=1e-12)
+    # multipliers that differ (a resumed or hand-made state) keep their ratio: one factor, then the bounds
+    states[1].step_mult = np.array(0.02)
+    new, _ = mdgps.adjust_steps(states, models, lins, cost, settings)
+    np.testing.assert_allclose([float(st.step_mult) for st in new], [factor, max(0.01, 0.02 * factor)], rtol=1e-12)
+    with pytest.raises(ValueError, match="one value per condition"):
+        laplace_step_multipliers([1.0, 2.0], [1.0], [1.0, 1.0], 0.01, 10.0)
+
+
+def test_md_gps_shares_the_multiplier_across_conditions_and_resumes(tmp_path):
+    task = small_task()
+    settings = GPSSettings(algorithm="gps-md", **FAST)
+    whole = run_gps(task, settings, iterations=3, conditions=[0, 1], out_dir=tmp_path / "whole")
+    run_gps(task, settings, iterations=2, conditions=[0, 1], out_dir=tmp_path / "split")
+    split = run_gps(task, settings, iterations=3, conditions=[0, 1], out_dir=tmp_path / "split")
+    for res in (whole, split):
+        by = {(r.iteration, r.condition): r.cstep for r in res.records if r.iteration > 0}
+        for i in (2, 3):  # the rule adjusts from the second C-step on
+            pair = [by[i, c] for c in (0, 1)]
+            factor = gps_laplace_factor([p["predicted_improvement"] for p in pair],
+                                        [p["actual_improvement"] for p in pair])
+            for c in (0, 1):
+                expected = np.clip(factor * by[i - 1, c]["step_mult"], settings.min_step_mult, settings.max_step_mult)
+                assert by[i, c]["step_mult"] == pytest.approx(expected, rel=1e-12)
+            assert pair[0]["step_mult"] == pair[1]["step_mult"]
+    for a, b in zip(split.controllers, whole.controllers):
+        np.testing.assert_allclose(a.e, b.e, rtol=1e-6, atol=1e-8)
 
 
 def test_states_round_trip(tmp_path):

@@ -1,4 +1,5 @@
-"""PILQR (SPEC §8): it keeps an optimal LQR controller, and its residual step corrects a biased model."""
+"""PILQR (SPEC §8): it keeps an optimal LQR controller, its residual step corrects a biased model, and the
+replay behind the residual starts from the model's mean initial state (GPS's ``approximated_cost``)."""
 
 import numpy as np
 import pytest
@@ -35,7 +36,7 @@ def test_pilqr_keeps_an_optimal_lqr_controller():
     lqr = finite_horizon_lqr(A, B, c, COST, K, variance=0.05)
     X, U, Y = simulate(c, lqr, 300, 1)
     # the exact model explains every rollout: no residual
-    np.testing.assert_allclose(replayed_costs(A, B, c, lqr, X, U, COST), Y, atol=1e-10)
+    np.testing.assert_allclose(replayed_costs(A, B, c, lqr, X, U, COST, M1), Y, atol=1e-10)
     res = pilqr_update(A, B, c, np.zeros((K, NX, NX)), COST, lqr, X, U, Y, 0.1, M1, P1)
     np.testing.assert_allclose(res.residual, 0.0, atol=1e-10)
     base = true_cost(c, lqr)
@@ -60,7 +61,7 @@ def test_the_residual_step_corrects_a_biased_model():
     np.testing.assert_array_equal(res.controller.F, plain.F)  # the gains are the LQR step's
     # a residual the caller already computed (GPS:iLQG's step rule needs it first) gives the same step
     given = pilqr_update(A, B, c_model, W, COST, prev, X, U, Y, eps, M1, P1,
-                         residual=Y - replayed_costs(A, B, c_model, prev, X, U, COST))
+                         residual=Y - replayed_costs(A, B, c_model, prev, X, U, COST, M1))
     np.testing.assert_array_equal(given.controller.e, res.controller.e)
     with pytest.raises(ValueError, match="residual: must have shape"):
         pilqr_update(A, B, c_model, W, COST, prev, X, U, Y, eps, M1, P1, residual=Y[:, :-1])
@@ -73,3 +74,68 @@ def test_pilqr_rejects_bad_input():
     U[0, 0, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         pilqr_update(A, B, c, np.zeros((K, NX, NX)), COST, ctl, X, U, Y, 0.1, M1, P1)
+
+
+def replay_by_hand(m1, A_, B_, c_, ctl, noise, cost):
+    """Each rollout's exploration noise pushed through ``ctl`` and the mean dynamics from ``m1``, one rollout at a time."""
+    N, K_ = noise.shape[:2]
+    out = np.empty((N, K_))
+    for i in range(N):
+        x = np.array(m1, float)
+        for k in range(K_):
+            u = ctl.F[k] @ x + ctl.e[k] + ctl.chol[k].T @ noise[i, k]
+            dx, du = x - cost.x_target, u - cost.u_target
+            out[i, k] = dx @ cost.Qx @ dx + du @ cost.Qu @ du
+            x = A_[k] @ x + B_[k] @ u + c_[k]
+    return out
+
+
+def test_the_replay_starts_from_the_models_mean_initial_state():
+    # GPS's approximated_cost starts every replay at x0mu; a rollout's own first state would
+    # hide the initial-state spread from the residual (SPEC §8)
+    rng = np.random.default_rng(5)
+    n = 40
+    ctl = LinearGaussianController(rng.standard_normal((K, NU, NX)) * 0.5, rng.standard_normal((K, NU)),
+                                   np.broadcast_to(0.7 * np.eye(NU), (K, NU, NU)).copy())
+    m1 = np.array([0.2, -0.1])
+    c_true, c_model = np.zeros((K, NX)), np.full((K, NX), 0.05)
+    X = np.empty((n, K + 1, NX))
+    U, noise = np.empty((n, K, NU)), rng.standard_normal((n, K, NU))
+    X[:, 0] = m1 + rng.standard_normal((n, NX)) * 0.3
+    for k in range(K):
+        U[:, k] = X[:, k] @ ctl.F[k].T + ctl.e[k] + noise[:, k] @ ctl.chol[k]
+        X[:, k + 1] = X[:, k] @ A[k].T + U[:, k] @ B[k].T + c_true[k]
+    Y = COST.Y(X[:, :-1], U)
+    expected = replay_by_hand(m1, A, B, c_model, ctl, noise, COST)
+    np.testing.assert_allclose(replayed_costs(A, B, c_model, ctl, X, U, COST, m1), expected, rtol=1e-10, atol=1e-10)
+    res = pilqr_update(A, B, c_model, np.zeros((K, NX, NX)), COST, ctl, X, U, Y, 0.2, m1, 0.09 * np.eye(NX))
+    np.testing.assert_allclose(res.residual, Y - expected, rtol=1e-10, atol=1e-10)
+    # one start per rollout is still possible, and is a different replay
+    own = replayed_costs(A, B, c_model, ctl, X, U, COST, X[:, 0])
+    by_hand = np.concatenate([replay_by_hand(X[i, 0], A, B, c_model, ctl, noise[i:i + 1], COST) for i in range(n)])
+    np.testing.assert_allclose(own, by_hand, rtol=1e-10, atol=1e-10)
+    assert np.abs(own - expected).max() > 1e-3
+    with pytest.raises(ValueError, match="m1: must be"):
+        replayed_costs(A, B, c_model, ctl, X, U, COST, np.zeros(3))
+
+
+def test_gps_ilqg_replays_from_the_fitted_models_mean_initial_state():
+    from emgps_casadi.config import Task
+    from emgps_casadi.dynamics.exact import exact_model
+    from emgps_casadi.envs import PointMass
+    from emgps_casadi.gps import GPSSettings, initial_controller, pilqr_gps
+    from emgps_casadi.rollouts import sample_rollouts
+
+    task = Task(horizon=8).replace(noise__variance=0.3)
+    settings = GPSSettings(algorithm="gps-ilqg")
+    ctl = initial_controller(task, settings)
+    samples = sample_rollouts(PointMass(task), ctl, [0], 6, seed=1)
+    model = exact_model(task, 0)
+    assert np.abs(samples.observations[:, 0] - model.x1_mean).max() > 0.1  # the starts do differ from the mean
+    state = pilqr_gps.initial_state(ctl, task.horizon)
+    _, info = pilqr_gps.c_step(state, samples, settings, model=model, linearization=ctl, cost=task.make_cost(),
+                               iteration=1)
+    noise = np.stack([np.linalg.solve(ctl.chol[k].T, (samples.actions[:, k] - samples.observations[:, k] @ ctl.F[k].T
+                                                       - ctl.e[k]).T).T for k in range(task.horizon)], axis=1)
+    R = samples.costs - replay_by_hand(model.x1_mean, model.Ad, model.Bd, model.cd, ctl, noise, task.make_cost())
+    assert info["residual_share"] == pytest.approx(np.abs(R).sum() / np.abs(samples.costs).sum(), rel=1e-9)

@@ -1,18 +1,25 @@
 """The GPS loop shared by the three baselines: sample → fit dynamics → C-step → S-step (SPEC §8–9).
 
 Each iteration, for every condition: ``S`` rollouts of the local controller (GPS:PI: of the
-global policy from iteration 1 on), a dynamics fit (the model-based two), the policy's
-linearisation on the samples' states (the two that constrain against it), and the algorithm's
-C-step; then one S-step trains the global policy on the new local controllers' actions at all
-the samples (GPS; at iteration 0 the policy first imitates the initial controllers). After
-every iteration the local controllers and the global policy are evaluated on fresh rollouts
-of the true system (SPEC §10): true cost-to-go, the paper's success test, the distance at the
-tested state, beside the exact-model optimum and the noise-blind LQR.
+global policy from iteration 1 on), a dynamics fit (the model-based two) and the policy's
+linearisation on the samples' states (the two that constrain against it); then, for GPS:MD, one
+step multiplier for all conditions from their averaged improvements (GPS's ``_stepadjust``,
+:func:`.mdgps.adjust_steps`); then each condition's C-step; then one S-step trains the global
+policy on the new local controllers' actions at all the samples (GPS; at iteration 0 the policy
+first imitates the initial controllers). After every iteration the local controllers and the
+global policy are evaluated on fresh rollouts of the true system (SPEC §10): true cost-to-go,
+the paper's success test, the distance at the tested state, beside the exact-model optimum and
+the noise-blind LQR.
 
-Every agent here acts on the measured states (SPEC §1). With ``out_dir`` each iteration is
-checkpointed atomically (``history.json``, ``controllers.npz``, ``policy.pt``, ``state.npz``, the
-rollouts), and an interrupted run resumes after its last completed iteration; a folder that
-holds a run with other settings is refused, naming the first setting that differs.
+Every agent here acts on the measured states (SPEC §1), and so does the policy linearisation
+(GPS fits it on the samples' states, the true ones in its simulators). Departure from GPS: a
+rollout with non-finite states or costs (a simulator overflow) is dropped from the iteration and
+recorded in its events, where GPS would pass the NaN on to every fit.
+
+With ``out_dir`` each iteration is checkpointed atomically (``history.json``,
+``controllers.npz``, ``policy.pt``, ``state.npz``, the rollouts), and an interrupted run resumes
+after its last completed iteration; a folder that holds a run with other settings is refused,
+naming the first setting that differs.
 """
 
 from __future__ import annotations
@@ -224,16 +231,26 @@ def run_gps(
             policy_fits.append({"iteration": i, "stage": "imitation", **learner.history_[-1]._asdict()})
             for sec in seconds:
                 sec["imitation"] = (time.perf_counter() - t0) / len(conditions)
+        lins = [None] * len(conditions)
+        if algo.NEEDS_LINEARIZATION:
+            policy = learner.policy_
+            for j, c in enumerate(conditions):
+                t0 = time.perf_counter()
+                X = samples[c].observations[:, :K]
+                rows = np.tile(np.arange(K), X.shape[0])  # linearize_policy's rows are (n, k), k fastest
+                lins[j] = linearize_policy(lambda x: policy.mean(x, rows), X, policy.cov,
+                                           s.linearization_prior_strength)
+                seconds[j]["linearization"] = time.perf_counter() - t0
+        step_infos = [{} for _ in conditions]
+        if algo.SHARED_STEP_RULE:
+            # one multiplier for all conditions, from their averaged improvements (GPS, SPEC §8)
+            states, step_infos = algo.adjust_steps(states, [models.get(c) for c in conditions], lins, cost, s)
         infos, events = [], []
         for j, c in enumerate(conditions):
             t0 = time.perf_counter()
-            lin = None
-            if algo.NEEDS_LINEARIZATION:
-                policy, X = learner.policy_, samples[c].observations[:, :K]
-                steps = np.tile(np.arange(K), X.shape[0])  # linearize_policy's rows are (n, k), k fastest
-                lin = linearize_policy(lambda x: policy.mean(x, steps), X, policy.cov, s.linearization_ridge)
-            states[j], info = algo.c_step(states[j], samples[c], s, model=models.get(c), linearization=lin,
+            states[j], info = algo.c_step(states[j], samples[c], s, model=models.get(c), linearization=lins[j],
                                           cost=cost, iteration=i)
+            info = {**step_infos[j], **info}
             ev = list(dropped_events[j])
             if info.get("status") not in (None, "converged", "inactive", "pi2"):
                 ev.append(f"kl-lqr: the η search ended with status {info['status']!r}")

@@ -18,6 +18,7 @@ from .state import ConditionState
 MODEL_BASED = False
 ON_POLICY = True
 NEEDS_LINEARIZATION = False
+SHARED_STEP_RULE = False  # PI² has no step multiplier
 
 
 def initial_state(controller, K: int) -> ConditionState:

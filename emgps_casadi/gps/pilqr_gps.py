@@ -5,7 +5,8 @@ then PI² on the residual cost of the local controller's samples
 (:func:`~emgps_casadi.trajopt.pilqr.pilqr_update`). The per-step bounds
 ``ε_k = kl_step_k · step_mult_k`` follow the ``res_percent`` rule
 (:func:`~.step_rules.residual_step_multipliers`), measured on this iteration's samples replayed
-through this iteration's model.
+through this iteration's model from its mean initial state ``x1_mean`` (GPS's
+``approximated_cost`` starts from ``x0mu``, SPEC §8).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from .step_rules import linear_schedule, residual_step_multipliers
 MODEL_BASED = True
 ON_POLICY = False
 NEEDS_LINEARIZATION = True
+SHARED_STEP_RULE = False  # res_percent adapts per condition, in c_step, as GPS's PILQR
 
 
 def initial_state(controller, K: int) -> ConditionState:
@@ -34,7 +36,7 @@ def c_step(state: ConditionState, samples: Trajectories, settings: GPSSettings, 
     A, B, c, W, m1, P1 = model_dynamics(model)
     X, U, Y = samples.observations, samples.actions, samples.costs
     mult = np.asarray(state.step_mult, float)
-    residual = Y - replayed_costs(A, B, c, state.controller, X, U, cost)
+    residual = Y - replayed_costs(A, B, c, state.controller, X, U, cost, m1)  # from the mean x₀, as GPS
     if iteration > 0:  # GPS adjusts from the second iteration on
         mult = residual_step_multipliers(residual, Y, mult, linear_schedule(settings.pilqr_min_step_mult, K),
                                          linear_schedule(settings.pilqr_max_step_mult, K),

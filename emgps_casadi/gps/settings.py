@@ -75,8 +75,12 @@ class GPSSettings:
     variance 1, against 275 / 240 with 1.0 at variance 5)."""
     min_step_mult: float = 0.01
     max_step_mult: float = 10.0
-    linearization_ridge: float = 1e-6
-    """Prior precision of the policy linearisation's regression (GPS's constant policy prior)."""
+    linearization_prior_strength: float = 1e-4
+    """Strength ``s`` of the normal-inverse-Wishart prior of the policy linearisation
+    (:func:`~emgps_casadi.gps.linearize.linearize_policy`; GPS's constant policy prior
+    ``strength``, default 1e-4): the prior adds ``s·I`` to the states' scatter and ``s`` to the
+    sample count, so it only matters along directions in which the states barely vary (a
+    deterministic ``x₀`` gets no gains); 0 fits the samples alone."""
 
     # GPS:iLQG (PILQR: per-step KL-LQR, PI² on the residual; 'res_percent' step rule)
     pilqr_kl_step: tuple[float, float] = (0.4, 0.2)
@@ -119,8 +123,9 @@ class GPSSettings:
                 raise UsageError(f"{name}: must be positive, got {getattr(self, name)!r}")
         if self.min_step_mult > self.max_step_mult:
             raise UsageError(f"min_step_mult {self.min_step_mult} exceeds max_step_mult {self.max_step_mult}")
-        if self.linearization_ridge < 0 or self.covariance_damping < 0:
-            raise UsageError("linearization_ridge and covariance_damping must be non-negative")
+        for name in ("linearization_prior_strength", "covariance_damping"):
+            if not getattr(self, name) >= 0:
+                raise UsageError(f"{name}: must be non-negative, got {getattr(self, name)!r}")
         for name in ("pilqr_kl_step", "pilqr_min_step_mult", "pilqr_max_step_mult"):
             pair = tuple(float(v) for v in getattr(self, name))
             if len(pair) != 2 or not all(v > 0 for v in pair):

@@ -11,6 +11,16 @@ so the weights' KL from uniform stays about ``ε`` (Chebotar et al. 2017). Then 
 and ``Σ_k = Σ p_i (f_{i,k} − e_k)(·)ᵀ``; with covariance damping ``c > 0`` the new covariance is a
 scaled copy of the old, ``(tr(Σ_old⁻¹ Σ_k)/nu)^{1/c} Σ_old``, which keeps it from collapsing
 onto a few samples (GPS's known NaN when it does).
+
+Departures from GPS (SPEC §8): the dual is minimised by a bounded search over ``log η``
+(:func:`temperature`) rather than L-BFGS-B from ``η = 10``: the dual depends on ``S/η`` only,
+so a range set by the spread of ``S`` is scale-free where a fixed start is not; both find the
+same ``η`` to their tolerances (SPEC §8's side-by-side check). When a step's new covariance is
+not positive definite, GPS adds ``del0`` to that step's ``η`` and repeats the pass (which holds
+only with a fixed ``η``: with the dual it re-optimises ``η`` and undoes the increase); here the
+damped covariance (``c > 0``, the baselines' setting) is a positive multiple of the old one and
+cannot fail, and with ``c = 0`` a weighted covariance that is not positive definite (weights on
+fewer rollouts than actions) is an error.
 """
 
 from __future__ import annotations
@@ -36,7 +46,11 @@ class PI2Result(NamedTuple):
 
 
 def temperature(S: np.ndarray, epsilon: float, eta_min: float = 1e-3) -> float:
-    """Return the ``η ≥ eta_min`` minimising ``ηε + η log mean exp(−S/η)`` for costs-to-go ``S`` [N]."""
+    """Return the ``η ≥ eta_min`` minimising ``ηε + η log mean exp(−S/η)`` for costs-to-go ``S`` [N].
+
+    A bounded search over ``log η`` in ``[max(eta_min, 1e-6 σ), 1e6 σ]``, ``σ`` the spread of ``S``
+    (GPS: L-BFGS-B from ``η = 10``; see the module docstring).
+    """
     s = np.asarray(S, float) - np.min(S)  # shifted: the dual changes by a constant, the minimiser not
     scale = max(float(np.std(s)), 1e-12)
 

@@ -6,16 +6,20 @@ linear-Gaussian model and the quadratic cost model predict; PI² corrects for wh
 1. per-step KL-LQR (:func:`~.kl_lqr.kl_lqr_per_step`) against the controller ``p̄`` that sampled
    gives ``F_k``, ``e_k^LQR``, ``Σ_k^LQR``;
 2. each rollout's action noise ``η_{i,k} = U_kᵀ⁻¹(u_{i,k} − F̄_k x_{i,k} − ē_k)`` is replayed through
-   ``p̄`` and the model's mean dynamics; the residual cost is the rollout's true cost minus that
-   replay's cost model, ``R_{i,k} = Y_{i,k} − Ŷ_{i,k}``;
+   ``p̄`` and the model's mean dynamics from the model's mean initial state ``m1``, as GPS's
+   ``approximated_cost`` (from ``x0mu``, SPEC §8); the residual cost is the rollout's true cost
+   minus that replay's cost model, ``R_{i,k} = Y_{i,k} − Ŷ_{i,k}``, so it holds what the model
+   leaves out: the bias of its dynamics, the process noise and the spread of the initial state;
 3. the PI² temperature of each step comes from the dual on the *total* costs-to-go (with PI²'s
    own KL bound), and PI²
    weights the re-synthesised feed-forward actions ``e_k^LQR + (Σ_k^LQR)^{½ᵀ} η_{i,k}`` by the
    *residual* costs-to-go at that temperature;
-4. the result keeps the LQR's gains and takes the feed-forward and covariance from PI².
+4. the result keeps the LQR's gains and takes the feed-forward and covariance from PI² (whose
+   departures from GPS :mod:`.pi2` states).
 
-If the model and the cost model are exact, the residual is the same for every rollout, the
-weights are uniform and PILQR returns the KL-LQR step (up to the sample mean of the noise).
+If the model and the cost model are exact and the initial state is deterministic, the residual
+is the same for every rollout, the weights are uniform and PILQR returns the KL-LQR step (up to
+the sample mean of the noise).
 """
 
 from __future__ import annotations
@@ -51,16 +55,21 @@ def action_noise(prev: LinearGaussianController, states: np.ndarray, actions: np
     return noise
 
 
-def replayed_costs(A, B, c, prev: LinearGaussianController, states, actions, cost: QuadraticCost, m1=None) -> np.ndarray:
+def replayed_costs(A, B, c, prev: LinearGaussianController, states, actions, cost: QuadraticCost, m1) -> np.ndarray:
     """Return ``Ŷ`` [N, K]: each rollout's action noise replayed through ``prev`` and the model's mean dynamics.
 
-    The replay starts from the rollout's own first state (or ``m1``); the process noise is not
-    replayed, so ``Y − Ŷ`` measures what the model does not explain.
+    Every replay starts from ``m1``, the model's mean initial state (GPS's ``x0mu``, SPEC §8);
+    an [N, nx] ``m1`` gives each rollout its own start. Neither the process noise nor the
+    initial state's spread is replayed, so ``Y − Ŷ`` measures what the model does not explain.
     """
     X = np.asarray(states, float)
     noise = action_noise(prev, X, actions)
     N, K = noise.shape[:2]
-    x = X[:, 0].copy() if m1 is None else np.broadcast_to(np.asarray(m1, float), X[:, 0].shape).copy()
+    start = np.asarray(m1, float)
+    if start.shape not in ((X.shape[2],), X[:, 0].shape):
+        raise UsageError(f"m1: must be the mean initial state [{X.shape[2]}] (or one start per rollout "
+                         f"[{N}, {X.shape[2]}]), got shape {start.shape}")
+    x = np.broadcast_to(start, X[:, 0].shape).copy()
     out = np.empty((N, K))
     for k in range(K):
         u = x @ prev.F[k].T + prev.e[k] + noise[:, k] @ prev.chol[k]
@@ -82,7 +91,8 @@ def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController
     prev : the controller that produced the rollouts
     states, actions, costs : [N, K+1, nx], [N, K, nu], [N, K] (the states the controller acted on)
     epsilon : per-step KL bound(s) of the LQR step
-    m1, P1 : initial-state moments for the LQR step's marginals
+    m1, P1 : initial-state moments for the LQR step's marginals; ``m1`` is also where the
+        residual's replay starts (:func:`replayed_costs`)
     kl_reference : the controller the LQR step's KL is measured against (default ``prev``; the
         global policy's linearisation in PILQR-GPS, GPS's ``algorithm_mdgps_pilqr``)
     eta0 : the per-step dual variables to start the LQR step's search from (the previous ones)
@@ -102,7 +112,7 @@ def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController
     eps = np.broadcast_to(np.asarray(epsilon, float), (K,))
     lqr = kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev if kl_reference is None else kl_reference, eps, eta0=eta0)
     q = lqr.controller
-    R = Y - replayed_costs(A, B, c, prev, X, U, cost) if residual is None else np.asarray(residual, float)
+    R = Y - replayed_costs(A, B, c, prev, X, U, cost, m1) if residual is None else np.asarray(residual, float)
     if R.shape != Y.shape:
         raise UsageError(f"residual: must have shape {Y.shape} like costs, got {R.shape}")
     S_total = np.cumsum(Y[:, ::-1], axis=1)[:, ::-1]
