@@ -548,23 +548,59 @@ def test_failed_ipopt_keeps_the_start_under_its_own_name(monkeypatch):
     np.testing.assert_allclose(ident.loglik, start.loglik, rtol=1e-12)
 
 
+def naive_regression(tr):
+    """Return the regressors ``[x̃_k, u_k, 1]`` and targets ``x̃_{k+1}`` of the naive fit."""
+    N, K, nu = tr.actions.shape
+    Z = np.concatenate([tr.observations[:, :-1].reshape(N * K, -1), tr.actions.reshape(N * K, -1),
+                        np.ones((N * K, 1))], axis=1)
+    return Z, tr.observations[:, 1:].reshape(N * K, -1)
+
+
 def test_singular_normal_equations_fall_back_to_minimum_norm_and_say_so():
     tr = duplicated_action_data()
     model, report = fit_dynamics(tr, None, DynamicsSettings(0.05, method="naive", regularization=0.0),
                                  return_report=True)
     assert_valid_model(model)
+    # Exactly duplicated columns are rank-deficient on any BLAS kernel, at every time step.
     assert any(e.startswith("naive: the normal equations are singular") for e in report.events), report.events
-    assert any(e.startswith("per-step posterior conditioning") and "singular" in e for e in report.events)
+    assert not any("ill-conditioned" in e for e in report.events), report.events
+    K = tr.actions.shape[1]
+    assert any(e.startswith("per-step posterior conditioning") and f"singular at entries {list(range(K))} of {K}" in e
+               for e in report.events), report.events
     # Independent reference: the minimum-norm least-squares solution on the same regressors.
-    N, K, nu = tr.actions.shape
-    Z = np.concatenate([tr.observations[:, :-1].reshape(N * K, -1), tr.actions.reshape(N * K, -1),
-                        np.ones((N * K, 1))], axis=1)
-    coef, *_ = np.linalg.lstsq(Z, tr.observations[:, 1:].reshape(N * K, -1), rcond=None)
+    Z, X1 = naive_regression(tr)
+    coef, *_ = np.linalg.lstsq(Z, X1, rcond=None)
     ident = report.identified
     np.testing.assert_allclose(np.c_[ident.A, ident.B, ident.c], coef.T, atol=1e-8)
+    np.testing.assert_allclose(ident.B[:, 0], ident.B[:, 1], atol=1e-10)  # minimum norm splits B evenly
     clean = fit_dynamics(simulate_ltv(6, 0.05, seed=6), None, DynamicsSettings(0.05, method="naive"),
                          return_report=True)[1]
     assert clean.events == ()  # negative control: well-posed data records nothing
+
+
+def test_nearly_collinear_regressors_are_ill_conditioned_not_singular():
+    """Negative control of the singular case: a full-rank but ill-conditioned regression."""
+    tr = simulate_ltv(6, 0.05, seed=6)
+    # σ_max/σ_min of the normal equations ≈ 2e12: two decades above the ill-conditioned
+    # threshold (1e10) and below the rank tolerance 1/(48·eps) ≈ 9e13.
+    jitter = 3e-6 * np.random.default_rng(0).standard_normal(tr.actions.shape)
+    tr = Trajectories(tr.states, tr.observations, np.concatenate([tr.actions, tr.actions + jitter], axis=2),
+                      tr.costs, tr.observed_costs, tr.condition)
+    Z, X1 = naive_regression(tr)
+    s = np.linalg.svd(Z.T @ Z / len(Z), compute_uv=False)
+    assert 1e11 < s[0] / s[-1] < 1e13, s
+    model, report = fit_dynamics(tr, None, DynamicsSettings(0.05, method="naive", regularization=0.0),
+                                 return_report=True)
+    assert_valid_model(model)
+    assert report.events == ("naive: the normal equations are ill-conditioned; the solve may be inaccurate",)
+    # The unique least-squares solution, not the minimum-norm one (which would differ by O(1)):
+    # the normal equations lose about cond·eps ≈ 4e-4 of it.
+    coef, *_ = np.linalg.lstsq(Z, X1, rcond=None)
+    ident = report.identified
+    err = np.abs(np.c_[ident.A, ident.B, ident.c] - coef.T).max() / np.abs(coef).max()
+    assert err < 1e-2, err
+    truncated = coef.T @ np.linalg.pinv(Z.T @ Z, rcond=1e-10) @ (Z.T @ Z)  # coef without its weak direction
+    assert np.abs(truncated - coef.T).max() / np.abs(coef).max() > 0.1  # the check can tell them apart
 
 
 def test_em_converged_means_its_own_criterion(monkeypatch):

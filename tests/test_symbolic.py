@@ -296,8 +296,10 @@ def _exact_posterior_cov(P, C, R):
 def test_measurement_update_is_accurate_when_the_measurement_is_precise():
     """P_{k|k} of the SX kernel against exact arithmetic, prior variances 1e4..1e8, R 1e-8..1e-6 (SPEC §4).
 
-    The Joseph form ``(I - GC) P (I - GC)ᵀ + G R Gᵀ`` (as the NumPy twin) stays within 3e-13 of
-    the exact value here; the plain ``P - G C P`` (the negative control) loses 10 times that.
+    Two nearly redundant sensors (rows of ``C`` 1e-2 apart) leave a rounding error in the gain.
+    The Joseph form ``(I - GC) P (I - GC)ᵀ + G R Gᵀ`` (as the NumPy twin) is insensitive to it to
+    first order: within 3e-12 of the exact value (3e-13 seen). The plain ``P - G C P`` (the
+    negative control) is not: over 1e5 times worse on every BLAS kernel tried, 1e3 asserted.
     """
     import casadi as ca
 
@@ -312,12 +314,13 @@ def test_measurement_update_is_accurate_when_the_measurement_is_precise():
         V = np.linalg.qr(rng.standard_normal((nx, nx)))[0]
         Pn = V @ np.diag(10.0 ** rng.uniform(4, 8, nx)) @ V.T
         Pn = 0.5 * (Pn + Pn.T)
-        Cn, Rn = rng.standard_normal((ny, nx)), np.diag(10.0 ** rng.uniform(-8, -6, ny))
+        c = rng.standard_normal((ny, nx))
+        Cn, Rn = np.stack([c[0], c[0] + 1e-2 * c[1]]), np.diag(10.0 ** rng.uniform(-8, -6, ny))
         exact = _exact_posterior_cov(Pn, Cn, Rn)
         G = np.linalg.solve(Cn @ Pn @ Cn.T + Rn, Cn @ Pn).T
         plain = Pn - G @ Cn @ Pn
         scale = np.abs(exact).max()
         err.append(np.abs(np.array(update(Pn, Cn, Rn)) - exact).max() / scale)
         err_plain.append(np.abs(0.5 * (plain + plain.T) - exact).max() / scale)
-    assert max(err) < 3e-13
-    assert max(err_plain) > 3e-12
+    assert max(err) < 3e-12
+    assert max(err_plain) > 1e3 * max(err), (max(err_plain), max(err))

@@ -59,25 +59,39 @@ def _regressors(x, u):
     return np.concatenate([x.reshape(N * K, -1), u.reshape(N * K, -1), np.ones((N * K, 1))], axis=1)
 
 
-def _solve_right(M, Sxz, events: list | None, what: str):
-    """Return ``Θ = Sxz M⁻¹``; a singular ``M`` falls back to the pseudo-inverse, recorded in ``events``."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", sla.LinAlgWarning)
-        try:
-            Theta = sla.solve(M.T, Sxz.T, check_finite=False).T
-        except np.linalg.LinAlgError:
-            _event(events, f"{what}: the normal equations are singular; used the pseudo-inverse (minimum-norm fit)")
-            return Sxz @ np.linalg.pinv(M)
-    if any(issubclass(w.category, sla.LinAlgWarning) for w in caught):
+ILL_CONDITIONED = 1e10
+"""Condition number of the normal equations above which a fit records that the solve may be
+inaccurate (its error bound ``cond·eps`` exceeds about ``2e-6``)."""
+
+
+def _solve_right(M, Sxz, n_terms: int, events: list | None, what: str):
+    """Return ``Θ = Sxz M⁻¹``; a singular ``M`` falls back to the pseudo-inverse, recorded in ``events``.
+
+    Singular means numerical rank below ``n``: a singular value at most ``max(n, n_terms)·eps·σ_max``
+    (``numpy.linalg.matrix_rank``'s tolerance for the ``[n_terms, n]`` regressors whose products
+    ``M`` averages). The rounding of such a sum grows with ``n_terms`` in any summation order, so
+    exactly dependent regressors are singular on every BLAS kernel. A full-rank ``M`` with
+    ``σ_max/σ_min > ILL_CONDITIONED`` is solved as it is and recorded as ill-conditioned.
+    """
+    U, s, Vt = np.linalg.svd(M)
+    tol = max(M.shape[0], n_terms) * np.finfo(float).eps * s[0]
+    if not s[-1] > tol:
+        _event(events, f"{what}: the normal equations are singular; used the pseudo-inverse (minimum-norm fit)")
+        keep = s > tol
+        return (Sxz @ Vt[keep].T / s[keep]) @ U[:, keep].T
+    if s[0] > ILL_CONDITIONED * s[-1]:
         _event(events, f"{what}: the normal equations are ill-conditioned; the solve may be inaccurate")
-    return Theta
+    with warnings.catch_warnings():
+        # The rank decision above replaces LAPACK's condition estimate.
+        warnings.simplefilter("ignore", sla.LinAlgWarning)
+        return sla.solve(M.T, Sxz.T, check_finite=False).T
 
 
-def _solve_normal(Szz, Sxz, nxu: int, regularization: float, events: list | None, what: str):
+def _solve_normal(Szz, Sxz, nxu: int, regularization: float, n_terms: int, events: list | None, what: str):
     """Return ``Θ = Sxz Szz⁻¹`` with ``regularization`` on the ``[x, u]`` block (constant inputs)."""
     M = Szz.copy()
     M[:nxu, :nxu] += regularization * np.eye(nxu)
-    return _solve_right(M, Sxz, events, what)
+    return _solve_right(M, Sxz, n_terms, events, what)
 
 
 def _closed_form_result(A, B, c, Q, m1, P1, method, R, observations, actions, t0, with_loglik, events):
@@ -116,7 +130,7 @@ def naive_fit(observations, actions, R, min_variance=1e-6, regularization=1e-6, 
     X1 = observations[:, 1:].reshape(N * K, nx)
     T = N * K
     events: list[str] = []
-    Theta = _solve_normal(Z.T @ Z / T, X1.T @ Z / T, nx + nu, regularization, events, "naive")
+    Theta = _solve_normal(Z.T @ Z / T, X1.T @ Z / T, nx + nu, regularization, T, events, "naive")
     res = X1 - Z @ Theta.T
     Q = floor_eigenvalues(res.T @ res / T, min_variance)
     m1, P1 = initial_sample_moments(observations[:, 0], 0.0, min_variance)
@@ -175,7 +189,7 @@ def bcls_fit(observations, actions, R, min_variance=1e-6, regularization=1e-6, w
     M[:nx, nx : nx + nu] -= R @ F.mean(axis=0).T
     M[:nx, :nx] += regularization * np.eye(nx)
     events: list[str] = []
-    Theta = _solve_right(M, X1.T @ Z / T, events, "bcls")
+    Theta = _solve_right(M, X1.T @ Z / T, T, events, "bcls")
     A, B, c = Theta[:, :nx], Theta[:, nx : nx + nu], Theta[:, -1]
     res = X1 - Z @ Theta.T
     Q = floor_eigenvalues(res.T @ res / T - R - A @ R @ A.T, min_variance)
@@ -211,7 +225,7 @@ def em_mstep(states: LatentStates, actions, min_variance=1e-6, regularization=1e
     Sxz = X1.T @ Z / T
     Sxz[:, :nx] += states.cross_covs.sum(axis=0) * (N / T)
     Sxx = X1.T @ X1 / T + states.covs[1:].sum(axis=0) * (N / T)
-    Theta = _solve_normal(Szz, Sxz, nx + nu, regularization, events, "latent-em M-step")
+    Theta = _solve_normal(Szz, Sxz, nx + nu, regularization, T, events, "latent-em M-step")
     # Q = E[(x' - Θz)(x' - Θz)ᵀ] at the maximiser Θ = Sxz Szz⁻¹.
     Q = floor_eigenvalues(Sxx - Theta @ Sxz.T - Sxz @ Theta.T + Theta @ Szz @ Theta.T, min_variance)
     m1, P1 = initial_sample_moments(m[:, 0], states.covs[0], min_variance)

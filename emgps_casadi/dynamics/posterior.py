@@ -90,7 +90,8 @@ def condition_gaussian(mean, cov, nz: int, regularization: float = 0.0, events: 
     regularization : float
     events : list, optional
         Receives one sentence naming the batch entries (time steps) whose ``Λ_zz`` was
-        singular and fell back to the pseudo-inverse, so a fit report can show it.
+        singular (numerical rank below ``nz``) and fell back to the pseudo-inverse, so a fit
+        report can show it.
 
     Returns
     -------
@@ -108,11 +109,16 @@ def condition_gaussian(mean, cov, nz: int, regularization: float = 0.0, events: 
     singular = []
     for i, L in enumerate(covs):
         Lzz = L[:nz, :nz] + regularization * np.eye(nz)
-        try:
+        # Singular means numerical rank below nz (numpy.linalg.matrix_rank's tolerance), not
+        # a Cholesky failure: whether a zero pivot rounds to ±tiny depends on the BLAS kernel.
+        w, V = np.linalg.eigh(Lzz)
+        tol = nz * np.finfo(float).eps * np.abs(w).max()
+        if w[0] > tol:
             A[i] = sla.cho_solve(sla.cho_factor(Lzz, lower=True, check_finite=False), L[:nz, nz:], check_finite=False).T
-        except np.linalg.LinAlgError:
+        else:
             # A singular [x, u] block without regularisation: the minimum-norm regression.
-            A[i] = (sla.pinvh(Lzz) @ L[:nz, nz:]).T
+            keep = np.abs(w) > tol  # as scipy's pinvh
+            A[i] = ((V[:, keep] / w[keep]) @ (V[:, keep].T @ L[:nz, nz:])).T
             singular.append(i)
     if singular and events is not None:
         where = "" if batch == () else f" at entries {singular} of {covs.shape[0]}"
