@@ -1,0 +1,167 @@
+"""The Reacher's cost as CasADi functions and its local quadratic expansion (SPEC §12).
+
+Per step ``ℓ(x, u; t) = ‖p(q) − t‖² + ρ‖u‖²``, at the end ``ℓ_K(x; t) = w_K‖p(q) − t‖² +
+v_K‖q̇‖²``, with ``p`` the fingertip. Both are sums of squares ``‖r(y)‖²``, so the
+Gauss–Newton Hessian ``2 JᵀJ`` (``J = ∂r/∂y``) is PSD; the exact Hessian adds
+``2 Σ r_i ∇²r_i`` and may be indefinite far from the target. Expansions are returned in
+absolute coordinates, ``ℓ(y) ≈ ½ yᵀ C y + cᵀ y + const`` with ``y = [x; u]`` (``y = x`` at the
+end), the form of ``trajopt.kl_lqr.quadratic_cost_terms``.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import casadi as ca
+import numpy as np
+
+from ...errors import UsageError
+from .model import ReacherGeometry, fingertip_expr, reacher_geometry
+
+NX, NU = 4, 2
+HESSIANS = ("gauss-newton", "exact")
+
+
+class CostFunctions(NamedTuple):
+    """The CasADi Functions of one set of cost constants.
+
+    ``running(x, u, t) -> l``, ``final(x, t) -> l``; each ``*_expansion[hessian]`` maps
+    ``(x̄, ū, t)`` (``(x̄, t)`` at the end) to ``(C, c, const)``.
+    """
+
+    running: ca.Function
+    final: ca.Function
+    running_expansion: dict
+    final_expansion: dict
+
+
+def _expansion(name: str, y, r, args, arg_names) -> dict:
+    """Expansions of ``‖r(y)‖²`` around the point ``y`` (a symbol), for both Hessians."""
+    l = ca.sumsqr(r)
+    J = ca.jacobian(r, y)
+    grad = 2.0 * ca.mtimes(J.T, r)
+    hess = {"gauss-newton": 2.0 * ca.mtimes(J.T, J), "exact": ca.hessian(l, y)[0]}
+    out = {}
+    for key, H in hess.items():
+        H = 0.5 * (H + H.T)
+        c = grad - ca.mtimes(H, y)
+        const = l - ca.dot(grad, y) + 0.5 * ca.dot(y, ca.mtimes(H, y))
+        out[key] = ca.Function(f"{name}_{key.replace('-', '_')}", args, [H, c, const],
+                               arg_names, ["C", "c", "const"])
+    return out
+
+
+@functools.lru_cache(maxsize=32)
+def cost_functions(rho: float, w_K: float, v_K: float, geometry: ReacherGeometry) -> CostFunctions:
+    """Build the cost's CasADi Functions once per set of constants (cached)."""
+    x, u, t = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("target", 2)
+    e = fingertip_expr(x, geometry) - t
+    r_run = ca.vertcat(e, np.sqrt(rho) * u)
+    r_fin = ca.vertcat(np.sqrt(w_K) * e, np.sqrt(v_K) * x[2:4])
+    running = ca.Function("reacher_running_cost", [x, u, t], [ca.sumsqr(r_run)], ["x", "u", "target"], ["l"])
+    final = ca.Function("reacher_final_cost", [x, t], [ca.sumsqr(r_fin)], ["x", "target"], ["l"])
+    # the running expansion is taken in y = [x; u]: rebuild the residual on one symbol
+    y = ca.SX.sym("y", NX + NU)
+    r_run_y = ca.substitute(r_run, ca.vertcat(x, u), y)
+    run_exp = _expansion("reacher_running_expansion", y, r_run_y, [y, t], ["y", "target"])
+    fin_exp = _expansion("reacher_final_expansion", x, r_fin, [x, t], ["x", "target"])
+    return CostFunctions(running, final, run_exp, fin_exp)
+
+
+def _batch(name: str, value, n: int) -> tuple[np.ndarray, bool]:
+    """``value`` as ``[N, n]`` finite floats, and whether it was a single vector."""
+    a = np.asarray(value, dtype=float)
+    single = a.ndim == 1
+    a = np.atleast_2d(a)
+    if a.ndim != 2 or a.shape[1] != n:
+        raise UsageError(f"{name} must have shape ({n},) or (N, {n}), got {np.shape(value)}")
+    if not np.all(np.isfinite(a)):
+        raise UsageError(f"{name} contains NaN or infinite values")
+    return a, single
+
+
+def _target(target) -> np.ndarray:
+    t = np.asarray(target, dtype=float).reshape(-1)
+    if t.shape != (2,) or not np.all(np.isfinite(t)):
+        raise UsageError(f"target must be 2 finite numbers, got {target!r}")
+    return t
+
+
+@dataclass(frozen=True)
+class ReacherCost:
+    """The Reacher's cost (SPEC §12 defaults: ρ = 1e-3, w_K = 10, v_K = 1e-3)."""
+
+    rho: float = 1e-3
+    w_K: float = 10.0
+    v_K: float = 1e-3
+    geometry: ReacherGeometry | None = None
+
+    def __post_init__(self):
+        for name in ("rho", "w_K", "v_K"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float, np.floating, np.integer)) and np.isfinite(v) and v >= 0):
+                raise UsageError(f"{name}: must be a finite non-negative number, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if self.rho <= 0:
+            # Quu = 2ρI must be positive definite for the LQR solves
+            raise UsageError(f"rho: must be positive, got {self.rho}")
+        if self.geometry is None:
+            object.__setattr__(self, "geometry", reacher_geometry())
+
+    @property
+    def functions(self) -> CostFunctions:
+        return cost_functions(self.rho, self.w_K, self.v_K, self.geometry)
+
+    def running(self, x, u, target):
+        """``ℓ(x, u; t)`` for one ``(x, u)`` (a float) or a batch ``[N, 4], [N, 2]`` (an array ``[N]``)."""
+        X, single = _batch("x", x, NX)
+        U, _ = _batch("u", u, NU)
+        if U.shape[0] != X.shape[0]:
+            raise UsageError(f"x and u must have as many rows, got {X.shape[0]} and {U.shape[0]}")
+        t = _target(target)
+        out = np.asarray(self.functions.running(X.T, U.T, t)).ravel()  # CasADi maps over the columns
+        return float(out[0]) if single else out
+
+    def final(self, x, target):
+        """``ℓ_K(x; t)`` for one state (a float) or a batch ``[N, 4]`` (an array ``[N]``)."""
+        X, single = _batch("x", x, NX)
+        t = _target(target)
+        out = np.asarray(self.functions.final(X.T, t)).ravel()
+        return float(out[0]) if single else out
+
+    def expand_running(self, x, u, target, hessian: str = "gauss-newton"):
+        """Return ``(C, c, const)`` with ``ℓ ≈ ½ yᵀ C y + cᵀ y + const`` around ``(x̄, ū)``, ``y = [x; u]``.
+
+        One point gives ``C [6, 6], c [6], const`` (a float); a batch ``[K, 4], [K, 2]`` gives
+        ``C [K, 6, 6], c [K, 6], const [K]``.
+        """
+        X, single = _batch("x", x, NX)
+        U, _ = _batch("u", u, NU)
+        if U.shape[0] != X.shape[0]:
+            raise UsageError(f"x and u must have as many rows, got {X.shape[0]} and {U.shape[0]}")
+        f = self._pick(self.functions.running_expansion, hessian)
+        return self._expand(f, np.hstack([X, U]), _target(target), single)
+
+    def expand_final(self, x, target, hessian: str = "gauss-newton"):
+        """Return ``(C [4, 4], c [4], const)``, ``ℓ_K ≈ ½ xᵀ C x + cᵀ x + const`` around ``x̄`` (batches too)."""
+        X, single = _batch("x", x, NX)
+        f = self._pick(self.functions.final_expansion, hessian)
+        return self._expand(f, X, _target(target), single)
+
+    @staticmethod
+    def _pick(table: dict, hessian: str) -> ca.Function:
+        if hessian not in table:
+            raise UsageError(f"hessian: unknown value {hessian!r} (choose from {', '.join(HESSIANS)})")
+        return table[hessian]
+
+    @staticmethod
+    def _expand(f: ca.Function, Y: np.ndarray, t: np.ndarray, single: bool):
+        n, N = Y.shape[1], Y.shape[0]
+        Cs, cs, ks = f(Y.T, t)  # one call over the columns: C comes as [n, N·n]
+        C = np.asarray(Cs).reshape(n, N, n).transpose(1, 0, 2)
+        c, const = np.asarray(cs).T, np.asarray(ks).ravel()
+        if single:
+            return C[0], c[0], float(const[0])
+        return C, c, const
