@@ -14,7 +14,20 @@ It shares nothing with the package but the controller container and the KL formu
 the backward pass and the marginals are written out again here.
 """
 
+from typing import NamedTuple
+
 import numpy as np
+
+
+class GPSSearch(NamedTuple):
+    F: np.ndarray
+    e: np.ndarray
+    cov: np.ndarray
+    eta: np.ndarray
+    kl: np.ndarray
+    converged: bool
+    rounds: int
+    """Backward passes of the search (bracketing rounds, then Adam steps)."""
 
 
 def _backward(A, B, c, C, cv, prev_F, prev_e, prev_prec, eta):
@@ -60,7 +73,7 @@ def _kl(A, B, c, W, F, e, S, prev_F, prev_e, prev_S, m1, P1):
 
 def gps_per_step_search(A, B, c, W, C, cv, m1, P1, prev, epsilon, eta0=1.0, tol=0.1, bracket_rounds=20,
                         adam_steps=200, freeze_converged=False):
-    """Return ``(F, e, S, eta, kl, converged)`` of GPS's per-step dual search (see the module docstring)."""
+    """Return the :class:`GPSSearch` of GPS's per-step dual search (see the module docstring)."""
     K = A.shape[0]
     eps = np.broadcast_to(np.asarray(epsilon, float), (K,))
     prev_prec = np.linalg.inv(prev.cov)
@@ -81,12 +94,12 @@ def gps_per_step_search(A, B, c, W, C, cv, m1, P1, prev, epsilon, eta0=1.0, tol=
     def converged(con):
         return np.all(np.abs(con) < tol * eps)
 
-    for _ in range(bracket_rounds):
+    for rnd in range(bracket_rounds):
         F, e, S = solve(eta)
         kl = _kl(A, B, c, W, F, e, S, prev.F, prev.e, prev.cov, m1, P1)
         con = kl - eps
         if converged(con):
-            return F, e, S, eta, kl, True
+            return GPSSearch(F, e, S, eta, kl, True, rnd + 1)
         for t in range(K):
             if freeze_converged and abs(con[t]) < tol * eps[t]:
                 continue
@@ -102,7 +115,7 @@ def gps_per_step_search(A, B, c, W, C, cv, m1, P1, prev, epsilon, eta0=1.0, tol=
         kl = _kl(A, B, c, W, F, e, S, prev.F, prev.e, prev.cov, m1, P1)
         con = kl - eps
         if converged(con):
-            return F, e, S, eta, kl, True
+            return GPSSearch(F, e, S, eta, kl, True, bracket_rounds + itr + 1)
         g = con[:-1].copy()
         if freeze_converged:
             g[np.abs(con[:-1]) < tol * eps[:-1]] = 0.0
@@ -110,4 +123,4 @@ def gps_per_step_search(A, B, c, W, C, cv, m1, P1, prev, epsilon, eta0=1.0, tol=
         v_b = 0.999 * v_b + 0.001 * g**2
         m_u, v_u = m_b / (1 - 0.9 ** (itr + 1)), v_b / (1 - 0.999 ** (itr + 1))
         eta[:-1] = np.clip(eta[:-1] + 0.005 * m_u / (np.sqrt(v_u) + 1e-8), 1e-8, 1e16)
-    return F, e, S, eta, kl, False
+    return GPSSearch(F, e, S, eta, kl, False, bracket_rounds + adam_steps)

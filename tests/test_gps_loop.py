@@ -179,23 +179,32 @@ def test_settings_reject_unknown_options():
     assert GPSSettings.from_dict(json.loads(json.dumps(s.to_dict()))) == s
 
 
-def test_md_gps_learns_the_noise_free_point_mass():
-    # the implementation check behind the noisy study: with exact measurements the GPS-style fit
-    # is unbiased, and the global policy must come close to the LQR optimum from the zero start
+@pytest.fixture(scope="module")
+def noise_free_optimum():
     task = Task().replace(noise__variance=0.0)
     A, B, c = exact_linear_dynamics(task)
     lqr = finite_horizon_lqr(A, B, c, task.make_cost(), task.horizon, variance=1e-4)
-    settings = GPSSettings(algorithm="gps-md", initialisation="zero", initial_variance=5.0, kl_step=1.0,
-                           rollouts_per_condition=10, evaluation_rollouts=20)
-    res = run_gps(task, settings, iterations=5, conditions=[0])
-    first, last = res.records[0], res.records[-1]
     from emgps_casadi.em import evaluate_controller
     from emgps_casadi.envs import PointMass
 
-    optimum = evaluate_controller(PointMass(task), lqr, 0, 20, 0)["true_cost"]
-    assert first.controller["true_cost"] > 10 * optimum
-    assert last.policy["true_cost"] < 2.0 * optimum, (last.policy, optimum)
-    assert last.policy["final_distance"] < 1.0
+    return task, evaluate_controller(PointMass(task), lqr, 0, 20, 0)["true_cost"]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_md_gps_learns_the_noise_free_point_mass_on_every_seed(noise_free_optimum, seed):
+    # the implementation check behind the noisy study: with exact measurements the GPS-style fit
+    # is unbiased, and the global policy must come close to the LQR optimum from the zero start on
+    # every seed, without the divergent iteration that the uncentred linearisation caused (its
+    # outcome flipped with the BLAS kernel's rounding: 210 353 against the optimum's 254)
+    task, optimum = noise_free_optimum
+    settings = GPSSettings(algorithm="gps-md", initialisation="zero", initial_variance=5.0, kl_step=1.0,
+                           rollouts_per_condition=10, evaluation_rollouts=20, seed=seed)
+    res = run_gps(task, settings, iterations=7, conditions=[0])
+    costs = [r.policy["true_cost"] for r in res.records if r.policy]
+    assert res.records[0].controller["true_cost"] > 10 * optimum
+    assert all(b < 2.0 * a for a, b in zip(costs, costs[1:])), costs  # no divergent iteration
+    assert costs[-1] < 1.75 * optimum, (costs, optimum)
+    assert res.records[-1].policy["final_distance"] < 1.0
 
 
 def test_a_rollout_batch_with_non_finite_states_is_used_without_them_and_recorded(monkeypatch):

@@ -192,7 +192,7 @@ def test_over_many_concave_systems_it_converges_where_gps_search_does_not():
             eps = np.full(A.shape[0], 0.1)
             res = kl_lqr_per_step(A, B, c, W, cost, np.zeros(3), 0.5 * np.eye(3), prev, eps)
             ours += res.status == "converged" and bool(np.all(np.abs(res.kl / eps - 1) < 0.1))
-            theirs += gps_per_step_search(A, B, c, W, *cost, np.zeros(3), 0.5 * np.eye(3), prev, eps)[5]
+            theirs += gps_per_step_search(A, B, c, W, *cost, np.zeros(3), 0.5 * np.eye(3), prev, eps).converged
     assert ours == 8 and theirs <= 4, (ours, theirs)
 
 
@@ -222,12 +222,12 @@ def test_per_step_search_takes_gps_route_where_no_bracket_goes_stale(seed):
     prev = LinearGaussianController.constant(K, 3, 2, variance=1.0)
     eps = np.linspace(0.05, 0.4, K)
     res = kl_lqr_per_step(A, B, c, W, cost, np.zeros(3), 0.5 * np.eye(3), prev, eps)
-    F, e, S, eta, kl, converged = gps_per_step_search(A, B, c, W, np.repeat(C[None], K, 0), np.repeat(cv[None], K, 0),
-                                                      np.zeros(3), 0.5 * np.eye(3), prev, eps, freeze_converged=True)
-    assert converged and res.status == "converged"
-    np.testing.assert_allclose(res.eta, eta, rtol=1e-6)
-    np.testing.assert_allclose(res.controller.F, F, rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(res.kl, kl, rtol=1e-6)
+    gps = gps_per_step_search(A, B, c, W, np.repeat(C[None], K, 0), np.repeat(cv[None], K, 0),
+                              np.zeros(3), 0.5 * np.eye(3), prev, eps, freeze_converged=True)
+    assert gps.converged and res.status == "converged" and res.iterations == gps.rounds
+    np.testing.assert_allclose(res.eta, gps.eta, rtol=1e-6)
+    np.testing.assert_allclose(res.controller.F, gps.F, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(res.kl, gps.kl, rtol=1e-6)
 
 
 def test_run_to_a_tight_tolerance_each_step_solves_its_own_kl_equation():

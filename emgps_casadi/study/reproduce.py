@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import time
 import traceback
 from contextlib import contextmanager
@@ -33,18 +32,9 @@ from .report import write_figures, write_report
 from .schedule import run_jobs
 from .variants import variant
 from ..errors import UsageError
+from ..files import git_revision
 
 DEFAULT_TASK = Path(__file__).resolve().parents[2] / "models" / "pointmass.toml"
-def git_revision() -> str | None:
-    """Return the source tree's git revision (``None`` outside a git checkout)."""
-    try:
-        res = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
-                             text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return res.stdout.strip() or None if res.returncode == 0 else None
-
-
 def default_jobs() -> int:
     """Worker processes when none are asked for: the machine's cores, at most 4."""
     return max(1, min(4, os.cpu_count() or 1))

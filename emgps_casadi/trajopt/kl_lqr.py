@@ -151,6 +151,12 @@ def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = Non
     eta0 : the dual variable to start the search from (GPS: the previous iteration's)
     tol : stop when ``|KL − ε| < tol·ε``
     max_iterations : bound on the dual search
+
+    The search is GPS's total-KL bracketing (the same ``η`` to rounding, SPEC §8), with two
+    departures: a non-PD ``Quu`` also raises the lower bracket, so the bisection never returns
+    below an ``η`` that failed (GPS's does, cycles, and can return an ``η`` that did not build its
+    controller); and where GPS raises "Failed to find PD solution", this returns ``prev`` with the
+    status ``"no-pd-solution"`` for the caller to record.
     """
     A, B, c, W, C, cvec = _problem(A, B, c, W, cost)
     if prev is None:
