@@ -73,8 +73,12 @@ class GPSSettings:
     """Per-step KL bound: ``ε = kl_step · step_mult · K`` (GPS's MD-GPS example: 1.0; its generic
     default 0.2 leaves the point mass at 605 / 527 after 10 iterations from the drift start at
     variance 1, against 275 / 240 with 1.0 at variance 5)."""
-    min_step_mult: float = 0.01
-    max_step_mult: float = 10.0
+    min_step_mult: float = 0.5
+    max_step_mult: float = 3.0
+    """Bounds of GPS:MD's step multiplier: GPS's MD example's, the set its ``kl_step = 1`` belongs to
+    (GPS's generic 0.01 / 10 with ``kl_step = 1`` allows 10 nats a step: on the noisy point mass with
+    the GPS-style fit that gave a C-step the network could not follow, its policy diverging to 10⁷
+    at iteration 3 on both seeds, `examples/gps_baselines.py`)."""
     linearization_prior_strength: float = 1e-4
     """Strength ``s`` of the normal-inverse-Wishart prior of the policy linearisation
     (:func:`~emgps_casadi.gps.linearize.linearize_policy`; GPS's constant policy prior
