@@ -5,7 +5,7 @@ the table and the plot.
 """
 
 import json
-import time
+from types import SimpleNamespace
 
 import pytest
 
@@ -29,10 +29,24 @@ def test_growth_recovers_the_exponents_of_a_power_law():
     assert growth(rows, "N", "fit") == pytest.approx(1.0)
 
 
-def test_measure_times_repeated_calls_and_returns_the_last_result():
-    seconds, samples, calls, out = measure(lambda: time.sleep(0.002) or 7, repeat=3, min_time=0.01)
-    assert out == 7 and samples == 3 and calls >= 4
-    assert 0.002 <= seconds < 0.05
+def test_measure_times_repeated_calls_and_returns_the_last_result(monkeypatch):
+    """On a fake clock each call advances by a set amount, so the bookkeeping is exact."""
+    from emgps_casadi.bench import timing
+
+    clock = {"now": 0.0, "calls": 0}
+    # warm-up 1 call, calls per sample 1, 4, 16 (16 × 2 ms ≥ 10 ms), then two more samples of 16
+    cost = [0.002] * (1 + 1 + 4 + 16) + [0.005] * 16 + [0.001] * 16
+
+    def fn():
+        clock["now"] += cost[clock["calls"]]
+        clock["calls"] += 1
+        return clock["calls"]
+
+    monkeypatch.setattr(timing, "time", SimpleNamespace(perf_counter=lambda: clock["now"]))
+    seconds, samples, calls, out = measure(fn, repeat=3, min_time=0.01)
+    assert (samples, calls, out) == (3, 16, len(cost)) and clock["calls"] == len(cost)
+    assert seconds == pytest.approx(0.002, rel=1e-9)  # the median of 2, 5 and 1 ms per call
+    assert measure(lambda: 7, repeat=1, min_time=0.0, warmup=False)[1:] == (1, 1, 7)
     assert fmt_seconds(0.5e-3) == "500 µs" and fmt_seconds(2.5) == "2.5 s" and fmt_seconds(float("nan")) == "–"
 
 

@@ -1,5 +1,7 @@
 """QuadraticCost values and derivatives against direct formulas and finite differences; the cost-channel names."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -54,8 +56,27 @@ def test_validation(Qx, Qu, match):
 
 
 def test_cost_channel_names():
-    assert COST_CHANNELS == ("linear", "exp")
+    """Every name in COST_CHANNELS is the transform SPEC §1 gives it, and nothing else is accepted.
+
+    The closed forms are written here per scalar: ``linear`` is ``y = -β·Y``, ``exp`` is
+    ``y = exp(-β·Y)`` (paper eq. 4). A name with no closed form here (a channel added to the
+    vocabulary without its transform) fails the lookup.
+    """
+    from emgps_casadi.dynamics import DynamicsSettings, cost_channel_values
+    from emgps_casadi.em.observations import zero_cost_value
+
+    closed_form = {"linear": lambda Y, beta: -beta * Y, "exp": lambda Y, beta: math.exp(-beta * Y)}
+    Y, beta = [0.0, 3.0, 250.0, 1e4], 0.02
     for name in COST_CHANNELS:
         assert check_cost_channel(name) == name
-    with pytest.raises(ValueError, match=r"cost_channel: unknown value 'log' \(choose from linear, exp\)"):
-        check_cost_channel("log")
+        expect = [closed_form[name](v, beta) for v in Y]
+        np.testing.assert_allclose(cost_channel_values(np.array(Y), name, beta), expect, rtol=1e-15, atol=0)
+        assert zero_cost_value(name) == closed_form[name](0.0, beta)
+        assert DynamicsSettings(0.05, cost_channel=name).cost_channel == name
+    for name in closed_form:
+        assert name in COST_CHANNELS
+    for bad in ("log", "Linear", ""):
+        with pytest.raises(ValueError, match=r"cost_channel: unknown value .* \(choose from linear, exp\)"):
+            check_cost_channel(bad)
+        with pytest.raises(ValueError, match="cost_channel"):
+            cost_channel_values(np.array(Y), bad, beta)

@@ -662,5 +662,17 @@ def test_a_fit_on_identical_rollouts_survives_and_says_what_happened(method):
         assert np.all(np.isfinite(M))
     assert np.all(np.linalg.eigvalsh(model.Sigma_P) > 0)
     report = fitter.report_
-    assert report["method_requested"] == method
-    assert report["converged"] or report["events"]  # an unconverged fit says so
+    assert report["method_requested"] == report["method_used"] == method
+    if method == "latent-ipopt":
+        # Six copies of one rollout: IPOPT does not meet its tolerance (it takes tens of iterations
+        # on varied rollouts) and stops at its cap; the fit is kept and the report says so.
+        cap = DynamicsSettings.for_task(task).ipopt_max_iterations
+        assert report["converged"] is False
+        assert report["iterations"] == report["iteration_cap"] == cap == 500
+        assert report["events"] == [f"latent-ipopt: IPOPT stopped unconverged (Maximum_Iterations_Exceeded) "
+                                    f"after {cap} iterations (cap {cap})"]
+    else:
+        # bcls is one closed-form solve: nothing iterates, nothing to report.
+        assert report["converged"] is True
+        assert report["iterations"] == report["iteration_cap"] == 0
+        assert report["events"] == []

@@ -106,11 +106,18 @@ def test_check_env_and_registration():
 
 
 def test_walls_stop_the_mass():
-    env = PointMass(Task().replace(physics__walls=True), noise=0.0)
+    task = Task().replace(physics__walls=True)
+    env = PointMass(task, noise=0.0)
     env.reset(seed=0, options={"x0": [0.0, 5.0, 0.0, 0.0]})
-    for _ in range(30):
-        _, _, _, _, info = env.step(np.array([0.0, -30.0]))
-    assert info["state"][1] > -0.1  # the floor at py = 0 holds the mass (radius 0.5)
+    states = np.array([env.step(np.array([0.0, -30.0]))[4]["state"] for _ in range(30)])
+    # Free flight while clear of the floor (SPEC §1): v' = (u + g·dt)(1 - c·dt), p' = p + dt·v'.
+    dt, g, c = task.physics.dt, task.physics.gravity[1], task.physics.damping
+    vy = (-30.0 + g * dt) * (1.0 - c * dt)
+    np.testing.assert_allclose(states[:2], [[0.0, 5.0 + dt * vy, 0.0, vy], [0.0, 5.0 + 2 * dt * vy, 0.0, vy]],
+                               rtol=1e-12, atol=1e-12)
+    assert 5.0 + 3 * dt * vy < 0.5  # the third step would cross the floor
+    # ... which stops it: the centre rests at py = 0 + radius 0.5 exactly, velocity zero, from then on.
+    np.testing.assert_array_equal(states[2:], np.tile([0.0, 0.5, 0.0, 0.0], (28, 1)))
 
 
 def test_speed_cap():

@@ -90,8 +90,41 @@ def test_tvlgmodel_properties_and_open_loop():
     ol = model.as_lgssm()
     assert ol.nu == 2 and np.allclose(ol.S, model.Sigma_P[:, :4, 4:])
     u = rng.standard_normal((3, 2))
-    res = kalman_smoother(ol, rng.standard_normal((3, 1)), model.x1_mean, model.x1_cov, u=u)
-    assert res.means.shape == (4, 4)
+    y = rng.standard_normal((3, 1))
+    res = kalman_smoother(ol, y, model.x1_mean, model.x1_cov, u=u)
+    # Dense reference from the model's own arrays: every x_1..x_4 and y_1..y_3 is affine in the
+    # independent z = [x_1, n_1, n_2, n_3], n_k ~ N(0, Σ^P_k) = [w_k; v_k]; condition on y.
+    K, nx, ny = 3, 4, 1
+    nz = nx + K * (nx + ny)
+    cov_z = np.zeros((nz, nz))
+    cov_z[:nx, :nx] = model.x1_cov
+    mean_z = np.concatenate([model.x1_mean, np.zeros(K * (nx + ny))])
+    Gx, gx = [np.eye(nx, nz)], [np.zeros(nx)]  # x_k = Gx[k] z + gx[k]
+    Gy, gy = [], []
+    for k in range(K):
+        o = nx + k * (nx + ny)
+        cov_z[o:o + nx + ny, o:o + nx + ny] = model.Sigma_P[k]
+        Ew, Ev = np.zeros((nx, nz)), np.zeros((ny, nz))
+        Ew[:, o:o + nx], Ev[:, o + nx:o + nx + ny] = np.eye(nx), np.eye(ny)
+        Gy.append(model.Ay[k] @ Gx[k] + Ev)
+        gy.append(model.Ay[k] @ gx[k] + model.By[k] @ u[k] + model.cy[k])
+        Gx.append(model.Ad[k] @ Gx[k] + Ew)
+        gx.append(model.Ad[k] @ gx[k] + model.Bd[k] @ u[k] + model.cd[k])
+    Gx, gx, Gy, gy = np.vstack(Gx), np.concatenate(gx), np.vstack(Gy), np.concatenate(gy)
+    mx, my = Gx @ mean_z + gx, Gy @ mean_z + gy
+    Sxy, Syy = Gx @ cov_z @ Gy.T, Gy @ cov_z @ Gy.T
+    gain = Sxy @ np.linalg.inv(Syy)
+    post_mean = (mx + gain @ (y.ravel() - my)).reshape(K + 1, nx)
+    post_cov = Gx @ cov_z @ Gx.T - gain @ Sxy.T
+    np.testing.assert_allclose(res.means, post_mean, rtol=1e-9, atol=1e-10)
+    for k in range(K + 1):
+        np.testing.assert_allclose(res.covs[k], post_cov[k * nx:(k + 1) * nx, k * nx:(k + 1) * nx], rtol=1e-8, atol=1e-10)
+    for k in range(K):
+        cross = post_cov[(k + 1) * nx:(k + 2) * nx, k * nx:(k + 1) * nx]  # Cov(x_{k+1}, x_k | y)
+        np.testing.assert_allclose(res.cross_covs[k], cross, rtol=1e-8, atol=1e-10)
+    r = y.ravel() - my
+    dense_ll = -0.5 * (r @ np.linalg.solve(Syy, r) + np.linalg.slogdet(2 * np.pi * Syy)[1])
+    assert res.loglik == pytest.approx(dense_ll, rel=1e-10, abs=1e-10)
 
 
 @pytest.mark.parametrize("name, mutate, message", [

@@ -126,9 +126,35 @@ def test_policy_runs_in_sample_rollouts():
 
     env = PointMass()
     pol = GaussianMLPPolicy(nx=4, nu=2, horizon=env.horizon)
+
+    def numpy_mean(obs):
+        """The network's forward pass written out in NumPy: standardise, then Linear/ReLU layers."""
+        h = (obs - pol.input_mean.numpy()) * pol.input_scale.numpy()
+        for layer in pol.network:
+            if isinstance(layer, torch.nn.Linear):
+                h = h @ layer.weight.detach().numpy().T + layer.bias.detach().numpy()
+            else:
+                assert isinstance(layer, torch.nn.ReLU), layer
+                h = np.maximum(h, 0.0)
+        return h
+
+    # Without exploration noise to speak of, each action is μ^L of the measurement the policy saw.
+    pol.set_variance(np.full((env.horizon, 2), 1e-24))
     tr = sample_rollouts(env, pol, [0, 1], 2, seed=0)
     assert tr.actions.shape == (4, env.horizon, 2)
-    assert np.all(np.isfinite(tr.actions))
+    np.testing.assert_allclose(tr.actions, numpy_mean(tr.observations[:, :-1]), rtol=1e-10, atol=1e-10)
+    assert np.abs(tr.observations - tr.states).max() > 0  # the measurement, not the true state
+    # With Σ^L_k spanning four decades over the steps, (u - μ^L(x̃_k)) / sqrt(Σ^L_k) is N(0, 1)
+    # only if step k's own variance is the one drawn from. Each half of the horizon holds 1200
+    # draws: sd 0.03 of the mean, 0.04 of the variance.
+    variance = np.repeat(np.geomspace(1e-2, 1e2, env.horizon)[:, None], 2, axis=1)
+    pol.set_variance(variance)
+    tr = sample_rollouts(env, pol, [0, 1], 20, seed=0)
+    z = (tr.actions - numpy_mean(tr.observations[:, :-1])) / np.sqrt(variance)
+    for half in (z[:, : env.horizon // 2], z[:, env.horizon // 2 :]):
+        assert abs(half.mean()) < 0.15, half.mean()
+        assert half.var() == pytest.approx(1.0, abs=0.15), half.var()
+    assert abs(np.corrcoef(z[..., 0].ravel(), z[..., 1].ravel())[0, 1]) < 0.1  # Σ^L_k is diagonal
 
 
 def test_save_load_round_trips_exactly(tmp_path):

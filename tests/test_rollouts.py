@@ -1,5 +1,7 @@
 """sample_rollouts: shapes, seeding, costs on true states, any callable policy."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -14,8 +16,28 @@ def test_shapes_and_condition_index():
     assert tr.states.shape == (6, 31, 4) and tr.observations.shape == (6, 31, 4)
     assert tr.actions.shape == (6, 30, 2) and tr.costs.shape == (6, 30) and tr.observed_costs.shape == (6, 30)
     np.testing.assert_array_equal(tr.condition, [0, 0, 0, 1, 1, 1])
-    np.testing.assert_allclose(tr.costs, env.cost.Y(tr.states[:, :-1], tr.actions))
-    np.testing.assert_allclose(tr.observed_costs, np.exp(-tr.costs))
+    # The costs by hand, as explicit sums over the task's cost settings, on the true states.
+    cfg = env.task.cost
+    for n in range(6):
+        for k in range(30):
+            x, u = tr.states[n, k], tr.actions[n, k]
+            Y = sum((x[i] - cfg.x_target[i]) * cfg.Qx[i][j] * (x[j] - cfg.x_target[j]) for i in range(4) for j in range(4))
+            Y += sum((u[i] - cfg.u_target[i]) * cfg.Qu[i][j] * (u[j] - cfg.u_target[j]) for i in range(2) for j in range(2))
+            assert tr.costs[n, k] == pytest.approx(Y, rel=1e-12, abs=1e-12), (n, k)
+            assert tr.observed_costs[n, k] == pytest.approx(math.exp(-Y), rel=1e-12, abs=1e-300), (n, k)
+    # ... and for the point mass: Y = (px - 5)² + (py - 20)² + 5e-5·|u|² (SPEC §1).
+    px, py = tr.states[:, :-1, 0], tr.states[:, :-1, 1]
+    np.testing.assert_allclose(tr.costs, (px - 5.0) ** 2 + (py - 20.0) ** 2 + 5e-5 * (tr.actions ** 2).sum(-1), rtol=1e-12)
+    # The environment's own step outputs agree: replaying the actions from the recorded start gives
+    # the same true states and a reward of -Y_k (the costs are not those of the measurements).
+    replay = PointMass()
+    for n in range(6):
+        replay.reset(seed=0, options={"x0": tr.states[n, 0]})
+        for k in range(30):
+            _, reward, _, _, info = replay.step(tr.actions[n, k])
+            assert info["state"] == pytest.approx(tr.states[n, k + 1], rel=1e-12, abs=1e-12)
+            assert -reward == pytest.approx(tr.costs[n, k], rel=1e-12, abs=1e-12) and info["cost"] == -reward
+    assert np.abs(env.cost.Y(tr.observations[:, :-1], tr.actions) - tr.costs).max() > 1e-3
 
 
 def test_seeding():
