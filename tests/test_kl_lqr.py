@@ -8,7 +8,7 @@ from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.costs import QuadraticCost
 from emgps_casadi.envs import exact_linear_dynamics
 from emgps_casadi.trajopt import finite_horizon_lqr
-from emgps_casadi.trajopt.kl_lqr import kl_divergence, kl_lqr, quadratic_cost_terms
+from emgps_casadi.trajopt.kl_lqr import ETA_MIN, kl_divergence, kl_lqr, quadratic_cost_terms
 
 
 def point_mass(K=30):
@@ -84,15 +84,27 @@ def test_the_kl_of_the_new_controller_meets_the_bound():
     assert far[1] < far[0]
 
 
-def test_a_loose_bound_is_inactive_and_kl_is_zero_for_the_same_controller():
+@pytest.mark.parametrize("eta0", [1.0, 1000.0])
+def test_a_loose_bound_is_inactive_and_kl_is_zero_for_the_same_controller(eta0):
+    # from eta0 = 1000 the geometric step used to creep up on ETA_MIN and end at max-iterations
     A, B, c, W, cost = random_system(np.random.default_rng(4))
     K = A.shape[0]
     m1, P1 = np.zeros(3), np.eye(3)
     lqr = kl_lqr(A, B, c, W, cost, m1, P1).controller
     assert kl_divergence(A, B, c, W, lqr, lqr, m1, P1) == pytest.approx(0.0, abs=1e-9)
+    # A bound no controller reaches: the search lowers η to ETA_MIN, where the cost term C/η swamps
+    # p̄'s. The mean of the controller is then the LQR's (a mean does not depend on the scale of
+    # the cost), and its covariance η·Quu⁻¹ is ETA_MIN times the maximum-entropy LQR's (η = 1).
     prev = LinearGaussianController.constant(K, 3, 2, variance=1.0)
-    res = kl_lqr(A, B, c, W, cost, m1, P1, prev=prev, epsilon=1e6)
-    assert res.status == "inactive" and res.kl < 1e6
+    res = kl_lqr(A, B, c, W, cost, m1, P1, prev=prev, epsilon=1e6, eta0=eta0)
+    assert res.status == "inactive", res.status
+    assert res.eta == pytest.approx(ETA_MIN, rel=1e-12)
+    ref = finite_horizon_lqr(A, B, c, cost, K)
+    np.testing.assert_allclose(res.controller.F, ref.F, rtol=1e-7, atol=1e-7)
+    np.testing.assert_allclose(res.controller.e, ref.e, rtol=1e-7, atol=1e-7)
+    np.testing.assert_allclose(res.controller.F, lqr.F, rtol=1e-7, atol=1e-7)
+    np.testing.assert_allclose(res.controller.e, lqr.e, rtol=1e-7, atol=1e-7)
+    np.testing.assert_allclose(res.controller.cov, ETA_MIN * lqr.cov, rtol=1e-6)
 
 
 def test_the_dual_search_terminates_when_quu_is_not_positive_definite():

@@ -34,6 +34,17 @@ STALE_BRACKET = 1e-3
 """A per-step bracket narrower than this (relative) whose step has not converged is reopened."""
 
 
+def _snap_to_floor(eta):
+    """Return ``eta``, or ``ETA_MIN`` where it is within a decade of it.
+
+    The geometric step towards a lower bracket of ``ETA_MIN`` only creeps up on it (GPS's does
+    too), so a bound that is not binding took the whole search to be found inactive, and from a
+    start above η = 1 ended at ``max-iterations``; trying ``ETA_MIN`` itself decides it at once.
+    """
+    return np.where(eta < 10.0 * ETA_MIN, ETA_MIN, eta) if isinstance(eta, np.ndarray) else (
+        ETA_MIN if eta < 10.0 * ETA_MIN else eta)
+
+
 class KLLQRResult(NamedTuple):
     """The controller of one KL-constrained LQR solve and how the dual search ended."""
 
@@ -189,7 +200,7 @@ def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = Non
             if eta <= ETA_MIN * (1 + 1e-12):
                 return best._replace(status="inactive")
             hi = eta
-            eta = max(np.sqrt(lo * hi), 0.1 * hi)
+            eta = _snap_to_floor(max(np.sqrt(lo * hi), 0.1 * hi))
         else:
             lo = eta
             eta = min(np.sqrt(lo * hi), 10.0 * lo)
@@ -321,7 +332,7 @@ def kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev: LinearGaussianController, ep
             stale = ~done & (hi <= lo * (1.0 + STALE_BRACKET))
             hi[stale & big], lo[stale & small] = ETA_MAX, ETA_MIN
             hi[small] = eta[small]
-            eta[small] = np.maximum(np.sqrt(lo[small] * hi[small]), 0.1 * hi[small])
+            eta[small] = _snap_to_floor(np.maximum(np.sqrt(lo[small] * hi[small]), 0.1 * hi[small]))
             lo[big] = eta[big]
             eta[big] = np.minimum(np.sqrt(lo[big] * hi[big]), 10.0 * lo[big])
         else:
