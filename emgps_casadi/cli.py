@@ -14,6 +14,7 @@ import numpy as np
 from . import __version__
 from .errors import UsageError
 from .files import write_json
+from .tasks import INITIAL_CONTROLLERS
 
 
 EM_FLAGS = {
@@ -86,20 +87,14 @@ def _output_folder(out: Path) -> Path:
 
 def cmd_rollout(args) -> int:
     from .config import load_task
-    from .controllers import LinearGaussianController
-    from .envs import PointMass, exact_linear_dynamics
     from .evaluation.plots import plot_trajectories
     from .rollouts import sample_rollouts
-    from .trajopt import finite_horizon_lqr
+    from .tasks import system_of
 
     task = load_task(args.task)
-    env = PointMass(task)
-    K = task.horizon
-    if args.controller == "zero":
-        controller = LinearGaussianController.constant(K, task.nx, task.nu, variance=args.variance)
-    else:
-        A, B, c = exact_linear_dynamics(task)
-        controller = finite_horizon_lqr(A, B, c, env.cost, K, variance=args.variance)
+    system = system_of(task)
+    env = system.make_env()
+    controller = system.initial_controller(args.controller, args.variance)
     conditions = range(len(task.conditions)) if args.condition is None else [args.condition]
     traj = sample_rollouts(env, controller, conditions, args.n, seed=args.seed)
     out = Path(args.out)
@@ -129,9 +124,8 @@ def cmd_em(args) -> int:
     from .config import load_task
     from .dynamics import DynamicsSettings
     from .em import EMSettings, EMTrajectoryOptimizer
-    from .envs import PointMass, drift_controller, exact_linear_dynamics
     from .evaluation.plots import plot_em_history
-    from .trajopt import finite_horizon_lqr
+    from .tasks import system_of
 
     task = load_task(args.task)
     # every flag is checked before any work, each message naming the flag
@@ -157,12 +151,9 @@ def cmd_em(args) -> int:
     except UsageError as err:
         raise _flagged(err, EM_FLAGS) from None
     out = _output_folder(Path(args.out))
-    env = PointMass(task)
-    if args.start == "drift":
-        controller0 = drift_controller(task, variance=args.variance)
-    else:
-        A, B, c = exact_linear_dynamics(task)
-        controller0 = finite_horizon_lqr(A, B, c, env.cost, task.horizon, variance=args.variance)
+    system = system_of(task)
+    env = system.make_env()
+    controller0 = system.initial_controller(args.start, args.variance)
     dynamics = DynamicsSettings.for_task(task, method=args.dynamics)
     opt = EMTrajectoryOptimizer(env.cost, settings, cost_channel=dynamics.cost_channel)
     conditions = None if args.condition is None else [args.condition]
@@ -228,7 +219,7 @@ def _baseline_controllers(source: Path, baseline: str, conditions):
 def cmd_run(args) -> int:
     from .config import load_task
     from .em import EMSettings
-    from .envs import PointMass
+    from .tasks import system_of
     from .evaluation.learning_curves import emgps_rows, plot_gps_history
     from .gps import EMGPS_ALGORITHMS, EMGPSSettings, run_emgps, run_gps
 
@@ -243,7 +234,7 @@ def cmd_run(args) -> int:
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a folder")
     conditions = None if args.condition is None else [args.condition]
-    env = PointMass(task)
+    env = system_of(task).make_env()
     if args.algorithm not in EMGPS_ALGORITHMS:
         if args.from_dir is not None:
             raise UsageError("--from: only the EM-GPS variants (emgps-*) start from a saved baseline")
@@ -403,7 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("task", help="task file, e.g. models/pointmass.toml")
     p.add_argument(
         "--controller",
-        choices=("zero", "lqr"),
+        choices=INITIAL_CONTROLLERS,
         default="lqr",
         help="zero: zero-mean actions; lqr: finite-horizon LQR on the exact linear point mass (default)",
     )

@@ -104,6 +104,8 @@ class Task:
     """A complete task: physics, noise, horizon, cost and training conditions."""
 
     name: str = "pointmass"
+    system: str = "pointmass"
+    """The system behind the task protocol (:func:`emgps_casadi.tasks.system_of`, SPEC §12)."""
     horizon: int = 30
     """K, the number of control steps."""
     iterations: int = 10
@@ -300,6 +302,9 @@ def task_from_dict(data: dict) -> Task:
     name = data.get("name", Task.name)
     if not isinstance(name, str):
         raise ConfigError(f"name: expected a string, got {name!r}")
+    system = data.get("system", Task.system)
+    if not isinstance(system, str):  # which systems exist is the task registry's (emgps_casadi.tasks.system_of)
+        raise ConfigError(f"system: expected the name of a system, got {system!r}")
     horizon = data.get("horizon", Task.horizon)
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
         raise ConfigError(f"horizon: expected a positive integer, got {horizon!r}")
@@ -310,6 +315,7 @@ def task_from_dict(data: dict) -> Task:
     conditions = data.get("conditions")
     return Task(
         name=name,
+        system=system,
         horizon=horizon,
         iterations=iterations,
         physics=_physics(data.get("physics", {})),

@@ -232,33 +232,6 @@ class LinearGaussianController:
         )
 
 
-# -- starting controllers for the point mass (SPEC §1) -----------------------------------------
-def proportional_controller(task: Task | None = None, gain: float = 4.0, variance: float = 0.5):
-    """Return ``u = -gain (p̃ - p*) + η``, ``η ~ N(0, variance·I)``: proportional feedback on the position.
-
-    A simple data-collecting controller (SPEC §2.5's identification checks); it acts on
-    whatever state it is given, the measured one in a rollout.
-    """
-    task = Task() if task is None else task
-    F = np.zeros((task.nu, task.nx))
-    F[0, 0] = F[1, 1] = -gain
-    e = gain * np.asarray(task.cost.x_target[:2], dtype=float)
-    return LinearGaussianController.constant(task.horizon, task.nx, task.nu, e=e, variance=variance, F=F)
-
-
-def drift_controller(task: Task | None = None, variance: float = 0.5):
-    """Return a deliberately weak start: no feedback, a constant feed-forward whose open-loop drift
-    from the mean training start reaches the target only at the last step, ``Σ = variance·I``.
-    """
-    task = Task() if task is None else task
-    K, dt = task.horizon, task.physics.dt
-    damp = 1.0 - task.physics.damping * dt
-    start = np.mean([c.mean for c in task.conditions], axis=0)[:2]
-    velocity = (np.asarray(task.cost.x_target[:2]) - start) / (K * dt)
-    e = velocity / damp - np.asarray(task.physics.gravity) * dt  # v' = (u + g dt)(1 - c dt)
-    return LinearGaussianController.constant(K, task.nx, task.nu, e=e, variance=variance)
-
-
 def with_exploration(controller: LinearGaussianController, variance: float) -> LinearGaussianController:
     """Return ``controller`` with every covariance ``Σ_k`` raised to at least ``variance·I``.
 

@@ -41,6 +41,14 @@ class SuccessTest:
             if c.shape != (2,) or not np.all(np.isfinite(c)):
                 raise UsageError(f"{name}: need two finite coordinates, got {getattr(self, name)!r}")
 
+    def passes(self, traj: Trajectories) -> np.ndarray:
+        """Return, per rollout, whether it passes this test [N] (bool): a task's success test (SPEC §12)."""
+        return success(traj, self)
+
+    def distance(self, traj: Trajectories) -> np.ndarray:
+        """Return the true distance to the target at the tested state [N]."""
+        return final_distance(traj, self)
+
     @classmethod
     def for_task(cls, task) -> "SuccessTest":
         """Return the paper's radii centred on the task's target position and action."""
@@ -75,11 +83,16 @@ def final_distance(traj: Trajectories, test: SuccessTest | None = None) -> np.nd
     return np.linalg.norm(x - np.asarray(test.position_center), axis=1)
 
 
-def summarize(traj: Trajectories, test: SuccessTest | None = None) -> dict:
-    """Return the metrics of a batch: true cost-to-go (mean, s.e., median, quartiles), success rate, distance."""
+def summarize(traj: Trajectories, test=None) -> dict:
+    """Return the metrics of a batch: true cost-to-go (mean, s.e., median, quartiles), success rate, distance.
+
+    ``test`` is a task's success test (anything with ``passes(traj)`` and ``distance(traj)``, SPEC §12);
+    the paper's :class:`SuccessTest` when ``None``.
+    """
+    test = SuccessTest() if test is None else test
     ctg = traj.cost_to_go()
     n = ctg.size
-    ok = success(traj, test)
+    ok = test.passes(traj)
     q1, med, q3 = np.percentile(ctg, [25, 50, 75])
     return {
         "n": int(n),
@@ -90,5 +103,5 @@ def summarize(traj: Trajectories, test: SuccessTest | None = None) -> dict:
         "cost_q3": float(q3),
         "success": int(ok.sum()),
         "success_rate": float(ok.mean()),
-        "final_distance": float(final_distance(traj, test).mean()),
+        "final_distance": float(test.distance(traj).mean()),
     }

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from emgps_casadi.config import load_task
-from emgps_casadi.controllers import drift_controller
+from emgps_casadi.envs import drift_controller
 from emgps_casadi.dynamics import DynamicsSettings
 from emgps_casadi.dynamics.exact import exact_model
 from emgps_casadi.em import EMSettings, EMTrajectoryOptimizer

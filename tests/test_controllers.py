@@ -4,14 +4,8 @@ import numpy as np
 import pytest
 
 from emgps_casadi.config import Task
-from emgps_casadi.controllers import (
-    LinearGaussianController,
-    drift_controller,
-    proportional_controller,
-    theta_step_layout,
-    theta_step_sx,
-)
-from emgps_casadi.envs import exact_linear_dynamics
+from emgps_casadi.controllers import LinearGaussianController, theta_step_layout, theta_step_sx
+from emgps_casadi.envs import drift_controller, exact_linear_dynamics, proportional_controller
 
 
 def random_controller(rng, K=3, nx=4, nu=2):
@@ -119,9 +113,13 @@ def test_proportional_controller_pulls_the_position_to_the_target():
     np.testing.assert_allclose(ctl.cov, 0.2 * np.tile(np.eye(2), (task.horizon, 1, 1)))
 
 
-def test_drift_controller_reaches_the_target_at_the_last_step():
-    """Open loop on the exact point mass (SPEC §1) from the mean start: the target at step K, not before."""
-    task = Task()
+@pytest.mark.parametrize("actuation", ["velocity", "acceleration"])
+def test_drift_controller_reaches_the_target_at_the_last_step(actuation):
+    """Open loop on the exact point mass (SPEC §1) from the mean start: the target at step K, not before.
+
+    Under acceleration actuation the velocity formula it replaced ended at [3.96, 5.67].
+    """
+    task = Task().replace(physics__actuation=actuation)
     A, B, c = exact_linear_dynamics(task)
     ctl = drift_controller(task)
     x = np.mean([cond.mean for cond in task.conditions], axis=0)
@@ -134,7 +132,3 @@ def test_drift_controller_reaches_the_target_at_the_last_step():
     assert not np.any(ctl.F)
 
 
-def test_envs_reexports_the_starting_controllers():
-    import emgps_casadi.envs as envs
-
-    assert envs.proportional_controller is proportional_controller and envs.drift_controller is drift_controller

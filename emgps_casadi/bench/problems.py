@@ -17,18 +17,17 @@ from ..controllers import LinearGaussianController, with_exploration
 from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values
 from ..em import EMSettings, EMTrajectoryOptimizer
 from ..em.observations import ObservationProblem
-from ..envs import PointMass, exact_linear_dynamics
+from ..tasks import system_of
 from ..inference import TVLGModel
 from ..rollouts import Trajectories, sample_rollouts
 from ..study.reproduce import DEFAULT_TASK
-from ..trajopt.lqr import finite_horizon_lqr
 
 
 class EMProblem(NamedTuple):
     """One condition's EM iteration as the loop sets it up."""
 
     task: Task
-    env: PointMass
+    env: object
     controller: LinearGaussianController
     """``θ^i``: the noise-blind LQR of the exact model with the dynamics fit's exploration."""
     trajectories: Trajectories
@@ -49,10 +48,10 @@ def default_task(horizon: int | None = None) -> Task:
 @lru_cache(maxsize=16)
 def _sampled(K: int, N: int, seed: int):
     task = default_task(K)
-    env = PointMass(task)
+    system = system_of(task)
+    env = system.make_env()
     dyn = DynamicsSettings.for_task(task, method="latent-ipopt")
-    A, B, c = exact_linear_dynamics(task)
-    lqr = finite_horizon_lqr(A, B, c, task.make_cost(), K)
+    lqr = system.initial_controller("lqr", 1.0)
     ctl = with_exploration(lqr, dyn.exploration_variance)
     traj = sample_rollouts(env, ctl, [0], N, seed=seed)
     model = DynamicsFitter(dyn).fit(traj).model_

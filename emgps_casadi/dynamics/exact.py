@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..config import Task
-from ..envs import exact_linear_dynamics
+from ..tasks import exact_linear_model
 from ..inference import TVLGModel
 from ..trajopt.reference import initial_state_moments, measurement_variances
 
@@ -24,7 +24,7 @@ def exact_model(task: Task, condition: int = 0, process_noise: float = 1e-6) -> 
     ``quadratic`` observation mode replaces; ``measurement_noise`` is the task's ϖ. EM on this
     model (no refit) is the test of SPEC §7b: it must reach :func:`exact_model_optimum`.
     """
-    A, B, c = exact_linear_dynamics(task)
+    A, B, c = exact_linear_model(task)
     K, nx, nu = task.horizon, A.shape[0], B.shape[1]
     Sigma_P = np.zeros((K, nx + 1, nx + 1))
     Sigma_P[:, :nx, :nx] = process_noise * np.eye(nx)

@@ -369,14 +369,14 @@ class EMTrajectoryOptimizer:
             out_dir=None, progress: bool = False):
         """Return ``(controllers, records)`` of the real loop on ``env`` (see :func:`~.loop.run_em_loop`).
 
-        ``env`` is the true system, or a :class:`~emgps_casadi.config.Task` to build a
-        :class:`~emgps_casadi.envs.PointMass` of.
+        ``env`` is the true system, or a :class:`~emgps_casadi.config.Task` whose system
+        (:func:`~emgps_casadi.tasks.system_of`) builds it.
         """
         from .loop import run_em_loop
         from ..config import Task
 
         if isinstance(env, Task):
-            from ..envs import PointMass
+            from ..tasks import system_of
 
-            env = PointMass(env)
+            env = system_of(env).make_env()
         return run_em_loop(self, env, controller0, iterations, dynamics_settings, conditions, out_dir, progress)

@@ -8,9 +8,7 @@ package does not import MuJoCo.
 
 import gymnasium as gym
 
-# the starting controllers moved to ``emgps_casadi.controllers``; re-exported for old imports
-from ..controllers import drift_controller, proportional_controller
-from .pointmass import PointMass, exact_linear_dynamics
+from .pointmass import PointMass, drift_controller, exact_linear_dynamics, proportional_controller
 
 ENV_ID = "emgps/PointMass-v0"
 REACHER_ENV_ID = "emgps/Reacher-v0"

@@ -21,6 +21,7 @@ import numpy as np
 import pymunk
 
 from ..config import Task
+from ..controllers import LinearGaussianController
 from ..numerics import sample_gaussian
 from ..errors import UsageError
 
@@ -204,3 +205,37 @@ class PointMass(gym.Env):
         info = {"state": self._state.copy(), "cost": -reward, "step": self._k}
         return self._observe(self._state), reward, False, truncated, info
 
+
+# -- starting controllers for the point mass (SPEC §1) -----------------------------------------
+def proportional_controller(task: Task | None = None, gain: float = 4.0, variance: float = 0.5):
+    """Return ``u = -gain (p̃ - p*) + η``, ``η ~ N(0, variance·I)``: proportional feedback on the position.
+
+    A simple data-collecting controller (SPEC §2.5's identification checks); it acts on
+    whatever state it is given, the measured one in a rollout.
+    """
+    task = Task() if task is None else task
+    F = np.zeros((task.nu, task.nx))
+    F[0, 0] = F[1, 1] = -gain
+    e = gain * np.asarray(task.cost.x_target[:2], dtype=float)
+    return LinearGaussianController.constant(task.horizon, task.nx, task.nu, e=e, variance=variance, F=F)
+
+
+def drift_controller(task: Task | None = None, variance: float = 0.5):
+    """Return a deliberately weak start: no feedback, a constant feed-forward whose open-loop drift
+    from the mean training start reaches the target at the last step, ``Σ = variance·I``.
+
+    The feed-forward is solved on the exact model (walls and speed cap ignored), so it holds under
+    either actuation; under acceleration actuation the velocity-actuation formula this replaced
+    ended at [3.96, 5.67] instead of [5, 20].
+    """
+    task = Task() if task is None else task
+    A, B, c = exact_linear_dynamics(task)
+    K, nx, nu = task.horizon, task.nx, task.nu
+    start = np.mean([cond.mean for cond in task.conditions], axis=0)
+    # x_{K+1} = A^K x_1 + Σ_k A^{K−k} (B u + c): affine in a constant u
+    M, d, x = np.zeros((nx, nu)), np.zeros(nx), np.asarray(start, float)
+    for _ in range(K):
+        M, d, x = A @ M + B, A @ d + c, A @ x
+    target = np.asarray(task.cost.x_target, float)[:2]
+    e = np.linalg.lstsq(M[:2], target - (x + d)[:2], rcond=None)[0]
+    return LinearGaussianController.constant(K, nx, nu, e=e, variance=variance)

@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import Condition, Task
-from ..envs import PointMass
-from ..metrics import SuccessTest, final_distance, success, tested_state_and_action
+from ..tasks import system_of
+from ..metrics import SuccessTest, tested_state_and_action
 from ..rollouts import Policy, Trajectories, sample_rollouts
 from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
 from ..errors import UsageError
@@ -232,8 +232,9 @@ class Evaluation:
                           test_set: TestSet | None = None, seed: int | None = None) -> "Evaluation":
         """Return the evaluation of rollouts whose ``condition`` is the test distribution of each experiment."""
         x_K, _ = tested_state_and_action(traj)
-        return cls(cost_to_go=traj.cost_to_go(), final_position=x_K, final_distance=final_distance(traj, test),
-                   success=success(traj, test), action_variance=per_rollout_action_variance(traj.actions,
+        test = SuccessTest() if test is None else test
+        return cls(cost_to_go=traj.cost_to_go(), final_position=x_K, final_distance=test.distance(traj),
+                   success=test.passes(traj), action_variance=per_rollout_action_variance(traj.actions,
                                                                                             traj.condition),
                    distribution=traj.condition, test_set=test_set, seed=seed, trajectories=traj)
 
@@ -344,13 +345,13 @@ def evaluate_policy(task: Task, policy: Policy | Sequence[Policy] | Mapping[int,
         raise UsageError(f"n_rollouts: must be a positive integer, got {n_rollouts!r}")
     test_task = test_set.task(task)
     policies = _policies_per_distribution(policy, test_set.n_dists)
-    env = PointMass(test_task)
+    env = system_of(test_task).make_env()
     # one seed per distribution (not one for the batch) so that a per-distribution policy and
     # one shared policy meet the same initial states and noise (common random numbers)
     seeds = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(test_set.n_dists)]
     batches = [sample_rollouts(env, p, [j], int(n_rollouts), seed=s) for j, (p, s) in enumerate(zip(policies, seeds))]
     traj = Trajectories.concatenate(batches)
-    return Evaluation.from_trajectories(traj, SuccessTest.for_task(test_task), test_set=test_set, seed=seed)
+    return Evaluation.from_trajectories(traj, system_of(test_task).success_test(), test_set=test_set, seed=seed)
 
 
 def reference_evaluations(task: Task, test_set: TestSet, n_rollouts: int = 10, seed: int | None = 0,

@@ -118,11 +118,11 @@ def run_emgps(
     out_dir : folder for ``history.json``, ``controllers.npz``, ``policy.pt`` and the EM loop's
         files (``em/``, resumable); a temporary folder when ``None``
     """
-    from ..envs import PointMass
+    from ..tasks import system_of
 
     s = EMGPSSettings() if settings is None else settings
     if isinstance(env, Task):
-        env = PointMass(env)
+        env = system_of(env).make_env()
     task = env.unwrapped.task
     iterations = task.iterations if iterations is None else int(iterations)
     if iterations < 1:

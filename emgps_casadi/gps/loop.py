@@ -33,7 +33,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from ..config import Task, to_dict
-from ..controllers import LinearGaussianController, drift_controller, save_controllers
+from ..controllers import LinearGaussianController, save_controllers
 from ..dynamics import DynamicsFitter, DynamicsSettings
 from ..em.loop import evaluate_controller, reference_costs
 from ..files import check_same_run, package_versions, write_json
@@ -43,6 +43,7 @@ from . import mdgps, pigps, pilqr_gps
 from .linearize import linearize_policy
 from .settings import GPSSettings
 from .state import load_states, save_states
+from ..tasks import system_of
 from ..errors import UsageError
 
 ALGORITHM_MODULES = {"gps-pi": pigps, "gps-ilqg": pilqr_gps, "gps-md": mdgps}
@@ -89,8 +90,8 @@ def dynamics_settings_for(task: Task, settings: GPSSettings) -> DynamicsSettings
 
 def initial_controller(task: Task, settings: GPSSettings) -> LinearGaussianController:
     """Return the initial local controller of the settings' ``initialisation`` and ``initial_variance``."""
-    ctl = drift_controller(task, float(settings.resolved("initial_variance")))
-    return ctl if settings.resolved("initialisation") == "drift" else ctl.with_params(e=np.zeros_like(ctl.e))
+    return system_of(task).initial_controller(settings.resolved("initialisation"),
+                                              float(settings.resolved("initial_variance")))
 
 
 def run_gps(
@@ -116,11 +117,9 @@ def run_gps(
     out_dir : checkpoint folder (resumable)
     progress : show a progress bar
     """
-    from ..envs import PointMass
-
     s = GPSSettings() if settings is None else settings
     if isinstance(env, Task):
-        env = PointMass(env)
+        env = system_of(env).make_env()
     task = env.unwrapped.task
     K = task.horizon
     iterations = task.iterations if iterations is None else int(iterations)

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..config import Task
 from ..controllers import LinearGaussianController
-from ..envs import exact_linear_dynamics
+from ..tasks import exact_linear_model
 from ..numerics import symmetrise
 from .lqr import finite_horizon_lqr
 from .moment_hessian import MomentHessian, OracleHessian
@@ -125,7 +125,7 @@ def _oracle_nlp(K: int, nx: int, nu: int) -> _OracleNLP:
 
 
 def _parameters(task: Task, condition: int, action_cov: np.ndarray, measurement_noise: np.ndarray) -> np.ndarray:
-    A, B, c = exact_linear_dynamics(task)
+    A, B, c = exact_linear_model(task)
     cost = task.make_cost()
     K = task.horizon
     col = np.concatenate([A.reshape(-1, order="F"), B.reshape(-1, order="F"), c, cost.Qx.reshape(-1, order="F"),
@@ -193,6 +193,6 @@ def _solve_optimum(task: Task, condition: int, action_variance: float, start: Li
 
 def noise_blind_lqr(task: Task, condition: int = 0, action_variance: float = 1e-4) -> ReferenceController:
     """Return the finite-horizon LQR of the exact model (which ignores ϖ) and its expected cost under ϖ."""
-    A, B, c = exact_linear_dynamics(task)
+    A, B, c = exact_linear_model(task)
     ctl = finite_horizon_lqr(A, B, c, task.make_cost(), task.horizon, variance=action_variance)
     return ReferenceController("lqr", ctl, expected_cost(task, ctl, condition), {})

@@ -1,0 +1,38 @@
+"""The GPS-style point mass behind the task protocol (SPEC §1, §10)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..controllers import LinearGaussianController
+from ..metrics import SuccessTest
+from .protocol import System, register_system
+
+
+@register_system
+class PointMassSystem(System):
+    """The point mass of SPEC §1: exactly linear without walls, the paper's success test (SPEC §10)."""
+
+    name = "pointmass"
+
+    def make_env(self):
+        from ..envs import PointMass
+
+        return PointMass(self.task)
+
+    def success_test(self) -> SuccessTest:
+        """The paper's two ellipses around the task's target (SPEC §10)."""
+        return SuccessTest.for_task(self.task)
+
+    def exact_linear_model(self):
+        """The closed form of SPEC §1; ``None`` with walls or a speed cap, which make the system nonlinear."""
+        from ..envs import exact_linear_dynamics
+
+        p = self.task.physics
+        return None if p.walls or p.speed_cap is not None else exact_linear_dynamics(self.task)
+
+    def drift_controller(self, variance: float) -> LinearGaussianController:
+        """:func:`emgps_casadi.envs.pointmass.drift_controller`: reaches the target from the mean start at the last step."""
+        from ..envs import drift_controller
+
+        return drift_controller(self.task, variance)
