@@ -1,0 +1,97 @@
+"""The task protocol (SPEC §12): every task file in models/ through it, and a system of one's own."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from emgps_casadi import UsageError
+from emgps_casadi.config import Task, load_task
+from emgps_casadi.controllers import LinearGaussianController
+from emgps_casadi.rollouts import Trajectories, sample_rollouts
+from emgps_casadi.tasks import INITIAL_CONTROLLERS, PointMassSystem, System, register_system, system_of
+
+MODELS = sorted((Path(__file__).resolve().parents[1] / "models").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", MODELS, ids=lambda p: p.stem)
+def test_every_task_file_runs_through_the_protocol(path):
+    task = load_task(path)
+    system = system_of(task)
+    env = system.make_env()
+    obs, _ = env.reset(seed=0, options={"condition": 0})
+    assert obs.shape == (system.nx,) and env.action_space.shape == (system.nu,)
+    for kind in INITIAL_CONTROLLERS:
+        if kind == "lqr" and system.exact_linear_model() is None:
+            with pytest.raises(UsageError, match="no exact linear model"):
+                system.initial_controller(kind, 0.1)
+            continue
+        ctl = system.initial_controller(kind, 0.1)
+        assert (ctl.K, ctl.nx, ctl.nu) == (system.horizon, system.nx, system.nu)
+        np.testing.assert_allclose(ctl.cov, np.broadcast_to(0.1 * np.eye(system.nu), ctl.cov.shape))
+    model = system.exact_linear_model()
+    if model is not None:
+        # the exact model is the environment's physics: one step from a given state, no noise
+        A, B, c = model
+        x0, u = np.array([1.0, 6.0, 0.5, -0.2]), np.array([3.0, -2.0])
+        env.reset(seed=0, options={"x0": x0})
+        env.step(u)
+        np.testing.assert_allclose(env.unwrapped._get_state(), A @ x0 + B @ u + c, atol=1e-9)
+
+
+def hand_built(task: Task, final_positions, tested_actions) -> Trajectories:
+    """Rollouts whose tested state x_K and action u_{K-1} (SPEC §10's indices) are the given ones."""
+    N, K = len(final_positions), task.horizon
+    states = np.zeros((N, K + 1, 4))
+    actions = np.zeros((N, K, 2))
+    states[:, K - 1, :2] = final_positions
+    actions[:, K - 2] = tested_actions
+    states[:, K, :2] = 100.0  # the state after the last action is not tested
+    actions[:, K - 1] = 100.0  # nor is the last action
+    return Trajectories(states, states.copy(), actions, np.zeros((N, K)), np.ones((N, K)), np.zeros(N, int))
+
+
+def test_the_point_mass_success_test_on_hand_built_cases():
+    task = Task()
+    test = system_of(task).success_test()
+    target = np.array(task.cost.x_target[:2])
+    traj = hand_built(task,
+                      [target, target + [0.79, 0], target + [0, 1.99], target + [0.81, 0], target, target],
+                      [[0, 0], [0, 0], [0, 0], [0, 0], [0.39, 0], [0, 1.51]])
+    np.testing.assert_array_equal(test.passes(traj), [True, True, True, False, True, False])
+    np.testing.assert_allclose(test.distance(traj), [0, 0.79, 1.99, 0.81, 0, 0], atol=1e-12)
+
+
+def test_an_unknown_system_is_named():
+    with pytest.raises(UsageError, match="system: unknown system 'cartpole'"):
+        system_of(Task().replace(system="cartpole"))
+    with pytest.raises(UsageError, match="system: expected the name of a system"):
+        Task().replace(system=3)
+    with pytest.raises(UsageError, match="initial controller: unknown option 'pd'"):
+        system_of(Task()).initial_controller("pd", 1.0)
+
+
+def test_a_system_of_ones_own_drives_the_loops_through_the_protocol():
+    """A registered system changes what the loops sample: here the point mass with a doubled action."""
+
+    class DoubledPointMass(PointMassSystem):
+        name = "doubled-pointmass"
+
+        def make_env(self):
+            env = super().make_env()
+            step = env.step
+            env.step = lambda u: step(2.0 * np.asarray(u))
+            return env
+
+    register_system(DoubledPointMass)
+    task = Task().replace(system="doubled-pointmass", noise__variance=0.0, horizon=5)
+    system = system_of(task)
+    assert isinstance(system, DoubledPointMass) and isinstance(system, System)
+    ctl = LinearGaussianController.constant(5, 4, 2, e=np.array([1.0, 1.0]), variance=1e-12)
+    traj = sample_rollouts(system.make_env(), ctl, [0], 1, seed=0)
+    plain = sample_rollouts(PointMassSystem(task).make_env(), ctl, [0], 1, seed=0)
+    dt_damp = task.physics.dt * (1 - task.physics.damping * task.physics.dt)
+    # velocity actuation: each step moves the position by dt·(1 − c·dt)·(u + g·dt), u doubled
+    np.testing.assert_allclose(traj.states[0, -1, 0] - plain.states[0, -1, 0], 5 * dt_damp * 1.0, rtol=1e-6)
+    with pytest.raises(UsageError, match="expected a System subclass"):
+        register_system(object)
