@@ -116,16 +116,22 @@ def findings(table: dict) -> list[str]:
         return " / ".join(f"{100 * (last(name, c)['policy_cost'] / last(name, c)['reference']['oracle'] - 1):+.0f} %"
                           for c in table[name])
 
-    def peak(name):
-        worst = max((r for c in table[name] for r in table[name][c] if "policy_cost" in r), key=lambda r: r["policy_cost"])
-        return worst["policy_cost"], worst["iteration"]
+    def rise(name):
+        """The largest factor by which the policy's cost rose from one iteration to the next (a divergent step)."""
+        best = (0.0, None)
+        for c, rows in table[name].items():
+            costs = [(r["iteration"], r["policy_cost"]) for r in rows if "policy_cost" in r]
+            for (_, a), (i, b) in zip(costs, costs[1:]):
+                best = max(best, (b / a, i), key=lambda t: t[0])
+        return best
 
     out = ["", "## What this shows", ""]
     md = [n for n in ("gps-md/gps-fit", "gps-md/noise-aware", "gps-md/noise-free") if n in table]
     if md:
         out.append("- **GPS:MD's global policy against the optimum** at the last iteration (condition 0 / 1): "
-                   + "; ".join(f"{LABELS[n]} {gap(n)}" for n in md) + ". Its worst iteration on the way: "
-                   + "; ".join(f"{LABELS[n]} {peak(n)[0]:.3g} (iteration {peak(n)[1]})" for n in md) + ".")
+                   + "; ".join(f"{LABELS[n]} {gap(n)}" for n in md) + ". The largest rise of its cost from one iteration to the next: "
+                   + "; ".join(f"{LABELS[n]} ×{rise(n)[0]:.3g} (iteration {rise(n)[1]})" for n in md)
+                   + " (below 1: it fell at every iteration).")
     noisy = [n for n in table if "noise-free" not in n]
     if noisy:
         best = max(last(n, c)["policy_success"] for n in noisy for c in table[n])
