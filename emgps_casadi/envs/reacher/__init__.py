@@ -1,4 +1,6 @@
-"""MuJoCo's Reacher-v5 as a system: geometry, environment, cost and the simulator's derivatives (SPEC §12).
+"""MuJoCo's Reacher-v5 as a system: geometry, environment, cost, the simulator's derivatives and the
+success test (SPEC §12); the iterative yardsticks and their Monte Carlo are in
+:mod:`emgps_casadi.trajopt.reacher_yardsticks`.
 
 Registered as ``emgps/Reacher-v0`` (``gymnasium.make("emgps/Reacher-v0", conditions=..., noise=...)``).
 """
@@ -7,6 +9,7 @@ from .condition import ReacherCondition, check_target
 from .cost import ReacherCost, cost_functions
 from .derivatives import SimulatorDerivatives, linearize_trajectory
 from .env import Reacher
+from .success import ACTION_RADIUS, SUCCESS_RADIUS, reacher_success
 from .model import (
     ReacherGeometry,
     fingertip,
@@ -18,6 +21,8 @@ from .model import (
 )
 
 __all__ = [
+    "ACTION_RADIUS",
+    "SUCCESS_RADIUS",
     "Reacher",
     "ReacherCondition",
     "ReacherCost",
@@ -32,4 +37,5 @@ __all__ = [
     "reacher_frame_skip",
     "reacher_geometry",
     "reacher_model",
+    "reacher_success",
 ]
