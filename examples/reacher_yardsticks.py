@@ -141,6 +141,7 @@ def main(argv=None) -> int:
     parser.add_argument("--noises", type=float, nargs="+", default=[1e-2, 1e-3])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="one target, one noise, 10 rollouts")
+    parser.add_argument("--doc", default=None, help="also write the markdown here (docs/reacher_yardsticks.md)")
     args = parser.parse_args(argv)
     targets, noises, rollouts = TARGETS, args.noises, args.rollouts
     if args.quick:
@@ -151,6 +152,8 @@ def main(argv=None) -> int:
     write_json(out / "results.json", res)
     text = markdown(res)
     (out / "reacher_yardsticks.md").write_text(text)
+    if args.doc:
+        Path(args.doc).write_text(text)
     print(text)
     return 0
 
