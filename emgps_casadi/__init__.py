@@ -14,6 +14,7 @@ from .config import ConfigError, Task, UsageError, load_task
 from .controllers import LinearGaussianController, theta_step_layout
 from .costs import QuadraticCost
 from .envs import ENV_ID, PointMass
+from .errors import NumericalError
 from .rollouts import Trajectories, sample_rollouts
 
 __version__ = "0.1.0"
@@ -22,6 +23,7 @@ __all__ = [
     "ConfigError",
     "ENV_ID",
     "LinearGaussianController",
+    "NumericalError",
     "PointMass",
     "QuadraticCost",
     "Task",

@@ -29,7 +29,7 @@ import numpy as np
 from .config import Task
 from .files import save_npz
 from .numerics import floor_eigenvalues
-from .errors import UsageError
+from .errors import NumericalError, UsageError
 
 
 class ControllerThetaLayout(NamedTuple):
@@ -202,17 +202,24 @@ class LinearGaussianController:
         return cls(F=F, e=steps[:, lay.e].copy(), chol=chol)
 
     @classmethod
-    def from_covariance(cls, F, e, cov) -> "LinearGaussianController":
-        """Build a controller from covariances ``Σ_k`` (must be symmetric positive definite)."""
+    def from_covariance(cls, F, e, cov, computed_by: str | None = None) -> "LinearGaussianController":
+        """Build a controller from covariances ``Σ_k`` (must be symmetric positive definite).
+
+        ``computed_by`` names the computation the covariances come from (``"PI²"``): a bad one is
+        then a :class:`~emgps_casadi.errors.NumericalError` that says so; without it the
+        covariances are the caller's input and a bad one is a :class:`UsageError`.
+        """
         cov = _as_float_array("cov", cov, 3)
         chol = np.empty_like(cov)
+        fail = UsageError if computed_by is None else NumericalError
+        where = "" if computed_by is None else f"{computed_by}: "
         for k, S in enumerate(cov):
             if not np.allclose(S, S.T, rtol=1e-10, atol=1e-12):
-                raise UsageError(f"cov[{k}] is not symmetric")
+                raise fail(f"{where}cov[{k}] is not symmetric")
             try:
                 chol[k] = np.linalg.cholesky(S).T
             except np.linalg.LinAlgError:
-                raise UsageError(f"cov[{k}] is not positive definite") from None
+                raise fail(f"{where}cov[{k}] is not positive definite") from None
         return cls(F=F, e=e, chol=chol)
 
     @classmethod

@@ -9,3 +9,10 @@ class UsageError(ValueError):
     missing key 'records'``); the ``emgps`` command prints it without a traceback. Errors that
     signal a bug or a numerical failure are never of this type.
     """
+
+
+class NumericalError(ArithmeticError):
+    """A computation that failed numerically: a computed covariance that lost definiteness, a
+    non-finite improvement. The message starts with where it happened (``PI²: cov[3] is not
+    positive definite``); the ``emgps`` command keeps its traceback, as for a bug, since no flag
+    the user typed can fix it."""

@@ -132,3 +132,38 @@ def test_drift_controller_reaches_the_target_at_the_last_step(actuation):
     assert not np.any(ctl.F)
 
 
+
+
+def test_a_computed_covariance_that_is_not_pd_is_a_numerical_error_that_says_where():
+    from emgps_casadi import NumericalError, UsageError
+
+    F, e = np.zeros((2, 1, 1)), np.zeros((2, 1))
+    bad = np.array([[[1.0]], [[-1e-3]]])
+    with pytest.raises(UsageError, match=r"^cov\[1\] is not positive definite"):
+        LinearGaussianController.from_covariance(F, e, bad)  # the caller's input
+    with pytest.raises(NumericalError, match=r"^PI²: cov\[1\] is not positive definite") as info:
+        LinearGaussianController.from_covariance(F, e, bad, computed_by="PI²")
+    assert not isinstance(info.value, ValueError)  # never printed as a user error by the CLI
+
+
+def test_the_cli_keeps_the_traceback_of_a_numerical_failure(monkeypatch, tmp_path, capsys):
+    """A numerical failure deep in a run propagates (a traceback); a user error is one line with status 2."""
+    from emgps_casadi import NumericalError, cli
+
+    assert cli.main(["rollout", str(tmp_path / "missing.toml"), "--out", str(tmp_path)]) == 2
+    assert "no such task file" in capsys.readouterr().err
+
+    def failing(args):
+        raise NumericalError("PI²: cov[3] is not positive definite")
+
+    build = cli.build_parser
+
+    def build_failing():
+        parser = build()
+        for action in parser._subparsers._group_actions[0].choices.values():
+            action.set_defaults(func=failing)
+        return parser
+
+    monkeypatch.setattr(cli, "build_parser", build_failing)
+    with pytest.raises(NumericalError, match="PI²"):
+        cli.main(["rollout", "models/pointmass.toml", "--out", str(tmp_path)])

@@ -134,8 +134,10 @@ def test_step_multiplier_hand_computed():
     assert step_multiplier(1.0, -1.0, 1.0) == pytest.approx(0.25)  # worse: 1/(2·2)
     assert step_multiplier(1.0, 1.0, 4.0, high=10.0) == pytest.approx(10.0)  # pred = act: ×5, capped at high
     assert step_multiplier(1.0, -100.0, 0.5, low=0.1) == pytest.approx(0.1)
-    with pytest.raises(ValueError, match="finite"):
-        step_multiplier(np.nan, 0.0, 1.0)
+    from emgps_casadi import NumericalError
+
+    with pytest.raises(NumericalError, match="step_multiplier: the predicted and actual improvements must be finite"):
+        step_multiplier(np.nan, 0.0, 1.0)  # computed improvements, not the user's input
 
 
 def test_per_step_kl_meets_each_bound_and_sums_to_the_total():

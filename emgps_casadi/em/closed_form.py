@@ -93,7 +93,7 @@ def state_action_mstep(model: TVLGModel, controller: LinearGaussianController, m
     G = np.linalg.solve(np.swapaxes(am.S, 1, 2), np.swapaxes(am.Euz, 1, 2)).swapaxes(1, 2)
     Sig = (am.Euu - G @ np.swapaxes(am.Euz, 1, 2)) / am.N
     Sig = 0.5 * (Sig + np.swapaxes(Sig, 1, 2))
-    return LinearGaussianController.from_covariance(G[:, :, :nx], G[:, :, nx], Sig)
+    return LinearGaussianController.from_covariance(G[:, :, :nx], G[:, :, nx], Sig, computed_by="closed-form M-step")
 
 
 def state_action_expected_loglik(model: TVLGModel, controller: LinearGaussianController, am: ActionMoments) -> float:

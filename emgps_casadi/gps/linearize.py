@@ -89,4 +89,4 @@ def linearize_policy(mean_fn, states: np.ndarray, policy_cov: np.ndarray,
         F[k] = cho_solve(factor, Sxu).T
         e[k] = mean[nx:] - F[k] @ mean[:nx]
         cov[k] = symmetrise(Suu - F[k] @ Sxx @ F[k].T + cov_pol[k])
-    return LinearGaussianController.from_covariance(F, e, cov)
+    return LinearGaussianController.from_covariance(F, e, cov, computed_by="policy linearisation")

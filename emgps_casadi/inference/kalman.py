@@ -24,7 +24,7 @@ from scipy.linalg import lapack as _lapack
 from ..numerics import LOG_2PI
 from ..numerics import symmetrise
 from .lgssm import LGSSM, TVLGModel, closed_loop_gamma, closed_loop_noise
-from ..errors import UsageError
+from ..errors import NumericalError, UsageError
 
 
 class FilterResult(NamedTuple):
@@ -95,7 +95,7 @@ def _chol_solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Return ``M⁻¹ B`` from the lower Cholesky factor ``L`` of ``M`` (``B`` 2-D)."""
     X, info = _lapack.dpotrs(L, B, lower=1)
     if info != 0:  # pragma: no cover - only on invalid arguments
-        raise UsageError(f"dpotrs failed with info = {info}")
+        raise NumericalError(f"Cholesky solve: LAPACK dpotrs failed with info = {info}")
     return X
 
 
@@ -387,7 +387,7 @@ def expected_loglik(model: TVLGModel, controller, moments: Moments, per_step: bo
         try:
             Lp = _chol(Pi[k])
         except np.linalg.LinAlgError:
-            raise UsageError(f"closed-loop noise covariance Π[{k}] is not positive definite") from None
+            raise NumericalError(f"expected log-likelihood: the closed-loop noise covariance Π[{k}] is not positive definite") from None
         logdet = 2.0 * np.sum(np.log(np.diag(Lp)))
         tr = np.trace(_chol_solve(Lp, W[k]))
         terms[k] = -0.5 * (moments.N * ((nx + ny) * LOG_2PI + logdet) + tr)

@@ -180,7 +180,7 @@ def ilqg(system, start, noise, plan_noise=None, action_variance: float = 1e-6, m
         history.append(Jn)
         # the next solve starts from these gains (box rows are zeroed there): the same local optimum
         start_ctl = LinearGaussianController.from_covariance(F, U - np.einsum("kij,kj->ki", F, X[:-1]),
-                                                             pr.action_cov)
+                                                             pr.action_cov, computed_by="iLQG")
         done = J - Jn <= tol * max(1.0, abs(Jn))
         J = Jn
         if done:
@@ -188,7 +188,7 @@ def ilqg(system, start, noise, plan_noise=None, action_variance: float = 1e-6, m
             break
     e = U - np.einsum("kij,kj->ki", F, X[:-1])  # the controller's mean is the final nominal
     cov = np.broadcast_to(action_variance * np.eye(nu), (K, nu, nu))
-    ctl = LinearGaussianController.from_covariance(F, e, cov)
+    ctl = LinearGaussianController.from_covariance(F, e, cov, computed_by="iLQG")
     pr_eval = lq_problem(system, X, U, noise, action_variance, eval_hessian)
     expected = moments(pr_eval, F, e).total
     info = {"iterations": it, "converged": converged, "history": history, "alphas": alphas,

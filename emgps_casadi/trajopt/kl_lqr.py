@@ -25,7 +25,7 @@ import numpy as np
 from ..controllers import LinearGaussianController
 from ..costs import QuadraticCost
 from ..numerics import symmetrise
-from ..errors import UsageError
+from ..errors import NumericalError, UsageError
 
 ETA_MIN, ETA_MAX = 1e-8, 1e16
 DELTA0 = 1e-4
@@ -175,7 +175,7 @@ def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = Non
         if res is None:
             raise UsageError("the cost is not convex in the action (Quu not positive definite) and there is no "
                              "previous controller to regularise it")
-        return KLLQRResult(LinearGaussianController.from_covariance(*res), 1.0, 0.0, "unconstrained", 1)
+        return KLLQRResult(LinearGaussianController.from_covariance(*res, computed_by="LQR"), 1.0, 0.0, "unconstrained", 1)
     if epsilon is None or not (np.isfinite(epsilon) and epsilon > 0):
         raise UsageError(f"epsilon: a positive KL bound is needed with a previous controller, got {epsilon!r}")
     lo, hi = ETA_MIN, ETA_MAX
@@ -191,7 +191,7 @@ def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = Non
             res = backward_pass(A, B, c, C, cvec, prev, eta)
         if res is None:
             return KLLQRResult(prev, eta, 0.0, "no-pd-solution", it)
-        new = LinearGaussianController.from_covariance(*res)
+        new = LinearGaussianController.from_covariance(*res, computed_by="KL-LQR")
         kl = kl_divergence(A, B, c, W, new, prev, m1, P1)
         best = KLLQRResult(new, eta, kl, "max-iterations", it)
         if abs(kl - epsilon) < tol * epsilon:
@@ -216,7 +216,7 @@ def step_multiplier(predicted: float, actual: float, multiplier: float, low: flo
     that made things worse (``act < 0``) shrinks it.
     """
     if not (np.isfinite(predicted) and np.isfinite(actual)):
-        raise UsageError(f"step_multiplier: predicted and actual improvements must be finite, got {predicted}, {actual}")
+        raise NumericalError(f"step_multiplier: the predicted and actual improvements must be finite, got {predicted}, {actual}")
     new = predicted / (2.0 * max(1e-4, predicted - actual))
     return float(np.clip(np.clip(new, 0.1, 5.0) * multiplier, low, high))
 
@@ -320,7 +320,7 @@ def kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev: LinearGaussianController, ep
         res, eta, lo = _per_step_pd_pass(A, B, c, C, cvec, prev, eta, lo)
         if res is None:
             return KLLQRResult(prev, eta, np.zeros(K), "no-pd-solution", it)
-        new = LinearGaussianController.from_covariance(*res)
+        new = LinearGaussianController.from_covariance(*res, computed_by="per-step KL-LQR")
         kl = kl_per_step(A, B, c, W, new, prev, m1, P1)
         result = KLLQRResult(new, eta.copy(), kl, "max-iterations", it)
         inactive = (kl < eps) & (eta <= ETA_MIN * (1 + 1e-12))

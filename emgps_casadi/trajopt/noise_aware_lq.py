@@ -857,7 +857,7 @@ def noise_aware_lq(problem: LQProblem, start: LinearGaussianController | None = 
         else:
             F, e, J, info = _ipopt(pr, F0, e0)
     info = {"method": method, "seconds": time.perf_counter() - t0, **info}
-    ctl = LinearGaussianController.from_covariance(F, e, pr.action_cov)
+    ctl = LinearGaussianController.from_covariance(F, e, pr.action_cov, computed_by="noise-aware LQ")
     return LQSolution(ctl, J, info)
 
 
@@ -873,7 +873,8 @@ def lqr_controller(problem: LQProblem) -> LinearGaussianController:
     F = _lqr_gains(problem)
     a = _mean_part(problem)
     _, m = _mean_gradient(problem, a)
-    return LinearGaussianController.from_covariance(F, a - np.einsum("kij,kj->ki", F, m[:-1]), problem.action_cov)
+    return LinearGaussianController.from_covariance(F, a - np.einsum("kij,kj->ki", F, m[:-1]), problem.action_cov,
+                                                   computed_by="LQR")
 
 
 def noise_blind_lq(problem: LQProblem) -> LQSolution:

@@ -110,5 +110,5 @@ def pi2_update(controller: LinearGaussianController, states: np.ndarray, actions
         eta = temperature(S[:, k], epsilon, eta_min)
         e[k], cov[k], w = reward_weighted(ffw[:, k], S[:, k], eta, controller.cov[k], covariance_damping)
         etas[k], ess[k] = eta, 1.0 / np.sum(w**2)
-    new = LinearGaussianController.from_covariance(controller.F.copy(), e, cov)
+    new = LinearGaussianController.from_covariance(controller.F.copy(), e, cov, computed_by="PI²")
     return PI2Result(new, etas, ess)

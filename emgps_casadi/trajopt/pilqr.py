@@ -124,5 +124,5 @@ def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController
         ffw = q.e[k] + noise[:, k] @ q.chol[k]  # the rollouts' noise, re-synthesised around the LQR step
         etas[k] = temperature(S_total[:, k], pi2_epsilon, eta_min)
         e[k], cov[k], _ = reward_weighted(ffw, S_res[:, k], etas[k], q.cov[k], covariance_damping)
-    new = LinearGaussianController.from_covariance(q.F.copy(), e, cov)
+    new = LinearGaussianController.from_covariance(q.F.copy(), e, cov, computed_by="PILQR")
     return PILQRResult(new, lqr, R, etas)
