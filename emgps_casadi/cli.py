@@ -100,9 +100,10 @@ def cmd_rollout(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     traj.save(out / "rollouts.npz")
-    fig = plot_trajectories(traj, task.cost.x_target, title=f"{task.name}: {args.controller} controller")
+    fig = plot_trajectories(traj, task.cost.x_target, title=f"{task.name}: {args.controller} controller",
+                            radii=system.success_test().position_radii)
     fig.savefig(out / "trajectories.png", dpi=110)
-    dist = np.linalg.norm(traj.states[:, -1, :2] - np.asarray(task.cost.x_target[:2]), axis=1)
+    dist = system.success_test().distance(traj)  # at the tested state, as every other report
     summary = {
         "task": task.name,
         "controller": args.controller,

@@ -15,13 +15,16 @@ from ..errors import UsageError
 if TYPE_CHECKING:  # for the annotations only: the figures read the evaluations' attributes
     from .protocol import Evaluation
 
-SUCCESS_RADII = (0.8, 2.0)
-"""Radii of the success ellipse around the target position (SPEC §10)."""
+def plot_trajectories(traj: Trajectories, target, title: str = "", radii=None) -> Figure:
+    """Return a figure of the true paths in the plane and the distance to the target over time.
 
+    ``radii``: the success test's position ellipse to draw around the target (default: the
+    paper's, :class:`~emgps_casadi.metrics.SuccessTest`).
+    """
+    from ..metrics import SuccessTest
 
-def plot_trajectories(traj: Trajectories, target, title: str = "") -> Figure:
-    """Return a figure of the true paths in the plane and the distance to the target over time."""
     target = np.asarray(target, dtype=float)
+    radii = SuccessTest().position_radii if radii is None else radii
     fig = Figure(figsize=(10, 4.2), layout="constrained")
     ax_xy, ax_d = fig.subplots(1, 2)
     colors = {c: f"C{i}" for i, c in enumerate(np.unique(traj.condition))}
@@ -32,7 +35,7 @@ def plot_trajectories(traj: Trajectories, target, title: str = "") -> Figure:
         ax_xy.plot(*traj.states[n, 0, :2], "o", color=col, ms=4)
         dist = np.linalg.norm(traj.states[n, :, :2] - target[:2], axis=1)
         ax_d.plot(np.arange(traj.K + 1), dist, color=col, lw=1, alpha=0.8)
-    ax_xy.add_patch(Ellipse(target[:2], 2 * SUCCESS_RADII[0], 2 * SUCCESS_RADII[1], fill=False, ls="--", color="k"))
+    ax_xy.add_patch(Ellipse(target[:2], 2 * radii[0], 2 * radii[1], fill=False, ls="--", color="k"))
     ax_xy.plot(*target[:2], "k*", ms=12, label="target")
     ax_xy.set(xlabel="px", ylabel="py", title="true paths (lines) and measurements (dots)")
     ax_xy.legend(loc="best")
