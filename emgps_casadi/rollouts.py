@@ -161,6 +161,10 @@ def sample_rollouts(
                 if not np.all(np.isfinite(u)):
                     raise FloatingPointError(f"policy returned a non-finite action at step {k} (condition {c})")
                 obs, _, terminated, truncated, info = env.step(u)
+                if terminated and k < K - 1:
+                    # time-varying controllers and the fitted models need every rollout K steps long
+                    raise UsageError(f"the environment terminated at step {k + 1} of {K} (condition {c}); the "
+                                     "learners need fixed-horizon rollouts: turn the environment's termination off")
                 us.append(u)
                 xs.append(info["state"])
                 os_.append(obs)

@@ -92,3 +92,20 @@ def test_errors():
         sample_rollouts(env, lambda k, x, r: np.zeros(2), [0], 0)
     with pytest.raises(FloatingPointError, match="non-finite action at step 0"):
         sample_rollouts(env, lambda k, x, r: np.full(2, np.nan), [0], 1)
+
+
+def test_an_environment_that_terminates_early_is_refused_by_name():
+    from emgps_casadi import PointMass, UsageError
+    from emgps_casadi.controllers import LinearGaussianController
+
+    env = PointMass()
+    step = env.step
+
+    def terminating(u):
+        obs, r, _, truncated, info = step(u)
+        return obs, r, info["step"] == 3, truncated, info
+
+    env.step = terminating
+    ctl = LinearGaussianController.constant(env.horizon, 4, 2, variance=0.1)
+    with pytest.raises(UsageError, match=r"terminated at step 3 of 30 \(condition 0\)"):
+        sample_rollouts(env, ctl, [0], 1, seed=0)
