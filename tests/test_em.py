@@ -265,6 +265,18 @@ def test_a_worse_mstep_result_is_replaced_and_recorded(problem, monkeypatch):
     np.testing.assert_allclose(new.to_theta(), opt._floored(ctl).to_theta())
 
 
+def test_an_mstep_that_stops_early_but_raises_the_objective_is_kept_and_recorded(problem):
+    model, ctl, y = problem
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings.paper(mode="data", covariance_update="mstep", ipopt_max_iter=1))
+    _, hist = opt.fit(model, ctl, y=y, iterations=1)
+    rec = hist[0]
+    assert rec.aux_mstep > rec.aux_before  # one IPOPT iteration already raised 𝓛 …
+    assert any(e.startswith("mstep-unconverged: IPOPT stopped with Maximum_Iterations_Exceeded after 1 iterations")
+               for e in rec.events), rec.events  # … and the stop is in the record
+    full = EMTrajectoryOptimizer(small_cost(), EMSettings.paper(mode="data", covariance_update="mstep"))
+    assert not any(e.startswith("mstep-unconverged") for e in full.fit(model, ctl, y=y, iterations=1)[1][0].events)
+
+
 def test_a_harmful_information_update_backs_off_and_is_recorded(problem, monkeypatch):
     import emgps_casadi.em.optimizer as optimizer_module
 

@@ -222,6 +222,10 @@ class EMTrajectoryOptimizer:
                                   "kept θ^i")
                     log.warning("M-step did not improve the auxiliary function (%s); keeping θ^i", stats["status"])
                 theta_m, stats["objective"] = theta_i.copy(), aux0
+            elif not stats.get("success", True):
+                # an IPOPT solve that stopped early but raised 𝓛 is kept (EM only needs a rise), and said
+                events.append(f"mstep-unconverged: IPOPT stopped with {stats['status']} after {stats.get('iterations')} "
+                              f"iterations; 𝓛 rose from {aux0:.6g} to {aux_raw:.6g}, step kept")
             return theta_m, stats, aux_raw
 
         newton_info = None
