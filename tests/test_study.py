@@ -68,6 +68,23 @@ def test_aggregates_are_recomputed_from_the_cells(tiny_study):
     assert again["GPS:MD"]["cost_q3"] == pytest.approx(row["cost_q3"])
 
 
+def test_a_row_with_fewer_seeds_than_asked_says_so_and_counts_the_attempts(tiny_study):
+    from emgps_casadi.study.report import results_table
+
+    out, config, _ = tiny_study
+    cell = json.loads((cell_folder(out, "GPS:MD", 0) / "evaluation.json").read_text())
+    asked = config.replace(variants=("GPS:MD", "GPS:PI"), seeds=(0, 1))
+    rows = aggregate({"GPS:MD": {0: cell}}, {}, asked, attempts={"GPS:MD": {0: 2, 1: 2}, "GPS:PI": {0: 2, 1: 2}})
+    assert rows["GPS:MD"]["seeds"] == [0] and rows["GPS:MD"]["seeds_asked"] == 2
+    assert rows["GPS:MD"]["attempts"] == {"0": 2, "1": 2}
+    assert rows["GPS:PI"]["failed"] and rows["GPS:PI"]["seeds"] == []
+    table = results_table({"variants": rows})
+    assert "| GPS:MD (**1 of 2 seeds**) (retried: seed 0, 1) |" in table
+    assert "| GPS:PI | failed on every seed |" in table
+    full = aggregate({"GPS:MD": {0: cell}}, {}, config.replace(variants=("GPS:MD",)))
+    assert "seeds**" not in results_table({"variants": full}) and "retried" not in results_table({"variants": full})
+
+
 def test_a_rerun_keeps_the_finished_cells_and_refuses_another_configuration(tiny_study):
     out, config, summary = tiny_study
     stamp = (cell_folder(out, "EM-GPS:MD", 0) / "evaluation.json").stat().st_mtime_ns

@@ -83,13 +83,19 @@ def results_table(summary: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|"]
     for name, r in summary["variants"].items():
         if r.get("failed"):
-            lines.append(f"| {name} | failed | | | | | | | |")
+            lines.append(f"| {name} | failed on every seed | | | | | | | |")
             continue
         local = r.get("local_controllers")
         local_s = f"{local['success']:.1f}" if local else "–"
         av = "–" if r["action_var"] is None else f"{r['action_var']:.3g}"
         train = f"{r['train_seconds'] / 60:.1f}" if "train_seconds" in r else "–"
-        lines.append(f"| {name} | {_fmt_ci(r)} | {r['success']['per_seed']} | {r['cost_median']:.1f} "
+        label = name
+        if "seeds_asked" in r and len(r["seeds"]) < r["seeds_asked"]:
+            label = f"{name} (**{len(r['seeds'])} of {r['seeds_asked']} seeds**)"  # a failed cell is left out
+        retried = sorted(int(s) for s, n in r.get("attempts", {}).items() if n > 1)
+        if retried:
+            label += f" (retried: seed {', '.join(map(str, retried))})"
+        lines.append(f"| {label} | {_fmt_ci(r)} | {r['success']['per_seed']} | {r['cost_median']:.1f} "
                      f"[{r['cost_q1']:.1f}, {r['cost_q3']:.1f}] | {av} | {r['final_distance_mean']:.2f} | {local_s} "
                      f"| {r['learning_samples']} | {train} |")
     return "\n".join(lines)

@@ -76,13 +76,20 @@ def _confidence_interval(values, n: int) -> list | None:
     return [float(max(0.0, values.mean() - half)), float(min(n, values.mean() + half))]
 
 
-def aggregate(results: dict, references: dict, config: StudyConfig) -> dict:
-    """Return the per-variant rows of ``summary.json`` from the cells' results (see :func:`reproduce`)."""
+def aggregate(results: dict, references: dict, config: StudyConfig, attempts: dict | None = None) -> dict:
+    """Return the per-variant rows of ``summary.json`` from the cells' results (see :func:`reproduce`).
+
+    Each row says over how many of the seeds asked for it averages (``seeds`` against
+    ``seeds_asked``: a failed cell is left out, not hidden) and how often each cell was run
+    (``attempts``, the scheduler's one retry included).
+    """
     rows = {}
+    attempts = {} if attempts is None else attempts
     for name in config.variants:
         cells = [results[name][s] for s in config.seeds if results.get(name, {}).get(s)]
+        tries = {str(s): int(attempts.get(name, {}).get(s, 1)) for s in config.seeds}
         if not cells:
-            rows[name] = {"failed": True}
+            rows[name] = {"failed": True, "seeds": [], "seeds_asked": len(config.seeds), "attempts": tries}
             continue
         evs = [Evaluation.from_dict(c["policy"]) for c in cells]
         counts = [int(e.success.sum()) for e in evs]
@@ -104,6 +111,8 @@ def aggregate(results: dict, references: dict, config: StudyConfig) -> dict:
                                for i, p in enumerate(cells[0]["learning_curve"])],
             "train_seconds": float(np.mean([c["train_seconds"] for c in cells])),
             "seeds": [c["seed"] for c in cells],
+            "seeds_asked": len(config.seeds),
+            "attempts": tries,
             "measures": variant(name).measures,
         }
         if variant(name).is_emgps:
@@ -152,8 +161,10 @@ def reproduce(out, config: StudyConfig | None = None, task: Task | None = None, 
     jobs = default_jobs() if jobs is None else int(jobs)
     results: dict = {}
     failures = []
+    attempts: dict = {}
     finished, refs, ref_seconds = _run_cells(task, config, out, test_set, jobs, progress)
-    for name, seed, result, error in finished:
+    for name, seed, result, error, tries in finished:
+        attempts.setdefault(name, {})[seed] = tries
         if error is None:
             results.setdefault(name, {})[seed] = result
         else:
@@ -162,7 +173,7 @@ def reproduce(out, config: StudyConfig | None = None, task: Task | None = None, 
             (cell_folder(out, name, seed) / "error.txt").write_text(error)
     references = {"exact-model optimum": refs["oracle"], "noise-blind LQR": refs["lqr"]}
     summary = {
-        "variants": aggregate(results, references, config),
+        "variants": aggregate(results, references, config, attempts),
         "failed_cells": failures,
         "config": config.to_dict(),
         "task": to_dict(task),
@@ -250,5 +261,5 @@ def _run_cells(task, config, out, test_set, jobs, progress):
     refs = outcomes.pop(("refs",))
     if refs.error:
         raise RuntimeError(f"the references (exact-model optimum, noise-blind LQR) failed:\n{refs.error}")
-    done = [(name, seed, o.result, o.error) for (_, name, seed), o in outcomes.items()]
+    done = [(name, seed, o.result, o.error, o.attempts) for (_, name, seed), o in outcomes.items()]
     return done, *refs.result
