@@ -676,3 +676,30 @@ def test_a_fit_on_identical_rollouts_survives_and_says_what_happened(method):
         assert report["converged"] is True
         assert report["iterations"] == report["iteration_cap"] == 0
         assert report["events"] == []
+
+
+def test_the_gmm_prior_records_its_fallbacks():
+    from emgps_casadi.dynamics.prior import GMMPrior
+
+    rng = np.random.default_rng(0)
+    tuples = rng.standard_normal((20, 5, 3))
+    prior = GMMPrior(max_clusters=4, min_samples_per_cluster=10, min_weight=0.99, random_state=0).fit(tuples)
+    assert len(prior.weights_) == 1  # no component weighs 0.99: the heaviest alone is kept …
+    assert any(e.startswith("no component reached min_weight = 0.99") for e in prior.events_)  # … and said
+    real = prior._responsibilities
+
+    def unclaimed_step_2(points):  # step 2's points owned by dropped components only
+        r = real(points).reshape(20, 5, -1).copy()
+        r[:, 2] = 0.0
+        return r.reshape(100, -1)
+
+    prior._responsibilities = unclaimed_step_2
+    moments = prior.per_step(tuples)
+    np.testing.assert_allclose(moments.weights[2], prior.weights_)  # the fallback: the global weights …
+    assert any(e.startswith("steps [2]: their points belong only to dropped components") for e in prior.events_)
+    prior._responsibilities = real
+    prior.per_step(tuples)
+    assert not any(e.startswith("steps ") for e in prior.events_)
+    clean = GMMPrior(max_clusters=4, min_samples_per_cluster=10, random_state=0).fit(tuples)
+    clean.per_step(tuples)
+    assert clean.events_ == []

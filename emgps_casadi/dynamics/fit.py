@@ -353,6 +353,7 @@ def fit_dynamics(
                 events.append(f"GMM prior: stopped at max_iter = {prior.max_iter} VB iterations before "
                               f"tol = {prior.tol:g}; used the unconverged mixture")
         gmm_moments = prior.per_step(tuples)
+        events.extend(f"GMM prior: {e}" for e in prior.events_)
 
     if noise_aware:
         prior_mean, prior_cov = _niw_prior(tuples, extra, ident, gmm_moments, s, nx, nu, events)

@@ -194,8 +194,11 @@ class GMMPrior:
         if not self.converged_:
             log.debug("GMM prior stopped after %d iterations without converging", self.n_iter_)
         keep = g.weights_ >= self.min_weight
+        self.events_ = []  # what this mixture and the last per_step fell back on, one line each
         if not np.any(keep):
             keep = g.weights_ == g.weights_.max()
+            self.events_.append(f"no component reached min_weight = {self.min_weight:g} (largest "
+                                f"{g.weights_.max():.3g}); kept the heaviest only")
         self._keep = np.flatnonzero(keep)
         w = g.weights_[self._keep]
         self.weights_ = w / w.sum()
@@ -264,5 +267,10 @@ class GMMPrior:
         M, K, D = tuples.shape
         resp = self._responsibilities(tuples.reshape(M * K, D)).reshape(M, K, -1).mean(axis=0)
         weights = np.stack([self._normalise(r) for r in resp])
+        orphaned = [k for k, r in enumerate(resp) if not r.sum() > 1e-12]
+        self.events_ = [e for e in getattr(self, "events_", []) if not e.startswith("steps ")]
+        if orphaned:
+            self.events_.append(f"steps {orphaned}: their points belong only to dropped components; used the "
+                                "mixture's global weights")
         mixed = [self._mix(w) for w in weights]
         return PriorMoments(mean=np.stack([m for m, _ in mixed]), cov=np.stack([c for _, c in mixed]), weights=weights)
