@@ -11,7 +11,7 @@ global policy are evaluated on fresh rollouts of the true system (SPEC §10): tr
 the paper's success test, the distance at the tested state, beside the exact-model optimum and
 the noise-blind LQR.
 
-Every agent here acts on the measured states (SPEC §1), and so does the policy linearisation
+Every controller and policy here acts on the measured states (SPEC §1), and so does the policy linearisation
 (GPS fits it on the samples' states, the true ones in its simulators). Departure from GPS: a
 rollout with non-finite states or costs (a simulator overflow) is dropped from the iteration and
 recorded in its events, where GPS would pass the NaN on to every fit.
