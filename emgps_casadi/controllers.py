@@ -15,8 +15,8 @@ conversions ``θ ↔ (F, e, U)`` are :meth:`LinearGaussianController.to_theta` /
 :meth:`~LinearGaussianController.from_theta` (NumPy) and :func:`theta_step_sx` (casadi), and
 the positions of ``σ = col_k vech U_k`` in ``θ`` are :meth:`ControllerThetaLayout.sigma_index`.
 
-The point-mass starting controllers (:func:`proportional_controller`, :func:`drift_controller`)
-live here too, next to the class they build.
+A system's starting controllers live with the system (``emgps_casadi.envs.pointmass``, and the
+task protocol's :meth:`~emgps_casadi.tasks.System.initial_controller`).
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from .config import Task
 from .files import save_npz
 from .numerics import floor_eigenvalues
 from .errors import NumericalError, UsageError

@@ -31,6 +31,7 @@ from ..controllers import LinearGaussianController, load_controllers, save_contr
 from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values
 from ..files import check_same_run, package_versions, write_json
 from ..metrics import summarize
+from ..tasks import system_of
 from ..rollouts import Trajectories, drop_nonfinite, sample_rollouts
 from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
 
@@ -67,8 +68,6 @@ class LoopRecord:
 
 def evaluate_controller(env, controller, condition: int, n: int, seed) -> dict:
     """Return the true cost-to-go (mean, s.e.), success rate and distance of ``controller`` on ``n`` fresh rollouts."""
-    from ..tasks import system_of
-
     traj = sample_rollouts(env, controller, [condition], n, seed=seed)
     m = summarize(traj, system_of(env.unwrapped.task).success_test())
     return {k: m[k] for k in ("true_cost", "true_cost_se", "final_distance", "success_rate")}
@@ -79,8 +78,6 @@ def reference_costs(task, conditions) -> dict[int, dict] | None:
 
     ``None`` when the task's system has no exact linear model (:meth:`~emgps_casadi.tasks.System.exact_linear_model`).
     """
-    from ..tasks import system_of
-
     if system_of(task).exact_linear_model() is None:
         return None
     return {c: {"oracle": exact_model_optimum(task, c).expected_cost, "lqr": noise_blind_lqr(task, c).expected_cost}

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from ..controllers import LinearGaussianController
+from ..envs import PointMass, drift_controller, exact_linear_dynamics
 from ..metrics import SuccessTest
 from .protocol import System, register_system
 
@@ -16,8 +15,6 @@ class PointMassSystem(System):
     name = "pointmass"
 
     def make_env(self):
-        from ..envs import PointMass
-
         return PointMass(self.task)
 
     def success_test(self) -> SuccessTest:
@@ -26,13 +23,9 @@ class PointMassSystem(System):
 
     def exact_linear_model(self):
         """The closed form of SPEC §1; ``None`` with walls or a speed cap, which make the system nonlinear."""
-        from ..envs import exact_linear_dynamics
-
         p = self.task.physics
         return None if p.walls or p.speed_cap is not None else exact_linear_dynamics(self.task)
 
     def drift_controller(self, variance: float) -> LinearGaussianController:
         """:func:`emgps_casadi.envs.pointmass.drift_controller`: reaches the target from the mean start at the last step."""
-        from ..envs import drift_controller
-
         return drift_controller(self.task, variance)

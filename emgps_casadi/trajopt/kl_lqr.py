@@ -41,8 +41,7 @@ def _snap_to_floor(eta):
     too), so a bound that is not binding took the whole search to be found inactive, and from a
     start above η = 1 ended at ``max-iterations``; trying ``ETA_MIN`` itself decides it at once.
     """
-    return np.where(eta < 10.0 * ETA_MIN, ETA_MIN, eta) if isinstance(eta, np.ndarray) else (
-        ETA_MIN if eta < 10.0 * ETA_MIN else eta)
+    return np.where(eta < 10.0 * ETA_MIN, ETA_MIN, eta)
 
 
 class KLLQRResult(NamedTuple):
@@ -200,7 +199,7 @@ def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = Non
             if eta <= ETA_MIN * (1 + 1e-12):
                 return best._replace(status="inactive")
             hi = eta
-            eta = _snap_to_floor(max(np.sqrt(lo * hi), 0.1 * hi))
+            eta = float(_snap_to_floor(max(np.sqrt(lo * hi), 0.1 * hi)))
         else:
             lo = eta
             eta = min(np.sqrt(lo * hi), 10.0 * lo)

@@ -14,6 +14,8 @@ anyway; :class:`OracleHessian` hands it to IPOPT as ``hess_lag``.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import casadi as ca
 import numpy as np
 
@@ -106,3 +108,37 @@ class OracleHessian(ca.Callback):
         _, _, H = self.hessian(np.asarray(arg[0]).ravel(), np.asarray(arg[1]).ravel())
         H = float(arg[2]) * H
         return [ca.DM(ca.Sparsity.upper(self.n), H.T[self._rows, self._cols])]
+
+
+class MomentNLP(NamedTuple):
+    """IPOPT over ``x = col_k(vec F_k, e_k)`` of a chained moment step, with its parts."""
+
+    solver: ca.Function
+    """``nlpsol`` with ``p = (vec par [n_par, K], m_1, vec P_1)``."""
+    cost: ca.Function
+    """``(x, p) -> J``."""
+    hessian: MomentHessian
+    hess_lag: OracleHessian
+    """Kept here: the solver holds the callback by reference only."""
+
+
+def moment_nlp(name: str, step: ca.Function, n_par: int, K: int, nx: int, nu: int, ipopt: dict) -> MomentNLP:
+    """Return the NLP ``min_x J`` of ``step`` chained over ``K`` steps, its Hessian by the second-order adjoint.
+
+    ``ipopt`` holds IPOPT's options without the prefix (``{"tol": 1e-12, "max_iter": 500}``).
+    Build it once per shape and reuse it: it takes a fraction of a second, the expanded
+    single-shooting Hessian it replaces 7 s at K = 30.
+    """
+    nF = nu * nx
+    x = ca.MX.sym("x", (nF + nu) * K)
+    X = ca.reshape(x, nF + nu, K)
+    par = ca.MX.sym("par", n_par, K)
+    m1, P1 = ca.MX.sym("m1", nx), ca.MX.sym("P1", nx, nx)
+    _, _, J = step.mapaccum(f"{name}_moments", K, 3, {})(m1, P1, 0, X[:nF, :], X[nF:, :], par)
+    p = ca.vertcat(ca.vec(par), m1, ca.vec(P1))
+    hessian = MomentHessian(step, K, nx, nu, n_par)
+    hess_lag = OracleHessian(hessian, p.numel())
+    options = {"hess_lag": hess_lag, "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+               **{f"ipopt.{k}": v for k, v in ipopt.items()}}
+    solver = ca.nlpsol(name, "ipopt", {"x": x, "p": p, "f": J[-1]}, options)
+    return MomentNLP(solver, ca.Function(f"{name}_expected_cost", [x, p], [J[-1]]), hessian, hess_lag)

@@ -49,7 +49,7 @@ from ..controllers import LinearGaussianController
 from ..errors import UsageError
 from ..numerics import symmetrise
 from ..casadi_buffers import BufferedCall
-from .moment_hessian import MomentHessian, OracleHessian
+from .moment_hessian import moment_nlp
 
 METHODS = ("newton", "sweeps", "ipopt")
 
@@ -740,19 +740,10 @@ class _LQNLP:
         self.K, self.nx, self.nu = K, nx, nu
         step, n_par = _step_sx(nx, nu)
         self.n_par = n_par
-        nF = nu * nx
-        x = ca.MX.sym("x", (nF + nu) * K)
-        X = ca.reshape(x, nF + nu, K)
-        par = ca.MX.sym("par", n_par, K)
-        m0, P0 = ca.MX.sym("m0", nx), ca.MX.sym("P0", nx, nx)
-        _, _, J = step.mapaccum("lq_moments", K, 3, {})(m0, P0, 0, X[:nF, :], X[nF:, :], par)
-        p = ca.vertcat(ca.vec(par), m0, ca.vec(P0))
-        self.cost = ca.Function("lq_expected_cost", [x, p], [J[-1]])
-        self._hess = OracleHessian(MomentHessian(step, K, nx, nu, n_par), p.numel())
-        self.solver = ca.nlpsol("noise_aware_lq", "ipopt", {"x": x, "p": p, "f": J[-1]}, {
-            "hess_lag": self._hess, "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
-            "ipopt.tol": 1e-12, "ipopt.max_iter": 1000,
-            "ipopt.bound_relax_factor": 0.0})  # IPOPT's default relaxes the box rows' bounds by 1e-8
+        # IPOPT's default bound_relax_factor relaxes the box rows' bounds by 1e-8
+        self._nlp = moment_nlp("noise_aware_lq", step, n_par, K, nx, nu,
+                               {"tol": 1e-12, "max_iter": 1000, "bound_relax_factor": 0.0})
+        self.solver, self.cost = self._nlp.solver, self._nlp.cost
         self.build_seconds = time.perf_counter() - t0
 
     def parameters(self, pr: LQProblem) -> np.ndarray:

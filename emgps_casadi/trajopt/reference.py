@@ -29,7 +29,7 @@ from ..controllers import LinearGaussianController
 from ..tasks import exact_linear_model
 from ..numerics import symmetrise
 from .lqr import finite_horizon_lqr
-from .moment_hessian import MomentHessian, OracleHessian
+from .moment_hessian import moment_nlp
 from ..errors import UsageError
 
 
@@ -84,28 +84,15 @@ class _OracleNLP:
 
     def __init__(self, K: int, nx: int, nu: int):
         self.K, self.nx, self.nu = K, nx, nu
+        t0 = time.perf_counter()
         step, n_par = _step_sx(nx, nu)
         self.n_par = n_par
-        nF = nu * nx
-        x = ca.MX.sym("x", (nF + nu) * K)
-        X = ca.reshape(x, nF + nu, K)
-        par = ca.MX.sym("par", n_par, K)
-        m1, P1 = ca.MX.sym("m1", nx), ca.MX.sym("P1", nx, nx)
-        _, _, J = step.mapaccum("moments", K, 3, {})(m1, P1, 0, X[:nF, :], X[nF:, :], par)
-        t0 = time.perf_counter()
-        p = ca.vertcat(ca.vec(par), m1, ca.vec(P1))
-        self.cost = ca.Function("expected_cost", [x, p], [J[-1]])
-        # the exact Hessian from the moment recursion's second-order adjoint (0.3 s to build)
-        # instead of casadi's of the expanded graph (7 s at K = 30); the same iterates
-        self.hessian = MomentHessian(step, K, nx, nu, n_par)
-        self._hess_lag = OracleHessian(self.hessian, p.numel())
+        # the exact Hessian from the moment recursion's second-order adjoint; the same iterates
         try:
-            self.solver = ca.nlpsol("oracle", "ipopt", {"x": x, "p": p, "f": J[-1]}, {
-                "hess_lag": self._hess_lag, "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
-                "ipopt.tol": 1e-12, "ipopt.max_iter": 500,
-            })
+            self._nlp = moment_nlp("oracle", step, n_par, K, nx, nu, {"tol": 1e-12, "max_iter": 500})
         except RuntimeError as err:
             raise RuntimeError(f"exact-model optimum (IPOPT): building the NLP failed at K={K}: {err}") from err
+        self.solver, self.cost, self.hessian, self._hess_lag = self._nlp
         self.build_seconds = time.perf_counter() - t0
 
     def pack(self, controller: LinearGaussianController) -> np.ndarray:
