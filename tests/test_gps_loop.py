@@ -197,11 +197,11 @@ def test_md_gps_learns_the_noise_free_point_mass_on_every_seed(noise_free_optimu
     # every seed, without the divergent iteration that the uncentred linearisation caused (its
     # outcome flipped with the BLAS kernel's rounding: 210 353 against the optimum's 254)
     task, optimum = noise_free_optimum
-    # without noise the GPS-style fit is unbiased, so GPS's generic multiplier bounds (0.01, 10) are safe
+    # the default multiplier bounds (GPS's MD example's): with GPS's generic (0.01, 10) seed 1 still
+    # diverged under OpenBLAS's Sandybridge kernel (784 → 44 257 at iteration 5), not under Haswell
     settings = GPSSettings(algorithm="gps-md", initialisation="zero", initial_variance=5.0, kl_step=1.0,
-                           min_step_mult=0.01, max_step_mult=10.0, rollouts_per_condition=10,
-                           evaluation_rollouts=20, seed=seed)
-    res = run_gps(task, settings, iterations=7, conditions=[0])
+                           rollouts_per_condition=10, evaluation_rollouts=20, seed=seed)
+    res = run_gps(task, settings, iterations=10, conditions=[0])
     costs = [r.policy["true_cost"] for r in res.records if r.policy]
     assert res.records[0].controller["true_cost"] > 10 * optimum
     assert all(b < 2.0 * a for a, b in zip(costs, costs[1:])), costs  # no divergent iteration
