@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..controllers import LinearGaussianController
-from ..envs import PointMass, drift_controller, exact_linear_dynamics
+from .. import envs
 from ..metrics import SuccessTest
 from .protocol import System, register_system
 
@@ -15,7 +15,7 @@ class PointMassSystem(System):
     name = "pointmass"
 
     def make_env(self):
-        return PointMass(self.task)
+        return envs.PointMass(self.task)
 
     def success_test(self) -> SuccessTest:
         """The paper's two ellipses around the task's target (SPEC §10)."""
@@ -24,8 +24,8 @@ class PointMassSystem(System):
     def exact_linear_model(self):
         """The closed form of SPEC §1; ``None`` with walls or a speed cap, which make the system nonlinear."""
         p = self.task.physics
-        return None if p.walls or p.speed_cap is not None else exact_linear_dynamics(self.task)
+        return None if p.walls or p.speed_cap is not None else envs.exact_linear_dynamics(self.task)
 
     def drift_controller(self, variance: float) -> LinearGaussianController:
         """:func:`emgps_casadi.envs.pointmass.drift_controller`: reaches the target from the mean start at the last step."""
-        return drift_controller(self.task, variance)
+        return envs.drift_controller(self.task, variance)
