@@ -154,10 +154,11 @@ def cmd_em(args) -> int:
     out = _output_folder(Path(args.out))
     system = system_of(task)
     env = system.make_env()
-    controller0 = system.initial_controller(args.start, args.variance)
-    dynamics = DynamicsSettings.for_task(task, method=args.dynamics)
-    opt = EMTrajectoryOptimizer(env.cost, settings, cost_channel=dynamics.cost_channel)
     conditions = None if args.condition is None else [args.condition]
+    chosen_conditions = range(n_conditions) if conditions is None else conditions
+    controller0 = [system.initial_controller(args.start, args.variance, c) for c in chosen_conditions]
+    dynamics = DynamicsSettings.for_task(task, method=args.dynamics)
+    opt = EMTrajectoryOptimizer(system.cost(chosen_conditions[0]), settings, cost_channel=dynamics.cost_channel)
     try:
         _, records = opt.run(env, controller0, args.iterations, dynamics_settings=dynamics,
                              conditions=conditions, out_dir=out, progress=not args.quiet)
@@ -167,13 +168,13 @@ def cmd_em(args) -> int:
     fig.savefig(out / "em_history.png", dpi=110)
     first = np.mean([r.true_cost for r in records if r.iteration == 0])
     last = [r for r in records if r.iteration == args.iterations]
-    print(f"true cost-to-go {first:.1f} -> {np.mean([r.true_cost for r in last]):.1f} after {args.iterations} EM "
+    print(f"true cost-to-go {first:.4g} -> {np.mean([r.true_cost for r in last]):.4g} after {args.iterations} EM "
           f"iterations ({settings.step_rule} step, {settings.mode} mode); success "
           + ", ".join(f"condition {r.condition}: {r.success_rate:.0%}" for r in last))
     for r in last:
         if r.reference:
-            print(f"  condition {r.condition}: exact-model optimum {r.reference['oracle']:.1f}, "
-                  f"noise-blind LQR {r.reference['lqr']:.1f} (expected costs)")
+            print(f"  condition {r.condition}: {system.reference_names['oracle']} {r.reference['oracle']:.4g}, "
+                  f"{system.reference_names['lqr']} {r.reference['lqr']:.4g} (expected costs)")
     print(f"results in {out}/ (history.json, controllers.npz, rollouts_*.npz, em_history.png)")
     return 0
 

@@ -1,7 +1,11 @@
-"""Task definitions: documented dataclasses loaded from TOML files in ``models/`` (SPEC §1).
+"""Task definitions: documented dataclasses loaded from TOML files in ``models/`` (SPEC §1, §12).
 
-A task file holds the physics, the measurement noise, the horizon, the cost and the training
-conditions. :func:`load_task` validates everything and raises :class:`ConfigError` with a
+A task file names its system and holds the measurement noise, the horizon, the training
+conditions (and held-out test conditions), and the sections of its system: the point mass has
+``[physics]`` and a quadratic ``[cost]``, the Reacher a ``[cost]`` of its own (SPEC §12). What
+sections a system's task file has, and its dimensions, is its :class:`TaskSchema`
+(:func:`register_task_schema`; :func:`emgps_casadi.tasks.register_system` registers one for a
+system of one's own). :func:`load_task` validates everything and raises :class:`ConfigError` with a
 one-line message naming the offending key (``cost.Qx: must be symmetric positive
 semidefinite``), so a typo never becomes a silent default. :class:`UsageError`, its base, is
 what every user-facing check of the package raises.
@@ -85,11 +89,31 @@ class CostConfig:
 
 
 @dataclass(frozen=True)
+class ReacherCostConfig:
+    """The Reacher's cost ``‖p(q) − t‖² + ρ‖u‖²`` per step, ``w_K‖p(q_K) − t‖² + v_K‖q̇_K‖²`` at the end (SPEC §12).
+
+    ``p`` is the fingertip, ``t`` the condition's target; the defaults are SPEC §12's.
+    """
+
+    rho: float = 1e-3
+    """ρ, the torque weight (positive: ``Quu = 2ρI`` must be PD)."""
+    w_K: float = 10.0
+    """The final fingertip-distance weight."""
+    v_K: float = 1e-3
+    """The final joint-velocity weight."""
+    hessian: str = "gauss-newton"
+    """The expansion's Hessian: ``"gauss-newton"`` (PSD, SPEC §12) or ``"exact"``."""
+
+
+@dataclass(frozen=True)
 class Condition:
-    """An initial-state distribution ``x_1 ~ N(mean, cov)``."""
+    """An initial-state distribution ``x_1 ~ N(mean, cov)``, and the target where a task has one."""
 
     mean: tuple[float, ...]
     cov: tuple[tuple[float, ...], ...]
+    target: tuple[float, ...] | None = None
+    """The condition's target (the Reacher's fingertip target, world x, y); ``None`` where the
+    task's cost fixes it (the point mass)."""
 
     def moments(self) -> tuple[np.ndarray, np.ndarray]:
         """Return ``(m_1 [nx], P_1 [nx, nx])``, the mean and covariance of ``x_1`` (SPEC §1, §3).
@@ -100,8 +124,45 @@ class Condition:
 
 
 @dataclass(frozen=True)
+class TaskSchema:
+    """What a system's task file holds beside the common keys: its dimensions and its sections.
+
+    ``sections`` maps a section name (``"physics"``, ``"cost"``) to a parser ``(table) ->
+    dataclass`` that raises :class:`ConfigError` naming the key; a section a system does not
+    list is refused in its task file and ``None`` on its :class:`Task`.
+    """
+
+    nx: int
+    nu: int
+    sections: dict = field(default_factory=dict)
+    target_size: int = 0
+    """Entries of each condition's ``target`` (0: the conditions carry none)."""
+
+
+_SCHEMAS: dict[str, TaskSchema] = {}
+
+
+def register_task_schema(system: str, schema: TaskSchema) -> None:
+    """Register the task-file schema of ``system`` (done by :func:`emgps_casadi.tasks.register_system`)."""
+    if not isinstance(system, str) or not system:
+        raise UsageError(f"register_task_schema: expected a system name, got {system!r}")
+    for name in ("nx", "nu"):
+        v = getattr(schema, name)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise UsageError(f"register_task_schema: {system}: {name} must be a positive integer, got {v!r}")
+    _SCHEMAS[system] = schema
+
+
+def task_schema(system: str) -> TaskSchema:
+    """Return the registered :class:`TaskSchema` of ``system``; ``ConfigError`` naming the known ones otherwise."""
+    if system not in _SCHEMAS:
+        raise ConfigError(f"system: unknown system {system!r} (known: {', '.join(sorted(_SCHEMAS))})")
+    return _SCHEMAS[system]
+
+
+@dataclass(frozen=True)
 class Task:
-    """A complete task: physics, noise, horizon, cost and training conditions."""
+    """A complete task: its system, noise, horizon, training and test conditions, and the system's sections."""
 
     name: str = "pointmass"
     system: str = "pointmass"
@@ -111,20 +172,35 @@ class Task:
     iterations: int = 10
     """Iterations of the learning loops (the GPS baselines, EM-GPS) unless a caller says otherwise
     (GPS point-mass examples: 10; the paper's EM: I = 9)."""
-    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    physics: PhysicsConfig | None = field(default_factory=PhysicsConfig)
+    """The point mass's physics (``None`` for systems without a ``[physics]`` section)."""
     noise: NoiseConfig = field(default_factory=NoiseConfig)
-    cost: CostConfig = field(default_factory=CostConfig)
+    cost: Any = field(default_factory=CostConfig)
+    """The system's cost section: :class:`CostConfig` (point mass), :class:`ReacherCostConfig`, or ``None``."""
     conditions: tuple[Condition, ...] = (
         Condition(mean=(0.0, 5.0, 0.0, 0.0), cov=tuple(tuple(r) for r in np.diag([0.1, 0.1, 0, 0]))),
         Condition(mean=(2.0, 5.5, 0.0, 0.0), cov=tuple(tuple(r) for r in np.diag([0.1, 0.1, 0, 0]))),
     )
+    test_conditions: tuple[Condition, ...] = ()
+    """Held-out conditions for the evaluation (SPEC §10, §12), e.g. the Reacher's test targets;
+    empty: the evaluation draws its own around the training conditions."""
 
-    nx = 4
-    nu = 2
+    @property
+    def nx(self) -> int:
+        """The state dimension of the task's system (its :class:`TaskSchema`)."""
+        return int(task_schema(self.system).nx)
+
+    @property
+    def nu(self) -> int:
+        """The action dimension of the task's system."""
+        return int(task_schema(self.system).nu)
 
     def make_cost(self) -> QuadraticCost:
-        """Return the task's :class:`QuadraticCost`."""
+        """Return the point mass's :class:`QuadraticCost` (other systems' costs come from their :class:`~emgps_casadi.tasks.System`)."""
         c = self.cost
+        if not isinstance(c, CostConfig):
+            raise ConfigError(f"make_cost: the {self.system} task {self.name!r} has no quadratic cost section; "
+                             "use emgps_casadi.tasks.system_of(task).cost(condition)")
         return QuadraticCost(np.array(c.Qx), np.array(c.Qu), np.array(c.x_target), np.array(c.u_target))
 
     def initial_moments(self, c: int) -> tuple[np.ndarray, np.ndarray]:
@@ -280,19 +356,46 @@ def _cost(d: dict, nx: int, nu: int) -> CostConfig:
     return CostConfig(**out)
 
 
-def _conditions(items, nx: int) -> tuple[Condition, ...]:
-    if not isinstance(items, (list, tuple)) or not items:
-        raise ConfigError("conditions: expected a non-empty array of tables [[conditions]]")
+def _reacher_cost(d: dict) -> ReacherCostConfig:
+    _check_keys("cost", d, ReacherCostConfig)
+    c = ReacherCostConfig()
+    out = {name: _number(f"cost.{name}", d.get(name, getattr(c, name))) for name in ("rho", "w_K", "v_K")}
+    if out["rho"] <= 0:
+        raise ConfigError(f"cost.rho: must be positive (Quu = 2ρI must be positive definite), got {out['rho']}")
+    for name in ("w_K", "v_K"):
+        if out[name] < 0:
+            raise ConfigError(f"cost.{name}: must be non-negative, got {out[name]}")
+    hessian = d.get("hessian", c.hessian)
+    if hessian not in HESSIANS:
+        raise ConfigError(f"cost.hessian: unknown value {hessian!r} (choose from {', '.join(HESSIANS)})")
+    return ReacherCostConfig(hessian=hessian, **out)
+
+
+HESSIANS = ("gauss-newton", "exact")
+"""The Hessians a least-squares cost's expansion may use (SPEC §12)."""
+
+
+def _conditions(items, nx: int, target_size: int = 0, section: str = "conditions",
+                allow_empty: bool = False) -> tuple[Condition, ...]:
+    if not isinstance(items, (list, tuple)) or (not items and not allow_empty):
+        raise ConfigError(f"{section}: expected a non-empty array of tables [[{section}]]")
     out = []
     for i, d in enumerate(items):
-        key = f"conditions[{i}]"
+        key = f"{section}[{i}]"
         _check_keys(key, d, Condition)
         if "mean" not in d:
             raise ConfigError(f"{key}.mean: missing")
         mean = _vector(f"{key}.mean", d["mean"], nx)
         cov = _matrix(f"{key}.cov", d.get("cov", [0.0] * nx), nx)
         _psd(f"{key}.cov", cov, strict=False)
-        out.append(Condition(mean=mean, cov=cov))
+        target = None
+        if target_size:
+            if d.get("target") is None:
+                raise ConfigError(f"{key}.target: missing (this system's conditions each have a target)")
+            target = _vector(f"{key}.target", d["target"], target_size)
+        elif d.get("target") is not None:
+            raise ConfigError(f"{key}.target: this system's conditions take no target (its cost fixes it)")
+        out.append(Condition(mean=mean, cov=cov, target=target))
     return tuple(out)
 
 
@@ -311,18 +414,31 @@ def task_from_dict(data: dict) -> Task:
     iterations = data.get("iterations", Task.iterations)
     if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
         raise ConfigError(f"iterations: expected a positive integer, got {iterations!r}")
-    default = Task()
+    schema = task_schema(system)
+    sections = {}
+    for key in ("physics", "cost"):
+        if key in schema.sections:
+            sections[key] = schema.sections[key](data.get(key, {}))
+        elif data.get(key) is not None:
+            raise ConfigError(f"{key}: the {system} system's task file has no [{key}] section")
+        else:
+            sections[key] = None
     conditions = data.get("conditions")
-    return Task(
-        name=name,
-        system=system,
-        horizon=horizon,
-        iterations=iterations,
-        physics=_physics(data.get("physics", {})),
-        noise=_noise(data.get("noise", {})),
-        cost=_cost(data.get("cost", {}), Task.nx, Task.nu),
-        conditions=default.conditions if conditions is None else _conditions(conditions, Task.nx),
-    )
+    if conditions is None:
+        if system != Task.system:
+            raise ConfigError("conditions: missing (at least one [[conditions]] table)")
+        conditions = Task().conditions
+    else:
+        conditions = _conditions(conditions, schema.nx, schema.target_size)
+    tests = _conditions(data.get("test_conditions", []), schema.nx, schema.target_size, "test_conditions",
+                        allow_empty=True)
+    return Task(name=name, system=system, horizon=horizon, iterations=iterations, noise=_noise(data.get("noise", {})),
+                conditions=conditions, test_conditions=tests, **sections)
+
+
+register_task_schema("pointmass", TaskSchema(nx=4, nu=2, sections={
+    "physics": _physics, "cost": lambda d: _cost(d, 4, 2)}))
+register_task_schema("reacher", TaskSchema(nx=4, nu=2, sections={"cost": _reacher_cost}, target_size=2))
 
 
 def load_task(path) -> Task:

@@ -1,4 +1,12 @@
-"""Quadratic tracking cost and the names of the cost channel (SPEC §1, §6).
+"""Costs: the quadratic tracking cost, the local quadratic expansion every cost gives, and the
+names of the cost channel (SPEC §1, §6, §12).
+
+Every cost of the task protocol gives ``stage_costs(states, actions)`` (per step, the final
+term ``ℓ_K(x_{K+1})`` counted in the last step) and ``expand(X̄, Ū)``, its second-order
+expansion around a mean trajectory (:class:`QuadraticExpansion`); :func:`expand_along` folds
+the final term into the last step through a model's last transition, so the learners see
+``K`` quadratic step costs in ``y = [x; u]``. :class:`QuadraticCost` is exact and the same at
+every point; :class:`emgps_casadi.casadi_cost.CasadiCost` takes any CasADi cost.
 
 The cost channel is what the dynamics fit models as its output row: ``"linear"``,
 ``y = -β·Y``, or ``"exp"``, the paper's ``y = exp(-β·Y)`` (eq. 4). The channel and its scale
@@ -9,6 +17,7 @@ one place β lives; :data:`COST_CHANNELS` is the vocabulary every layer checks a
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -40,6 +49,78 @@ def check_psd(name: str, M: np.ndarray, strict: bool) -> np.ndarray:
     if not strict and eig.min() < -1e-12 * max(1.0, abs(eig).max()):
         raise UsageError(f"{name} must be positive semidefinite (smallest eigenvalue {eig.min():g})")
     return M
+
+
+class QuadraticExpansion(NamedTuple):
+    """``ℓ_k(y) ≈ ½ yᵀ C_k y + c_kᵀ y + const_k`` in absolute coordinates ``y = [x_k; u_k]``, k = 1..K.
+
+    ``rows`` is how many pseudo-observation rows EM's quadratic mode gives it (SPEC §6): the
+    rank of a fixed cost, ``nx + nu`` for one that changes from point to point (so the M-step's
+    graphs keep one shape).
+    """
+
+    C: np.ndarray
+    """[K, n, n] symmetric."""
+    c: np.ndarray
+    """[K, n]."""
+    const: np.ndarray
+    """[K]."""
+    rows: int
+
+    def expected(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """Return ``E[ℓ_k]`` [K] for ``y_k ~ (mean [K, n], cov [K, n, n])``: ``½ tr C(Σ + μμᵀ) + cᵀμ + const``."""
+        second = cov + np.einsum("ki,kj->kij", mean, mean)
+        return 0.5 * np.einsum("kij,kji->k", self.C, second) + np.einsum("ki,ki->k", self.c, mean) + self.const
+
+
+def fold_final(running: QuadraticExpansion, final, A: np.ndarray, B: np.ndarray, c: np.ndarray,
+               process_cov: np.ndarray | None = None) -> QuadraticExpansion:
+    """Return ``running`` with the final term ``½ x'ᵀ C_f x' + c_fᵀ x' + k_f`` folded into its last step.
+
+    ``x' = A x + B u + c + w`` is the last transition (``w ~ N(0, process_cov)``): with ``G = [A B]``
+    the term is ``½ yᵀ Gᵀ C_f G y + (Gᵀ(C_f c + c_f))ᵀ y`` plus a constant, its expectation over ``w``
+    exactly. ``final`` is ``(C_f, c_f, k_f)`` or ``None`` (nothing to fold).
+    """
+    if final is None:
+        return running
+    Cf, cf, kf = (np.asarray(v, dtype=float) for v in final)
+    G = np.hstack([A, B])
+    C, cv, k = running.C.copy(), running.c.copy(), running.const.copy()
+    C[-1] += G.T @ Cf @ G
+    cv[-1] += G.T @ (Cf @ c + cf)
+    k[-1] += 0.5 * c @ Cf @ c + cf @ c + float(kf)
+    if process_cov is not None:
+        k[-1] += 0.5 * float(np.trace(Cf @ process_cov))
+    C[-1] = 0.5 * (C[-1] + C[-1].T)
+    return QuadraticExpansion(C, cv, k, running.rows)
+
+
+def mean_trajectory(A, B, c, F, e, m1) -> tuple[np.ndarray, np.ndarray]:
+    """Return the mean states ``X̄ [K+1, nx]`` and actions ``Ū [K, nu]`` of ``u = F x + e`` on ``x' = A x + B u + c``.
+
+    The measurement noise has zero mean, so it leaves the means as they are.
+    """
+    K = len(A)
+    X = np.empty((K + 1, len(m1)))
+    U = np.empty((K, F.shape[1]))
+    X[0] = m1
+    for k in range(K):
+        U[k] = F[k] @ X[k] + e[k]
+        X[k + 1] = A[k] @ X[k] + B[k] @ U[k] + c[k]
+    return X, U
+
+
+def expand_along(cost, model, controller, m1=None) -> QuadraticExpansion:
+    """Return ``cost``'s expansion along the mean trajectory of ``controller`` on ``model``, its final term folded (SPEC §12).
+
+    ``model`` is a fitted :class:`~emgps_casadi.inference.TVLGModel` (``Ad, Bd, cd``, the process
+    noise in ``Sigma_P``); for a :class:`QuadraticCost` this is its exact expansion at any point.
+    """
+    m1 = np.asarray(model.x1_mean if m1 is None else m1, dtype=float)
+    X, U = mean_trajectory(model.Ad, model.Bd, model.cd, controller.F, controller.e, m1)
+    running, final = cost.expand(X, U)
+    nx = model.nx
+    return fold_final(running, final, model.Ad[-1], model.Bd[-1], model.cd[-1], model.Sigma_P[-1, :nx, :nx])
 
 
 @dataclass(frozen=True)
@@ -93,6 +174,21 @@ class QuadraticCost:
     def Y(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Return the quadratic cost ``Y_k`` (broadcast over leading dimensions)."""
         return self.state_cost(x) + self.action_cost(u)
+
+    def stage_costs(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Return the per-step costs ``[..., K]`` of states ``[..., K+1, nx]`` and actions ``[..., K, nu]`` (no final term)."""
+        return self.Y(np.asarray(states)[..., :-1, :], actions)
+
+    def expand(self, states: np.ndarray, actions: np.ndarray):
+        """Return the exact expansion (:class:`QuadraticExpansion`, the same at every step) and no final term."""
+        K = np.shape(actions)[-2]
+        Q = np.zeros((self.nx + self.nu,) * 2)
+        Q[:self.nx, :self.nx], Q[self.nx:, self.nx:] = self.Qx, self.Qu
+        target = np.concatenate([self.x_target, self.u_target])
+        rows = int(np.linalg.matrix_rank(self.Qx) + np.linalg.matrix_rank(self.Qu))
+        return QuadraticExpansion(np.broadcast_to(2.0 * Q, (K,) + Q.shape).copy(),
+                                  np.broadcast_to(-2.0 * Q @ target, (K, len(target))).copy(),
+                                  np.full(K, float(target @ Q @ target)), rows), None
 
     def derivatives(self, x: np.ndarray, u: np.ndarray):
         """Return ``(Y_x, Y_u, Y_xx, Y_uu, Y_ux)`` of ``Y`` at one point ``(x, u)``."""

@@ -7,7 +7,6 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .costs import QuadraticCost
 from .files import save_npz
 from .errors import UsageError
 
@@ -23,12 +22,15 @@ class Trajectories:
     ----------
     states : [N, K+1, nx]   true states ``x_1 .. x_{K+1}`` (evaluation only)
     observations : [N, K+1, nx]   measured states ``x̃_k`` the learner sees
-    actions : [N, K, nu]   applied actions ``u_1 .. u_K``
-    costs : [N, K]   quadratic costs ``Y_k(x_k, u_k)`` on the true states
+    actions : [N, K, nu]   the policy's actions ``u_1 .. u_K`` (what the learners fit and the controller planned)
+    costs : [N, K]   the task's costs ``ℓ_k(x_k, u_k)`` on the true states and the applied actions
+        (the point mass: the quadratic ``Y_k``); a final term ``ℓ_K(x_{K+1})`` counts in the last step
     observed_costs : [N, K]   the paper's observation ``exp(-Y_k)`` (eq. 4), kept for reference;
         the dynamics fit models ``cost_channel_values(costs, …)`` of its settings instead, where
         the one scale β is ``DynamicsSettings.cost_scale`` (SPEC §1, §6)
     condition : [N]   index of the initial-state condition of each rollout
+    applied : [N, K, nu]   the actions as the environment applied them (clipped to its action
+        space); ``None`` (the default) means the actions themselves
     """
 
     states: np.ndarray
@@ -37,8 +39,11 @@ class Trajectories:
     costs: np.ndarray
     observed_costs: np.ndarray
     condition: np.ndarray
+    applied: np.ndarray | None = None
 
     def __post_init__(self):
+        if self.applied is None:
+            object.__setattr__(self, "applied", self.actions)
         N, K1, nx = np.shape(self.states)
         K = K1 - 1
         expected = {
@@ -47,6 +52,7 @@ class Trajectories:
             "costs": (N, K),
             "observed_costs": (N, K),
             "condition": (N,),
+            "applied": (N, K, np.shape(self.actions)[-1]),
         }
         for name, shape in expected.items():
             if np.shape(getattr(self, name)) != shape:
@@ -69,8 +75,12 @@ class Trajectories:
         return self.actions.shape[2]
 
     def cost_to_go(self) -> np.ndarray:
-        """Return ``Σ_k Y_k`` on the true states for each rollout, shape [N]."""
+        """Return ``Σ_k ℓ_k`` on the true states for each rollout, shape [N]."""
         return self.costs.sum(axis=1)
+
+    def clipped(self) -> np.ndarray:
+        """Return how many action components the environment clipped, per rollout [N]."""
+        return np.count_nonzero(self.applied != self.actions, axis=(1, 2))
 
     def select(self, mask) -> "Trajectories":
         """Return the rollouts selected by a boolean mask or index array."""
@@ -90,7 +100,8 @@ class Trajectories:
     @classmethod
     def load(cls, path) -> "Trajectories":
         with np.load(path) as data:
-            return cls(**{f.name: data[f.name] for f in fields(cls)})
+            # files written before ``applied`` existed hold the actions only
+            return cls(**{f.name: data[f.name] for f in fields(cls) if f.name in data})
 
 
 def drop_nonfinite(trajectories: Trajectories, min_left: int = 2) -> tuple[Trajectories, str | None]:
@@ -121,7 +132,7 @@ def sample_rollouts(
     conditions: Sequence[int] | int,
     n_per_condition: int,
     seed: int | None = None,
-    cost: QuadraticCost | None = None,
+    cost=None,
 ) -> Trajectories:
     """Return ``n_per_condition`` rollouts of ``policy`` from each condition in ``conditions``.
 
@@ -131,12 +142,14 @@ def sample_rollouts(
 
     Parameters
     ----------
-    env : PointMass (or any env with ``conditions``, ``horizon``, ``cost`` and ``info["state"]``)
+    env : PointMass (or any env with ``conditions``, ``horizon``, ``info["state"]`` and ``cost``, or
+        ``condition_cost(c)`` where each condition has its own, e.g. a target)
     policy : callable ``policy(k, obs, rng) -> action``
     conditions : condition indices, or an int ``C`` meaning ``range(C)``
     n_per_condition : rollouts per condition
     seed : seed of the whole batch
-    cost : cost to record; defaults to ``env.cost``
+    cost : cost to record (``stage_costs(states, actions)``, e.g. a :class:`QuadraticCost`), for
+        every condition; defaults to the environment's
     """
     if isinstance(conditions, (int, np.integer)):
         conditions = range(int(conditions))
@@ -144,8 +157,8 @@ def sample_rollouts(
     if n_per_condition < 1:
         raise UsageError(f"n_per_condition must be at least 1, got {n_per_condition}")
     env = getattr(env, "unwrapped", env)
-    cost = env.cost if cost is None else cost
     K = env.horizon
+    low, high = getattr(env.action_space, "low", None), getattr(env.action_space, "high", None)
     root = np.random.SeedSequence(seed)
     child_seeds = root.spawn(len(conditions) * n_per_condition)
     states, obs_all, actions, cond_idx = [], [], [], []
@@ -174,12 +187,28 @@ def sample_rollouts(
             cond_idx.append(c)
     states = np.asarray(states)
     actions = np.asarray(actions)
-    Y = cost.Y(states[:, :-1], actions)
+    cond_idx = np.asarray(cond_idx, dtype=int)
+    applied = actions if low is None else np.clip(actions, low, high)
+    Y = np.empty(actions.shape[:2])
+    for c in conditions:
+        rows = cond_idx == c
+        Y[rows] = condition_cost(env, c, cost).stage_costs(states[rows], applied[rows])
     return Trajectories(
         states=states,
         observations=np.asarray(obs_all),
         actions=actions,
         costs=Y,
         observed_costs=np.exp(-Y),
-        condition=np.asarray(cond_idx, dtype=int),
+        condition=cond_idx,
+        applied=applied,
     )
+
+
+def condition_cost(env, c: int, cost=None):
+    """Return the cost rollouts from condition ``c`` record: ``cost``, else the environment's ``condition_cost(c)`` or ``cost``."""
+    if cost is not None:
+        return cost
+    env = getattr(env, "unwrapped", env)
+    if hasattr(env, "condition_cost"):
+        return env.condition_cost(c)
+    return env.cost

@@ -31,7 +31,7 @@ import numpy as np
 
 from emgps_casadi.envs.reacher import ReacherCondition, ReacherCost
 from emgps_casadi.trajopt.reacher_yardsticks import (
-    ReacherSystem,
+    ReacherPlant,
     evaluate,
     inverse_kinematics,
     pd_policy,
@@ -66,7 +66,7 @@ def run(noises, rollouts: int, targets: dict, seed: int = 0, extras: bool = True
     rows = []
     for name, target in targets.items():
         cond = ReacherCondition(q0=Q0, target=target)
-        system = ReacherSystem(cond, cost, horizon=50)
+        system = ReacherPlant(cond, cost, horizon=50)
         for noise in noises:
             t0 = time.perf_counter()
             ys = reacher_yardsticks(cond, noise, cost=cost, system=system)

@@ -8,6 +8,7 @@ import pytest
 from emgps_casadi.config import ConfigError, Task, load_task, task_from_dict, to_dict
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
+REACHER = "system = 'reacher'\n[[conditions]]\nmean = [0, 0, 0, 0]\ntarget = [0.1, 0.1]\n"
 
 
 def test_shipped_models():
@@ -18,6 +19,17 @@ def test_shipped_models():
     accel = load_task(MODELS / "pointmass-accel.toml")
     assert accel.physics.actuation == "acceleration"
     assert base.horizon == 30 and base.noise.variance == 0.3 and len(base.conditions) == 2
+
+
+def test_the_reacher_task_file():
+    task = load_task(MODELS / "reacher.toml")
+    assert task.system == "reacher" and (task.nx, task.nu, task.horizon) == (4, 2, 50)
+    assert task.physics is None and task.cost.hessian == "gauss-newton"
+    assert [c.target for c in task.conditions] == [(0.12, 0.12), (0.05, -0.15)]
+    assert len(task.test_conditions) == 3 and all(c.target is not None for c in task.test_conditions)
+    assert task_from_dict(to_dict(task)) == task
+    with pytest.raises(ConfigError, match="make_cost: the reacher task 'reacher' has no quadratic cost"):
+        task.make_cost()
 
 
 def test_round_trip():
@@ -42,6 +54,15 @@ def test_round_trip():
         ("[[conditions]]\nmean = [0, 5, 0]\n", r"^conditions\[0\].mean: expected 4 entries"),
         ("[[conditions]]\nmean = [0, 5, 0, 0]\ncov = [-1, 0, 0, 0]\n", r"^conditions\[0\].cov: must be positive semidefinite"),
         ("horizon = \n", r"not valid TOML"),
+        ("system = 'cartpole'\n", r"^system: unknown system 'cartpole' \(known: .*reacher"),
+        ("[[conditions]]\nmean = [0, 5, 0, 0]\ntarget = [1, 2]\n", r"^conditions\[0\].target: this system's conditions take no target"),
+        (REACHER + "[physics]\ndt = 0.1\n", r"^physics: the reacher system's task file has no \[physics\] section"),
+        ("system = 'reacher'\n[[conditions]]\nmean = [0, 0, 0, 0]\n", r"^conditions\[0\].target: missing"),
+        ("system = 'reacher'\n", r"^conditions: missing"),
+        (REACHER + "[cost]\nrho = 0.0\n", r"^cost.rho: must be positive"),
+        (REACHER + "[cost]\nhessian = 'bfgs'\n", r"^cost.hessian: unknown value 'bfgs'"),
+        (REACHER + "[cost]\nQx = [1, 1]\n", r"^cost.Qx: unknown key"),
+        (REACHER + "[[test_conditions]]\nmean = [0, 0, 0, 0]\ntarget = [0.1]\n", r"^test_conditions\[0\].target: expected 2 entries"),
     ],
 )
 def test_errors_name_the_key(tmp_path, text, match):

@@ -8,7 +8,7 @@ from emgps_casadi.costs import QuadraticCost
 from emgps_casadi.em import EMSettings, EMTrajectoryOptimizer, ecm_gains, mstep_solver, predicted_cost_to_go
 from emgps_casadi.em.closed_form import action_moments, state_action_expected_loglik, state_action_mstep
 from emgps_casadi.em.information import clip_unit_interval, information_sigma_block
-from emgps_casadi.em.observations import factor_weight, make_observations, sample_lgssm
+from emgps_casadi.em.observations import make_observations, quadratic_pseudo_model, sample_lgssm
 from emgps_casadi.inference import (
     closed_loop,
     expected_loglik,
@@ -204,19 +204,20 @@ def test_predicted_cost_to_go_matches_monte_carlo():
 
 
 def test_quadratic_pseudo_observations_carry_the_cost():
-    """log N(y*; [Lx x; Lu u], I/(2t)) differs from -t·Y(x, u) by a constant (soc-em-math-notes G2)."""
+    """log N(z_k; L_k [x; u], I/(2t)) differs from -t·Y(x, u) by a constant (soc-em-math-notes G2)."""
     rng = np.random.default_rng(6)
     cost = QuadraticCost(np.diag([1.0, 1.0, 0.0, 0.0]), 5e-5 * np.eye(2), [5.0, 20.0, 0.0, 0.0], [0.0, 0.0])
     t = 3.0
-    Lx, Lu = factor_weight(cost.Qx), factor_weight(cost.Qu)
-    assert Lx.shape == (2, 4)
-    ystar = np.concatenate([Lx @ cost.x_target, Lu @ cost.u_target])
+    model = rand_model(rng, K, 4, 2, 1)
+    pseudo, z = quadratic_pseudo_model(model, cost, t)
+    assert pseudo.ny == 4  # rank(Qx) + rank(Qu): the zero-weight velocities give no channel
     vals = []
     for _ in range(5):
         x, u = rng.normal(size=4) * 5, rng.normal(size=2) * 5
-        r = ystar - np.concatenate([Lx @ x, Lu @ u])
+        r = z[0] - (pseudo.Ay[0] @ x + pseudo.By[0] @ u)
         vals.append(-t * r @ r + t * cost.Y(x, u))
-    np.testing.assert_allclose(vals, 0.0, atol=1e-9)
+    np.testing.assert_allclose(np.ptp(vals), 0.0, atol=1e-8)
+    np.testing.assert_allclose(pseudo.Sigma_P[:, 4:, 4:], np.broadcast_to(np.eye(4) / (2 * t), (K, 4, 4)))
 
 
 @pytest.mark.parametrize(

@@ -8,7 +8,7 @@ from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.costs import QuadraticCost
 from emgps_casadi.envs.reacher import ReacherCondition, fingertip, reacher_geometry, reacher_success
 from emgps_casadi.trajopt.reacher_yardsticks import (
-    ReacherSystem,
+    ReacherPlant,
     evaluate,
     inverse_kinematics,
     pd_policy,
@@ -254,7 +254,7 @@ def test_inverse_kinematics_gives_both_elbows():
 def behind():
     """iLQG and iLQR from the better PD start on a target behind the start (ϖ = 1e-2, SPEC §12)."""
     cond = ReacherCondition(q0=[0.0, 0.0], target=[-0.15, 0.05])
-    system = ReacherSystem(cond)
+    system = ReacherPlant(cond)
     q = inverse_kinematics(cond.target, system.derivatives.geometry)[0]
     aware = ilqg(system, pd_policy(q), 1e-2)
     blind = ilqg(system, pd_policy(q), 1e-2, plan_noise=0.0)

@@ -95,3 +95,84 @@ def test_a_system_of_ones_own_drives_the_loops_through_the_protocol():
     np.testing.assert_allclose(traj.states[0, -1, 0] - plain.states[0, -1, 0], 5 * dt_damp * 1.0, rtol=1e-6)
     with pytest.raises(UsageError, match="expected a System subclass"):
         register_system(object)
+
+
+def _fd_gradient_hessian(f, y, h=1e-4):
+    n = y.size
+    E = np.eye(n) * h
+    g = np.array([(f(y + E[i]) - f(y - E[i])) / (2 * h) for i in range(n)])
+    H = np.array([[(f(y + E[i] + E[j]) - f(y + E[i] - E[j]) - f(y - E[i] + E[j]) + f(y - E[i] - E[j])) / (4 * h * h)
+                   for j in range(n)] for i in range(n)])
+    return g, H
+
+
+def _exact_hessian_task(task: Task) -> Task:
+    return task.replace(cost__hessian="exact") if hasattr(task.cost, "hessian") else task
+
+
+@pytest.mark.parametrize("path", MODELS, ids=lambda p: p.stem)
+def test_every_task_cost_expansion_matches_finite_differences(path):
+    """The expansion the learners use (SPEC §12): value and gradient of ℓ at the point, the exact Hessian's."""
+    rng = np.random.default_rng(0)
+    task = load_task(path)
+    nx, nu, K = task.nx, task.nu, 3
+    for c in range(len(task.conditions)):
+        for t in (task, _exact_hessian_task(task)):
+            cost = system_of(t).cost(c)
+            X, U = rng.normal(size=(K + 1, nx)), rng.normal(size=(K, nu))
+            running, final = cost.expand(X, U)
+
+            def step(y, k=1):
+                Xs, Us = X.copy(), U.copy()
+                Xs[k], Us[k] = y[:nx], y[nx:]
+                return float(cost.stage_costs(Xs, Us)[k])
+
+            y = np.concatenate([X[1], U[1]])
+            g, H = _fd_gradient_hessian(step, y)
+            assert 0.5 * y @ running.C[1] @ y + running.c[1] @ y + running.const[1] == pytest.approx(step(y), rel=1e-9)
+            np.testing.assert_allclose(running.C[1] @ y + running.c[1], g, rtol=1e-6, atol=1e-7)
+            if t is not task or not hasattr(task.cost, "hessian"):
+                np.testing.assert_allclose(running.C[1], H, rtol=1e-4, atol=1e-5)
+            if final is not None:
+                def last(x):
+                    Xs = X.copy()
+                    Xs[-1] = x
+                    return float(cost.stage_costs(Xs, U)[-1] - cost.stage_costs(X, U)[-1])
+
+                gK, _ = _fd_gradient_hessian(last, X[-1])
+                np.testing.assert_allclose(final[0] @ X[-1] + final[1], gK, rtol=1e-6, atol=1e-7)
+
+
+def test_the_reacher_success_test_on_hand_built_cases():
+    from emgps_casadi.envs.reacher import reacher_geometry
+    from emgps_casadi.trajopt.reacher_yardsticks import inverse_kinematics
+
+    task = load_task(Path(MODELS[0]).parent / "reacher.toml")
+    system = system_of(task)
+    test = system.success_test()
+    K = task.horizon
+    g = reacher_geometry()
+    # per condition: the fingertip on its target, 0.019 m and 0.021 m off it along x, and a large torque
+    rows, conds, torques, offsets = [], [], [], []
+    for c, cond in enumerate(task.conditions):
+        for dx, u in ((0.0, 0.0), (0.019, 0.0), (0.021, 0.0), (0.0, 0.21)):
+            q = inverse_kinematics(np.array(cond.target) + [dx, 0.0], g)[0]
+            rows.append(q)
+            conds.append(c)
+            torques.append(u)
+            offsets.append(dx)
+    N = len(rows)
+    states = np.zeros((N, K + 1, 4))
+    states[:, K - 1, :2] = rows
+    states[:, K, :2] = 3.0  # the state after the last action is not tested
+    actions = np.zeros((N, K, 2))
+    actions[:, K - 2, 0] = torques
+    actions[:, K - 1] = 5.0  # nor is the last action, which the environment clips to 1 anyway
+    traj = Trajectories(states, states.copy(), actions, np.zeros((N, K)), np.ones((N, K)), np.array(conds),
+                        applied=np.clip(actions, -1, 1))
+    np.testing.assert_array_equal(test.passes(traj), [True, True, False, False] * len(task.conditions))
+    np.testing.assert_allclose(test.distance(traj), offsets, atol=1e-9)
+    # judged against its own condition's target: the same states under the other condition fail
+    swapped = Trajectories(states, states.copy(), actions, np.zeros((N, K)), np.ones((N, K)), 1 - np.array(conds),
+                           applied=np.clip(actions, -1, 1))
+    assert not test.passes(swapped).any()

@@ -214,7 +214,11 @@ class DynamicsSettings:
 
     @classmethod
     def for_task(cls, task, **overrides) -> "DynamicsSettings":
-        """Return settings whose ``measurement_noise`` is the task's (0 under ``noise.mode = "initial"``)."""
+        """Return settings whose ``measurement_noise`` is the task's (0 under ``noise.mode = "initial"``),
+        with the task's system's own defaults (:attr:`~emgps_casadi.tasks.System.dynamics_defaults`), then ``overrides``."""
+        from ..tasks import system_class
+
         noise = task.noise
         measurement_noise = noise.variance if noise.mode == "measurement" else 0.0
-        return cls(measurement_noise=measurement_noise).replace(**overrides)
+        defaults = system_class(task.system).dynamics_defaults
+        return cls(measurement_noise=measurement_noise).replace(**{**defaults, **overrides})

@@ -33,7 +33,6 @@ from ..files import check_same_run, package_versions, write_json
 from ..metrics import summarize
 from ..tasks import system_of
 from ..rollouts import Trajectories, drop_nonfinite, sample_rollouts
-from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
 
 log = logging.getLogger(__name__)
 
@@ -63,25 +62,30 @@ class LoopRecord:
     seconds: dict = field(default_factory=dict)
     """Wall time of sampling, fitting, E-step, M-step and covariance update (graph builds included)."""
     events: list = field(default_factory=list)
-    """What the loop itself had to do this iteration (rollouts dropped), one line each."""
+    """What the loop itself had to do this iteration (rollouts dropped, a step reverted), one line each."""
+    step_fraction: float = 1.0
+    """The fraction of the EM step taken from this iteration's controller (``revert_on_rise``)."""
+
+
+EVALUATION_KEYS = ("true_cost", "true_cost_se", "final_distance", "success_rate")
 
 
 def evaluate_controller(env, controller, condition: int, n: int, seed) -> dict:
     """Return the true cost-to-go (mean, s.e.), success rate and distance of ``controller`` on ``n`` fresh rollouts."""
     traj = sample_rollouts(env, controller, [condition], n, seed=seed)
     m = summarize(traj, system_of(env.unwrapped.task).success_test())
-    return {k: m[k] for k in ("true_cost", "true_cost_se", "final_distance", "success_rate")}
+    return {k: m[k] for k in EVALUATION_KEYS}
 
 
 def reference_costs(task, conditions) -> dict[int, dict] | None:
-    """Return per condition the expected costs of the exact-model optimum and the noise-blind LQR (SPEC §10).
+    """Return per condition the yardsticks' expected costs (SPEC §10, §12): :meth:`System.reference_costs`.
 
-    ``None`` when the task's system has no exact linear model (:meth:`~emgps_casadi.tasks.System.exact_linear_model`).
+    The point mass: the exact-model optimum and the noise-blind LQR; the Reacher: noise-aware
+    iLQG and noise-blind iLQR by Monte Carlo. ``None`` when the task's system has none.
     """
-    if system_of(task).exact_linear_model() is None:
-        return None
-    return {c: {"oracle": exact_model_optimum(task, c).expected_cost, "lqr": noise_blind_lqr(task, c).expected_cost}
-            for c in conditions}
+    system = system_of(task)
+    refs = {c: system.reference_costs(c) for c in conditions}
+    return None if all(r is None for r in refs.values()) else refs
 
 
 CONFIG_KEYS = ("settings", "task", "dynamics", "conditions", "initial_controllers")
@@ -209,7 +213,13 @@ def run_em_loop(
         "settings": s.to_dict(), "task": to_dict(task), "dynamics": dyn.to_dict(), "conditions": conditions,
         "initial_controllers": controllers_digest(controllers),
     }, default=_plain))
+    system = system_of(task)
+    costs = {c: system.cost(c) for c in conditions}
     fitters = [DynamicsFitter(dyn) for _ in conditions]
+    # revert_on_rise: per condition the controller the last step started from with its evaluation, and
+    # the fraction of the EM step the next one takes
+    kept: list = [None] * len(conditions)
+    fraction = [1.0] * len(conditions)
     records: list[LoopRecord] = []
     start = 0
     out = None if out_dir is None else Path(out_dir)
@@ -226,6 +236,8 @@ def run_em_loop(
                                  f"{iterations} asked for; ask for at least {start} or choose another output folder")
             needed = [out / "controllers.npz"] + [out / f"rollouts_it{i:02d}_c{c}.npz" for c in conditions
                                                   for i in range(max(0, start - dyn.buffer_length), start)]
+            if s.revert_on_rise and start > 0:
+                needed.append(out / "kept_controllers.npz")
             for path in needed:
                 if not path.is_file():
                     raise UsageError(f"{path}: missing, though {hist_path.name} records {start} completed iterations; "
@@ -233,6 +245,12 @@ def run_em_loop(
             # the final evaluation of a shorter run is redone as part of the next iteration
             records = [LoopRecord(**r) for r in saved["records"] if r["iteration"] < start]
             controllers = load_controllers(out / "controllers.npz")
+            if s.revert_on_rise and start > 0:
+                kept_ctls = load_controllers(out / "kept_controllers.npz")
+                last = {r.condition: r for r in records if r.iteration == start - 1}
+                for j, c in enumerate(conditions):
+                    kept[j] = (kept_ctls[j], {k: getattr(last[c], k) for k in EVALUATION_KEYS})
+                    fraction[j] = last[c].step_fraction
             # rebuild the dynamics buffers from the saved rollouts (the GMM prior is refitted)
             for j, c in enumerate(conditions):
                 for i in range(max(0, start - dyn.buffer_length), start):
@@ -257,13 +275,31 @@ def run_em_loop(
 
     refs = reference_costs(task, conditions) or {}
 
+    def guarded(j, ctl, ev, events):
+        # revert_on_rise: the controller to step from and its evaluation
+        if not s.revert_on_rise or kept[j] is None:
+            return ctl, ev
+        prev_ctl, prev_ev = kept[j]
+        margin = 2.0 * float(np.hypot(ev["true_cost_se"], prev_ev["true_cost_se"]))
+        if ev["true_cost"] > prev_ev["true_cost"] + margin:
+            fraction[j] /= 2.0
+            events.append(f"step-reverted: the true cost rose from {prev_ev['true_cost']:.6g} to {ev['true_cost']:.6g} "
+                          f"(by more than {margin:.3g}, two standard errors); back to the controller before the step, "
+                          f"the next step {fraction[j]:g} of EM's")
+            return prev_ctl, prev_ev
+        fraction[j] = min(1.0, 2.0 * fraction[j])
+        return ctl, ev
+
     def final_records(i):
         for j, c in enumerate(conditions):
             try:
                 ev = evaluate_controller(env, controllers[j], c, s.evaluation_rollouts, int(seeds[i, j, 0]))
             except FloatingPointError as err:
                 raise failed(err, i) from err
-            records.append(LoopRecord(i, c, trace_sum=float(np.sum(controllers[j].chol ** 2)), reference=refs.get(c), **ev))
+            events: list[str] = []
+            controllers[j], ev = guarded(j, controllers[j], ev, events)
+            records.append(LoopRecord(i, c, trace_sum=float(np.sum(controllers[j].chol ** 2)), reference=refs.get(c),
+                                      events=events, step_fraction=fraction[j], **ev))
 
     steps = range(start, iterations)
     if progress:
@@ -273,8 +309,11 @@ def run_em_loop(
     for i in steps:
         for j, c in enumerate(conditions):
             try:
+                events = []
                 ctl = controllers[j]
                 ev = evaluate_controller(env, ctl, c, s.evaluation_rollouts, int(seeds[i, j, 0]))
+                ctl, ev = guarded(j, ctl, ev, events)
+                kept[j] = (ctl, ev)
                 # the fit's rollouts explore at least at the exploration variance (SPEC §2.5: it helps the
                 # identification more than more rollouts); the evaluation above uses the controller as is
                 explorer = with_exploration(ctl, dyn.exploration_variance) if dyn.exploration_variance else ctl
@@ -282,8 +321,8 @@ def run_em_loop(
                 traj = sample_rollouts(env, explorer, [c], s.rollouts_per_condition, seed=int(seeds[i, j, 1]))
                 t_sample = time.perf_counter() - t0
                 traj, dropped = drop_nonfinite(traj)
-                events = [] if dropped is None else [dropped]
                 if dropped:
+                    events.append(dropped)
                     log.warning("%s", dropped)
                 t0 = time.perf_counter()
                 fitted = fitters[j].fit(traj)
@@ -295,8 +334,13 @@ def run_em_loop(
                 # produced them (the explorer), not the one it was derived from
                 start_ctl = explorer if s.mode == "data" else ctl
                 new, hist = optimizer.fit(
-                    model, start_ctl, y=y, iterations=s.inner_iterations, rng=np.random.default_rng(int(seeds[i, j, 2]))
+                    model, start_ctl, y=y, iterations=s.inner_iterations, rng=np.random.default_rng(int(seeds[i, j, 2])),
+                    cost=costs[c],
                 )
+                if fraction[j] < 1.0:
+                    # half steps after a reverted one: F and e part of the way, Σ the EM solution's
+                    f = fraction[j]
+                    new = new.with_params(F=ctl.F + f * (new.F - ctl.F), e=ctl.e + f * (new.e - ctl.e))
                 controllers[j] = new
                 em_dicts = hist.to_dicts()
                 seconds = {"sampling": t_sample, "fit": t_fit}
@@ -305,7 +349,7 @@ def run_em_loop(
                 records.append(
                     LoopRecord(
                         i, c, trace_sum=float(np.sum(ctl.chol**2)), em=em_dicts, fit_report=report,
-                        reference=refs.get(c), seconds=seconds, events=events, **ev,
+                        reference=refs.get(c), seconds=seconds, events=events, step_fraction=fraction[j], **ev,
                     )
                 )
                 if out is not None:
@@ -317,6 +361,8 @@ def run_em_loop(
                     raise
                 raise failed(err, i, c) from err
         if out is not None:
+            if s.revert_on_rise:
+                save_controllers(out / "kept_controllers.npz", [k[0] for k in kept])
             save_controllers(out / f"controllers_it{i + 1:02d}.npz", controllers)
             save_controllers(out / "controllers.npz", controllers)
             write_json(out / "history.json", history(i + 1))

@@ -11,6 +11,9 @@ the smoother runs on and the sequences ``Y`` it conditions on.
   likelihood of observing ``L_x x*`` from ``L_x x_k + n`` and ``L_u u*`` from ``L_u u_k + n'``,
   ``n, n' ~ N(0, I / (2(λ-1)))``, with ``Q_x = L_xᵀ L_x``, ``Q_u = L_uᵀ L_u``
   (soc-em-math-notes G2). The cost row of the fitted model is replaced by these channels.
+  A cost that is not quadratic gives them through its local expansion
+  ``½ yᵀ C_k y + c_kᵀ y`` (SPEC §12): ``½ C_k = L_kᵀ L_k`` and the observed value
+  ``z_k = −½ (L_kᵀ)⁺ c_k``, so ``‖L_k y − z_k‖²`` is the expansion up to a constant.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..costs import QuadraticCost, check_cost_channel
+from ..costs import QuadraticCost, QuadraticExpansion, check_cost_channel
 from ..numerics import sample_gaussian, symmetrise
 from ..inference import LGSSM, TVLGModel, closed_loop
 from ..errors import UsageError
@@ -41,39 +44,72 @@ def zero_cost_value(cost_channel: str) -> float:
     return 0.0 if check_cost_channel(cost_channel) == "linear" else 1.0
 
 
-def factor_weight(Q: np.ndarray, tol: float = 1e-12) -> np.ndarray:
-    """Return ``L`` [rank, n] with ``Lᵀ L = Q`` for a symmetric PSD ``Q`` (zero directions dropped)."""
-    w, V = np.linalg.eigh(symmetrise(Q))
-    keep = w > tol * max(1.0, w.max())
-    return (np.sqrt(w[keep])[:, None] * V[:, keep].T)
+def pseudo_observations(expansion: QuadraticExpansion, nx: int, tol: float = 1e-12):
+    """Return ``(L [K, rows, n], z [K, rows], dropped [K])``: ``‖L_k y − z_k‖² = ½ yᵀ C_k y + c_kᵀ y + const``.
+
+    ``½ C_k = L_kᵀ L_k`` from its eigendecomposition, padded with zero rows to ``expansion.rows``;
+    directions of ``C_k`` below ``tol`` (relative) are dropped, and so is the part of ``c_k``
+    outside the range of ``C_k`` (zero for a Gauss–Newton or fixed quadratic cost), reported as
+    ``dropped``, its norm relative to ``‖c_k‖``.
+    """
+    K, n = expansion.c.shape
+    rows = int(expansion.rows)
+    L = np.zeros((K, rows, n))
+    z = np.zeros((K, rows))
+    dropped = np.zeros(K)
+    for k in range(K):
+        w, V = np.linalg.eigh(symmetrise(0.5 * expansion.C[k]))
+        keep = w > tol * max(1.0, w.max())
+        r = int(keep.sum())
+        if r > rows:
+            raise UsageError(f"the cost's expansion has rank {r} at step {k + 1}, more than its {rows} rows")
+        Vk, sw = V[:, keep], np.sqrt(w[keep])
+        L[k, :r] = sw[:, None] * Vk.T
+        proj = Vk.T @ expansion.c[k]
+        z[k, :r] = -0.5 * proj / sw
+        norm = np.linalg.norm(expansion.c[k])
+        dropped[k] = np.linalg.norm(expansion.c[k] - Vk @ proj) / norm if norm > 0 else 0.0
+    return L, z, dropped
 
 
-def quadratic_pseudo_model(model: TVLGModel, cost: QuadraticCost, temperature: float) -> tuple[TVLGModel, np.ndarray]:
+def as_expansion(cost, K: int) -> QuadraticExpansion:
+    """Return ``cost`` as a :class:`QuadraticExpansion`: an expansion as it is, a :class:`QuadraticCost` exactly.
+
+    A cost that is not quadratic has no expansion without a trajectory: use
+    :func:`emgps_casadi.costs.expand_along`.
+    """
+    if isinstance(cost, QuadraticExpansion):
+        if cost.c.shape[0] != K:
+            raise UsageError(f"the cost's expansion has {cost.c.shape[0]} steps, the model {K}")
+        return cost
+    if isinstance(cost, QuadraticCost):
+        nx, nu = cost.nx, cost.nu
+        return cost.expand(np.zeros((K + 1, nx)), np.zeros((K, nu)))[0]
+    raise UsageError(f"cost: expected a QuadraticCost or its expansion along a trajectory "
+                     f"(emgps_casadi.costs.expand_along), got {type(cost).__name__}")
+
+
+def quadratic_pseudo_model(model: TVLGModel, cost, temperature: float) -> tuple[TVLGModel, np.ndarray]:
     """Return the model with the cost row replaced by pseudo-observations, and their values [K, ny].
 
-    The new outputs are ``[L_x x_k; L_u u_k]`` with noise ``I / (2 temperature)`` independent of
-    the dynamics noise; observing ``[L_x x*; L_u u*]`` multiplies the likelihood by
-    ``exp(-temperature · Y_k)`` exactly.
+    ``cost`` is a :class:`QuadraticCost` or a :class:`QuadraticExpansion` (SPEC §12). The new
+    outputs are ``L_k [x_k; u_k]`` with noise ``I / (2 temperature)`` independent of the
+    dynamics noise; observing ``z_k`` multiplies the likelihood by ``exp(-temperature · ℓ_k)``
+    up to a constant, exactly for a quadratic cost.
     """
     if temperature <= 0:
         raise UsageError(f"temperature must be positive, got {temperature}")
-    K, nx, nu = model.K, model.nx, model.nu
-    Lx, Lu = factor_weight(cost.Qx), factor_weight(cost.Qu)
-    rx, ru = Lx.shape[0], Lu.shape[0]
-    ny = rx + ru
-    Ay = np.zeros((K, ny, nx))
-    By = np.zeros((K, ny, nu))
-    Ay[:, :rx] = Lx
-    By[:, rx:] = Lu
+    K, nx = model.K, model.nx
+    L, z, _ = pseudo_observations(as_expansion(cost, K), nx)
+    ny = L.shape[1]
     Sigma_P = np.zeros((K, nx + ny, nx + ny))
     Sigma_P[:, :nx, :nx] = model.Sigma_P[:, :nx, :nx]
     Sigma_P[:, nx:, nx:] = np.eye(ny) / (2.0 * temperature)
     pseudo = TVLGModel(
-        Ad=model.Ad, Bd=model.Bd, Ay=Ay, By=By, cd=model.cd, cy=np.zeros((K, ny)), Sigma_P=Sigma_P,
-        x1_mean=model.x1_mean, x1_cov=model.x1_cov, measurement_noise=model.measurement_noise,
+        Ad=model.Ad, Bd=model.Bd, Ay=L[:, :, :nx].copy(), By=L[:, :, nx:].copy(), cd=model.cd, cy=np.zeros((K, ny)),
+        Sigma_P=Sigma_P, x1_mean=model.x1_mean, x1_cov=model.x1_cov, measurement_noise=model.measurement_noise,
     )
-    targets = np.concatenate([Lx @ cost.x_target, Lu @ cost.u_target])
-    return pseudo, np.broadcast_to(targets, (K, ny)).copy()
+    return pseudo, z
 
 
 def sample_lgssm(lgssm: LGSSM, m1: np.ndarray, P1: np.ndarray, rng: np.random.Generator, n: int = 1) -> np.ndarray:
@@ -93,7 +129,7 @@ def sample_lgssm(lgssm: LGSSM, m1: np.ndarray, P1: np.ndarray, rng: np.random.Ge
 def make_observations(
     mode: str,
     model: TVLGModel,
-    cost: QuadraticCost,
+    cost,
     y_data=None,
     cost_channel: str = "linear",
     temperature: float = 1.0,
@@ -104,7 +140,7 @@ def make_observations(
     ----------
     mode : "quadratic" | "target" | "data" | "simulated"
     model : TVLGModel with the cost channel as its output row (``ny = 1``)
-    cost : QuadraticCost (used by ``quadratic``)
+    cost : QuadraticCost, or a cost's :class:`QuadraticExpansion` along the trajectory (used by ``quadratic``)
     y_data : array [N, K, ny] or [K, ny], the rollouts' cost channel (required by ``data``)
     cost_channel : the transform the model's output row carries (``target`` needs its zero-cost value)
     temperature : ``λ - 1`` of ``quadratic``

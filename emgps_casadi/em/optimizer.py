@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..controllers import LinearGaussianController
-from ..costs import QuadraticCost
+from ..costs import QuadraticCost, QuadraticExpansion, expand_along
 from ..inference import closed_loop, expected_moments, filter_hessian, kalman_filter, kalman_smoother
 from .closed_form import action_moments
 from .cost_to_go import predicted_cost_to_go
@@ -94,8 +94,10 @@ class EMTrajectoryOptimizer:
 
     Parameters
     ----------
-    cost : QuadraticCost
-        The task's cost (the ``quadratic`` mode and the predicted cost-to-go use it).
+    cost : QuadraticCost, or any cost of the task protocol (``stage_costs``, ``expand``)
+        The task's cost (the ``quadratic`` mode and the predicted cost-to-go use it); one that is
+        not quadratic is expanded along the mean trajectory of the controller each :meth:`fit`
+        starts from (SPEC §12). :meth:`fit` takes a condition's own cost too.
     settings : EMSettings, optional
     cost_channel : "linear" | "exp"
         The transform of the cost the model's output row carries (what the dynamics fit used).
@@ -105,21 +107,30 @@ class EMTrajectoryOptimizer:
     ``settings.noise_aware`` is off.
     """
 
-    def __init__(self, cost: QuadraticCost, settings: EMSettings | None = None, cost_channel: str = "linear"):
+    def __init__(self, cost, settings: EMSettings | None = None, cost_channel: str = "linear"):
         self.cost = cost
         self.settings = EMSettings() if settings is None else settings
         self.cost_channel = cost_channel
 
     # -- one fixed model ---------------------------------------------------------------------
-    def problem(self, model, y=None) -> ObservationProblem:
-        """Return the observation problem of the configured mode on ``model`` (SPEC §6)."""
+    def problem(self, model, y=None, cost=None, controller=None, m1=None) -> ObservationProblem:
+        """Return the observation problem of the configured mode on ``model`` (SPEC §6).
+
+        A cost that is not quadratic is expanded along ``controller``'s mean trajectory on
+        ``model`` from ``m1`` (SPEC §12).
+        """
         s = self.settings
+        cost = self.cost if cost is None else cost
         if not s.noise_aware:
             model = model.replace(measurement_noise=0.0)
-        return make_observations(s.mode, model, self.cost, y, self.cost_channel, s.temperature)
+        if s.mode == "quadratic" and not isinstance(cost, (QuadraticCost, QuadraticExpansion)):
+            if controller is None:
+                raise UsageError("problem: a cost that is not quadratic needs the controller to expand it along")
+            cost = expand_along(cost, model, controller, m1)
+        return make_observations(s.mode, model, cost, y, self.cost_channel, s.temperature)
 
     def fit(self, model, controller0: LinearGaussianController, y=None, m1=None, P1=None, iterations: int = 10,
-            rng: np.random.Generator | None = None):
+            rng: np.random.Generator | None = None, cost=None):
         """Return ``(controller, history)`` after ``iterations`` EM iterations on a fixed ``model``.
 
         Parameters
@@ -130,6 +141,8 @@ class EMTrajectoryOptimizer:
         m1, P1 : initial-state mean and covariance (default: the model's)
         iterations : EM iterations
         rng : generator of the ``simulated`` mode (default: seeded by ``settings.seed``)
+        cost : this fit's cost (a condition's own; default: the optimizer's), expanded once along
+            ``controller0``'s mean trajectory if it is not quadratic (SPEC §12)
         """
         if (controller0.K, controller0.nx, controller0.nu) != (model.K, model.nx, model.nu):
             raise UsageError(
@@ -139,14 +152,15 @@ class EMTrajectoryOptimizer:
         m1 = np.asarray(model.x1_mean if m1 is None else m1, dtype=float)
         P1 = np.asarray(model.x1_cov if P1 is None else P1, dtype=float)
         rng = np.random.default_rng(self.settings.seed) if rng is None else rng
-        problem = self.problem(model, y)
+        cost = self.cost if cost is None else cost
+        problem = self.problem(model, y, cost, controller0, m1)
         controller = self._floored(controller0)
         history = EMHistory()
         state: dict = {}
         for i in range(iterations):
             if problem.resample:
                 problem = resample(problem, controller, rng, m1, P1)
-            controller, record = self.iterate(problem, controller, m1, P1, model, state)
+            controller, record = self.iterate(problem, controller, m1, P1, model, state, cost)
             record.iteration = i
             history.append(record)
         return controller, history
@@ -158,7 +172,7 @@ class EMTrajectoryOptimizer:
         return controller.with_params(chol=chol)
 
     def iterate(self, problem: ObservationProblem, controller: LinearGaussianController, m1, P1, model=None,
-                state: dict | None = None):
+                state: dict | None = None, cost=None):
         """Return ``(θ^{i+1}, record)`` of one EM iteration on ``problem`` from ``θ^i = controller``.
 
         ``state`` carries what one iteration hands the next (the Newton damping); :meth:`fit`
@@ -270,7 +284,7 @@ class EMTrajectoryOptimizer:
             aux_before=aux0,
             aux_after=float(stats["objective"]),
             aux_mstep=aux_raw,
-            predicted_cost=predicted_cost_to_go(pred_model, new, self.cost, m1, P1),
+            predicted_cost=predicted_cost_to_go(pred_model, new, self.cost if cost is None else cost, m1, P1),
             trace_sum_before=float(tr_i.sum()),
             trace_sum=tr_new,
             covariance_update=s.covariance_update,

@@ -128,8 +128,24 @@ class EMSettings:
     """Halvings of the information update's ``σ`` towards the M-step's ``Σ`` (``F`` and ``e``
     stay at the M-step's) before it is rejected and the M-step's ``Σ`` kept."""
 
+    revert_on_rise: bool = False
+    """A trust region on the true system for :meth:`run` on nonlinear systems (SPEC §12 [fill]):
+    keep a step only if the controller's true cost on fresh rollouts did not rise by more than two
+    standard errors of the difference; otherwise go back to the controller before it and take half
+    the step from there (``F, e`` interpolated towards the EM solution), doubling the fraction
+    again, up to a full step, after each kept one. Off for the point mass, whose fitted model is
+    exact in the large (results unchanged); on for the Reacher, where a full step of the local
+    model overshoots (measured: 0.070 → 0.173 at iteration 6 of condition 0 without it)."""
+
     seed: int | None = 0
     """Seed of the sampling in :meth:`run` and of the ``simulated`` mode."""
+
+    @classmethod
+    def for_task(cls, task, **changes) -> "EMSettings":
+        """Return the defaults with the task's system's own (:attr:`~emgps_casadi.tasks.System.em_defaults`), then ``changes``."""
+        from ..tasks import system_class
+
+        return cls().replace(**{**system_class(task.system).em_defaults, **changes})
 
     def __post_init__(self):
         for name, options in (("step_rule", STEP_RULES), ("mode", OBSERVATION_MODES), ("covariance_update", COVARIANCE_UPDATES), ("latent", LATENTS)):
@@ -147,8 +163,9 @@ class EMSettings:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise UsageError(f"{name}: must be a positive number, got {v!r}")
-        if not isinstance(self.noise_aware, bool):
-            raise UsageError(f"noise_aware: expected True or False, got {self.noise_aware!r}")
+        for name in ("noise_aware", "revert_on_rise"):
+            if not isinstance(getattr(self, name), bool):
+                raise UsageError(f"{name}: expected True or False, got {getattr(self, name)!r}")
         if not (isinstance(self.sigma_shrink, (int, float)) and 0 < self.sigma_shrink <= 1):
             raise UsageError(f"sigma_shrink: must be in (0, 1], got {self.sigma_shrink!r}")
         if not (isinstance(self.iw_prior_dof, (int, float)) and np.isfinite(self.iw_prior_dof) and self.iw_prior_dof >= 0):

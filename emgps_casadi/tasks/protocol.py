@@ -2,18 +2,23 @@
 
 The learners (EM, the GPS baselines, the policy) see only measurements, costs and a task's
 dimensions; everything that names a particular system goes through a :class:`System`: the
-environment that is sampled, the controllers a run may start from, the success test, and the
-yardsticks. A task file names its system (``system = "pointmass"``); :func:`system_of` returns the
-registered implementation for a task, and :func:`register_system` adds one.
+environment that is sampled, each condition's cost (with its local quadratic expansion), the
+controllers a run may start from, the success test, and the yardsticks. A task file names its
+system (``system = "pointmass"``); :func:`system_of` returns the registered implementation for
+a task, and :func:`register_system` adds one (and its task-file schema,
+:func:`emgps_casadi.config.register_task_schema`). The built-in systems that need heavy
+libraries (the Reacher: MuJoCo, CasADi) are imported on first use.
 """
 
 from __future__ import annotations
 
+import importlib
 from abc import ABC, abstractmethod
 from typing import ClassVar
 
 import numpy as np
 
+from ..config import TaskSchema, register_task_schema, task_schema
 from ..controllers import LinearGaussianController
 from ..errors import UsageError
 
@@ -26,22 +31,23 @@ LQR on the exact model, for systems that have one)."""
 class System(ABC):
     """One system behind the task protocol; built from a task with :func:`system_of`.
 
-    Subclasses set :attr:`name` and implement the abstract methods; :meth:`exact_linear_model`
-    is optional (the yardsticks of SPEC §10 need it).
+    Subclasses set :attr:`name`, :attr:`nx`, :attr:`nu` and implement the abstract methods;
+    :meth:`exact_linear_model` and :meth:`reference_costs` are optional (the yardsticks of
+    SPEC §10, §12).
     """
 
     name: ClassVar[str]
+    nx: ClassVar[int]
+    nu: ClassVar[int]
+    reference_names: ClassVar[dict] = {"oracle": "exact-model optimum", "lqr": "noise-blind LQR"}
+    """What the yardsticks of :meth:`reference_costs` are called in reports."""
+    em_defaults: ClassVar[dict] = {}
+    """EM settings this system changes from the defaults (:meth:`emgps_casadi.em.EMSettings.for_task`)."""
+    dynamics_defaults: ClassVar[dict] = {}
+    """Dynamics-fit settings this system changes (:meth:`emgps_casadi.dynamics.DynamicsSettings.for_task`)."""
 
     def __init__(self, task):
         self.task = task
-
-    @property
-    def nx(self) -> int:
-        return int(self.task.nx)
-
-    @property
-    def nu(self) -> int:
-        return int(self.task.nu)
 
     @property
     def horizon(self) -> int:
@@ -57,20 +63,46 @@ class System(ABC):
         """Return the true, noisily measured system as a gymnasium environment (``reset`` takes ``options={"condition": c}``)."""
 
     @abstractmethod
+    def cost(self, condition: int):
+        """Return the cost of ``condition``: ``stage_costs(states, actions)`` and ``expand(X̄, Ū)``
+        (:class:`~emgps_casadi.costs.QuadraticCost`, :class:`~emgps_casadi.casadi_cost.CasadiCost`)."""
+
+    def target(self, condition: int) -> np.ndarray | None:
+        """Return the target of ``condition`` where the task has one (the global policy sees it), else ``None``."""
+        t = self.task.conditions[condition].target
+        return None if t is None else np.asarray(t, dtype=float)
+
+    def reference_costs(self, condition: int) -> dict | None:
+        """Return the yardsticks' expected costs from ``condition``, ``{"oracle": …, "lqr": …}`` (SPEC §10, §12), or ``None``.
+
+        By default the exact-model optimum and the noise-blind LQR of SPEC §10, for a system with
+        an exact linear model.
+        """
+        if self.exact_linear_model() is None:
+            return None
+        from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
+
+        return {"oracle": exact_model_optimum(self.task, condition).expected_cost,
+                "lqr": noise_blind_lqr(self.task, condition).expected_cost}
+
+    @abstractmethod
     def success_test(self):
         """Return the task's success test: ``passes(traj)`` [N] bool and ``distance(traj)`` [N] (the
         true distance to the target at the tested state), e.g. :class:`~emgps_casadi.metrics.SuccessTest`."""
 
     @abstractmethod
-    def drift_controller(self, variance: float) -> LinearGaussianController:
-        """Return the system's weak open-loop start: no feedback, a feed-forward towards the target."""
+    def drift_controller(self, variance: float, condition: int | None = None) -> LinearGaussianController:
+        """Return the system's weak start towards the target (of ``condition``, where targets differ per condition)."""
 
     def exact_linear_model(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """Return ``(A, B, c)`` of ``x' = A x + B u + c`` if the system is exactly linear, else ``None``."""
         return None
 
-    def initial_controller(self, kind: str, variance: float) -> LinearGaussianController:
-        """Return the starting controller ``kind`` (one of :data:`INITIAL_CONTROLLERS`) with ``Σ = variance·I``."""
+    def initial_controller(self, kind: str, variance: float, condition: int | None = None) -> LinearGaussianController:
+        """Return the starting controller ``kind`` (one of :data:`INITIAL_CONTROLLERS`) with ``Σ = variance·I``.
+
+        ``condition`` picks its target where the conditions' targets differ (``"drift"``).
+        """
         if kind not in INITIAL_CONTROLLERS:
             raise UsageError(f"initial controller: unknown option {kind!r} (choose one of {', '.join(INITIAL_CONTROLLERS)})")
         if not (np.isfinite(variance) and variance > 0):
@@ -78,7 +110,7 @@ class System(ABC):
         if kind == "zero":
             return LinearGaussianController.constant(self.horizon, self.nx, self.nu, variance=variance)
         if kind == "drift":
-            return self.drift_controller(variance)
+            return self.drift_controller(variance, condition)
         model = self.exact_linear_model()
         if model is None:
             raise UsageError(f"initial controller 'lqr': the {self.name} system has no exact linear model")
@@ -89,27 +121,52 @@ class System(ABC):
 
 
 _SYSTEMS: dict[str, type[System]] = {}
+_BUILT_IN = {"reacher": "emgps_casadi.tasks.reacher"}
+"""Built-in systems imported on first use (their module registers them)."""
 
 
 def register_system(cls: type[System]) -> type[System]:
-    """Register a :class:`System` subclass under its ``name`` (usable as a class decorator)."""
+    """Register a :class:`System` subclass under its ``name`` (usable as a class decorator).
+
+    A system whose name has no task-file schema yet gets its parent system's, or one with its
+    ``nx, nu`` and no sections, so ``Task(system=name, ...)`` works for it.
+    """
     if not (isinstance(cls, type) and issubclass(cls, System)) or not isinstance(getattr(cls, "name", None), str):
         raise UsageError(f"register_system: expected a System subclass with a name, got {cls!r}")
+    for attr in ("nx", "nu"):
+        v = getattr(cls, attr, None)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise UsageError(f"register_system: {cls.__name__}.{attr} must be a positive integer, got {v!r}")
+    try:
+        schema = task_schema(cls.name)
+    except UsageError:
+        parents = [b.name for b in cls.__mro__[1:] if issubclass(b, System) and getattr(b, "name", None) in _SYSTEMS]
+        schema = task_schema(parents[0]) if parents else TaskSchema(nx=int(cls.nx), nu=int(cls.nu))
+        register_task_schema(cls.name, schema)
+    if (schema.nx, schema.nu) != (cls.nx, cls.nu):
+        raise UsageError(f"register_system: {cls.__name__} has (nx, nu) = {(cls.nx, cls.nu)}, its task schema "
+                         f"{(schema.nx, schema.nu)}")
     _SYSTEMS[cls.name] = cls
     return cls
 
 
 def system_names() -> tuple[str, ...]:
-    """Return the names of the registered systems."""
-    return tuple(sorted(_SYSTEMS))
+    """Return the names of the registered systems (the built-in ones included)."""
+    return tuple(sorted(set(_SYSTEMS) | set(_BUILT_IN)))
+
+
+def system_class(name: str) -> type[System]:
+    """Return the :class:`System` class registered as ``name``, importing a built-in one on first use."""
+    if name not in _SYSTEMS and name in _BUILT_IN:
+        importlib.import_module(_BUILT_IN[name])
+    if name not in _SYSTEMS:
+        raise UsageError(f"system: unknown system {name!r} (known: {', '.join(system_names())})")
+    return _SYSTEMS[name]
 
 
 def system_of(task) -> System:
     """Return the :class:`System` that ``task.system`` names, built for ``task``."""
-    name = getattr(task, "system", None)
-    if name not in _SYSTEMS:
-        raise UsageError(f"system: unknown system {name!r} (known: {', '.join(system_names())})")
-    return _SYSTEMS[name](task)
+    return system_class(getattr(task, "system", None))(task)
 
 
 def exact_linear_model(task) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

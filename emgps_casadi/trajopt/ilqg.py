@@ -22,7 +22,7 @@ feedback the clipped actuator cannot give and can lose to the noise-blind one.
 A *system* provides ``K, nx, nu, x0, lower, upper`` and three methods:
 ``rollout(policy) -> (X [K+1, nx], U [K, nu])`` (noise-free, ``U`` as applied, i.e. clipped),
 ``linearize(X, U) -> (A, B, c)`` and ``expand(X, U, hessian) -> (C, c, const, C_K, c_K, const_K)``
-(absolute coordinates, ``y = [x; u]``). :class:`emgps_casadi.trajopt.reacher_yardsticks.ReacherSystem`
+(absolute coordinates, ``y = [x; u]``). :class:`emgps_casadi.trajopt.reacher_yardsticks.ReacherPlant`
 is the Reacher's.
 """
 

@@ -1,6 +1,6 @@
 """The Reacher's yardsticks from the simulator's derivatives, and their Monte-Carlo evaluation (SPEC §12).
 
-:class:`ReacherSystem` is the Reacher as :mod:`emgps_casadi.trajopt.ilqg` sees it: noise-free
+:class:`ReacherPlant` is the Reacher as :mod:`emgps_casadi.trajopt.ilqg` sees it: noise-free
 rollouts on the simulator (actions clipped as the environment clips them), the environment
 step's ``(A_k, B_k, c_k)`` from :class:`SimulatorDerivatives` and the cost's expansion.
 :func:`reacher_yardsticks` runs noise-aware iLQG and noise-blind iLQR from PD rollouts towards
@@ -34,7 +34,7 @@ PD_GAINS = (1.0, 0.1)
 """``(k_p, k_d)`` of the PD starts: about critically damped with the gear of 200 (~10 steps to settle)."""
 
 
-class ReacherSystem:
+class ReacherPlant:
     """One Reacher condition as an iLQG system (see :mod:`emgps_casadi.trajopt.ilqg`)."""
 
     nx, nu = 4, 2
@@ -117,10 +117,10 @@ class Yardsticks(NamedTuple):
 
 
 def reacher_yardsticks(condition: ReacherCondition, noise: float, cost: ReacherCost | None = None,
-                       horizon: int = 50, action_variance: float = 1e-6, system: ReacherSystem | None = None,
+                       horizon: int = 50, action_variance: float = 1e-6, system: ReacherPlant | None = None,
                        **ilqg_options) -> Yardsticks:
     """Run both iterative yardsticks of SPEC §12 on one condition under measurement noise ϖ = ``noise``."""
-    system = ReacherSystem(condition, cost, horizon) if system is None else system
+    system = ReacherPlant(condition, cost, horizon) if system is None else system
     qs = inverse_kinematics(condition.target, system.derivatives.geometry, q1_near=float(condition.q0[0]))
     if not qs:
         raise UsageError(f"target {condition.target.tolist()}: no inverse-kinematics solution in the elbow range")

@@ -9,7 +9,7 @@ from .condition import ReacherCondition, check_target
 from .cost import ReacherCost, cost_functions
 from .derivatives import SimulatorDerivatives, linearize_trajectory
 from .env import Reacher
-from .success import ACTION_RADIUS, SUCCESS_RADIUS, reacher_success
+from .success import ACTION_RADIUS, SUCCESS_RADIUS, ReacherSuccessTest, reacher_success
 from .model import (
     ReacherGeometry,
     fingertip,
@@ -27,6 +27,7 @@ __all__ = [
     "ReacherCondition",
     "ReacherCost",
     "ReacherGeometry",
+    "ReacherSuccessTest",
     "SimulatorDerivatives",
     "check_target",
     "cost_functions",

@@ -35,6 +35,10 @@ class CostFunctions(NamedTuple):
     final: ca.Function
     running_expansion: dict
     final_expansion: dict
+    running_residual: ca.Function
+    """``(x, u, t) -> r`` with ``ℓ = ‖r‖²``."""
+    final_residual: ca.Function
+    """``(x, t) -> r`` with ``ℓ_K = ‖r‖²``."""
 
 
 def _expansion(name: str, y, r, args, arg_names) -> dict:
@@ -67,7 +71,9 @@ def cost_functions(rho: float, w_K: float, v_K: float, geometry: ReacherGeometry
     r_run_y = ca.substitute(r_run, ca.vertcat(x, u), y)
     run_exp = _expansion("reacher_running_expansion", y, r_run_y, [y, t], ["y", "target"])
     fin_exp = _expansion("reacher_final_expansion", x, r_fin, [x, t], ["x", "target"])
-    return CostFunctions(running, final, run_exp, fin_exp)
+    run_res = ca.Function("reacher_running_residual", [x, u, t], [r_run], ["x", "u", "target"], ["r"])
+    fin_res = ca.Function("reacher_final_residual", [x, t], [r_fin], ["x", "target"], ["r"])
+    return CostFunctions(running, final, run_exp, fin_exp, run_res, fin_res)
 
 
 def _batch(name: str, value, n: int) -> tuple[np.ndarray, bool]:
@@ -113,6 +119,14 @@ class ReacherCost:
     @property
     def functions(self) -> CostFunctions:
         return cost_functions(self.rho, self.w_K, self.v_K, self.geometry)
+
+    def for_target(self, target, hessian: str = "gauss-newton"):
+        """Return this cost with ``target`` bound, as a :class:`~emgps_casadi.casadi_cost.CasadiCost` (the task protocol's cost)."""
+        from ...casadi_cost import CasadiCost
+
+        f = self.functions
+        return CasadiCost(f.running_residual, f.final_residual, params=_target(target), least_squares=True,
+                          hessian=hessian)
 
     def running(self, x, u, target):
         """``ℓ(x, u; t)`` for one ``(x, u)`` (a float) or a batch ``[N, 4], [N, 2]`` (an array ``[N]``)."""

@@ -55,6 +55,8 @@ class Reacher(gym.Env):
     horizon : steps per episode (Reacher-v5's 50).
     cost : the :class:`ReacherCost` behind the reward and ``info["cost"]``; SPEC §12's by default.
     seed : seeds the measurement noise and the simulator's own draw until ``reset(seed=...)``.
+    initial_covs : per condition, the covariance ``[4, 4]`` of the initial state around the
+        condition's ``x0`` (a task's ``x_1 ~ N(mean, cov)``); ``None``: every start is exact.
 
     ``reset(options=...)`` takes ``{"condition": i or ReacherCondition}``, or
     ``{"x0": [q1, q2, q̇1, q̇2], "target": [tx, ty]}``; no options keep Reacher-v5's random draw.
@@ -64,7 +66,7 @@ class Reacher(gym.Env):
 
     def __init__(self, conditions: Sequence = (), *, noise: float = 0.0, noise_mode: str = "measurement",
                  horizon: int = 50, cost: ReacherCost | None = None, seed: int | None = None,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, initial_covs: Sequence | None = None):
         if not (np.isfinite(noise) and noise >= 0):
             raise UsageError(f"noise: must be a non-negative variance, got {noise!r}")
         if noise_mode not in NOISE_MODES:
@@ -79,6 +81,7 @@ class Reacher(gym.Env):
         self.render_mode = render_mode
         self.dt = float(self.sim.dt)
         self.conditions = [_as_condition(c, self.geometry) for c in conditions]
+        self._initial_chols = self._chols(initial_covs)
         lo, hi = self.model.actuator_ctrlrange[:, 0].copy(), self.model.actuator_ctrlrange[:, 1].copy()
         self._ctrl_lo, self._ctrl_hi = lo, hi
         self.action_space = gym.spaces.Box(lo, hi, dtype=np.float64)
@@ -93,6 +96,26 @@ class Reacher(gym.Env):
         self.episode_limit_steps = 0
         if seed is not None:
             self._seed(seed)
+
+    def _chols(self, covs):
+        if covs is None:
+            return [None] * len(self.conditions)
+        if len(covs) != len(self.conditions):
+            raise UsageError(f"initial_covs: {len(covs)} covariances for {len(self.conditions)} conditions")
+        out = []
+        for i, P in enumerate(covs):
+            P = np.asarray(P, dtype=float)
+            if P.shape != (4, 4) or not np.all(np.isfinite(P)) or not np.allclose(P, P.T):
+                raise UsageError(f"initial_covs[{i}]: expected a finite symmetric 4x4 matrix, got shape {P.shape}")
+            w, V = np.linalg.eigh(P)
+            if w.min() < -1e-12 * max(1.0, w.max()):
+                raise UsageError(f"initial_covs[{i}]: must be positive semidefinite (smallest eigenvalue {w.min():g})")
+            out.append(None if w.max() <= 0 else V * np.sqrt(np.maximum(w, 0.0)))
+        return out
+
+    def condition_cost(self, c: int, hessian: str = "gauss-newton"):
+        """The cost of condition ``c`` (its target bound), as the rollouts record it (:meth:`ReacherCost.for_target`)."""
+        return self.cost.for_target(self.conditions[int(c)].target, hessian)
 
     # -- seeding and the simulator's state --------------------------------------------------
     def _seed(self, seed: int) -> None:
@@ -172,6 +195,8 @@ class Reacher(gym.Env):
             cond = None
         if cond is not None:
             x0 = cond.x0
+            if index is not None and self._initial_chols[index] is not None:
+                x0 = x0 + self._initial_chols[index] @ self.np_random.standard_normal(4)
             if self.noise_mode == "initial" and self.noise > 0:
                 x0 = x0 + np.sqrt(self.noise) * self.np_random.standard_normal(4)
             self._place(x0, cond.target)

@@ -59,3 +59,36 @@ def reacher_success(states, actions, target, radius: float = SUCCESS_RADIUS, act
     dist = np.linalg.norm(fingertip(X[:, K - 1], **kw) - t, axis=-1)
     ok = (dist <= radius) & (np.linalg.norm(U[:, K - 2], axis=-1) <= action_radius)
     return bool(ok[0]) if single else ok
+
+
+class ReacherSuccessTest:
+    """The Reacher's success test over a batch of rollouts, each judged against its condition's target.
+
+    ``targets [C, 2]`` are the conditions' targets; a rollout of condition ``c`` (its
+    ``traj.condition``) passes :func:`reacher_success` with ``targets[c]`` on the applied actions
+    (``traj.applied``: clipped to ``[−1, 1]``, as the yardsticks are judged).
+    """
+
+    def __init__(self, targets, radius: float = SUCCESS_RADIUS, action_radius: float = ACTION_RADIUS,
+                 geometry: ReacherGeometry | None = None):
+        t = np.asarray(targets, dtype=float)
+        if t.ndim != 2 or t.shape[1] != 2 or not np.all(np.isfinite(t)):
+            raise UsageError(f"targets must be finite with shape (C, 2), got {np.shape(targets)}")
+        self.targets, self.radius, self.action_radius, self.geometry = t, float(radius), float(action_radius), geometry
+
+    def _targets(self, traj) -> np.ndarray:
+        c = np.asarray(traj.condition, dtype=int)
+        if c.size and (c.min() < 0 or c.max() >= len(self.targets)):
+            raise UsageError(f"rollouts of condition {int(c.max())}, but the success test knows {len(self.targets)} targets")
+        return self.targets[c]
+
+    def passes(self, traj) -> np.ndarray:
+        """Per rollout, whether it passes [N] (bool)."""
+        return np.asarray(reacher_success(traj.states, traj.applied, self._targets(traj), self.radius,
+                                          self.action_radius, self.geometry), dtype=bool).reshape(-1)
+
+    def distance(self, traj) -> np.ndarray:
+        """Per rollout, the fingertip's true distance to the target at the tested state ``x_{K−1}`` [N]."""
+        K = traj.K
+        kw = {} if self.geometry is None else {"geometry": self.geometry}
+        return np.linalg.norm(fingertip(traj.states[:, K - 1], **kw) - self._targets(traj), axis=-1)

@@ -1,0 +1,114 @@
+"""MuJoCo's Reacher-v5 behind the task protocol (SPEC §12).
+
+A Reacher task file (``models/reacher.toml``) has ``system = "reacher"``, conditions whose
+``mean`` is the arm's initial state ``[q1, q2, q̇1, q̇2]`` and whose ``target`` is the fingertip's
+target (world x, y, placed through the simulator), held-out ``[[test_conditions]]``, and a
+``[cost]`` section (:class:`~emgps_casadi.config.ReacherCostConfig`). Each condition's cost is
+``‖p(q) − t‖² + ρ‖u‖²``, ``w_K‖p(q_K) − t‖² + v_K‖q̇_K‖²`` at the end, a least-squares CasADi
+cost whose Gauss–Newton expansion the learners use.
+
+The success test: the fingertip within 0.02 m of the target at ``x_{K−1}`` and the tested torque
+``‖u_{K−2}‖ ≤ 0.2`` (:mod:`emgps_casadi.envs.reacher.success` gives the reason). The yardsticks
+are noise-aware iLQG and noise-blind iLQR on the simulator's derivatives, judged by Monte Carlo
+on the environment (:mod:`emgps_casadi.trajopt.reacher_yardsticks`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..controllers import LinearGaussianController
+from ..envs.reacher import Reacher, ReacherCondition, ReacherCost, ReacherSuccessTest, reacher_geometry
+from ..errors import UsageError
+from .protocol import System, register_system
+
+PD_GAINS = (1.0, 0.1)
+"""``(k_p, k_d)`` of the drift start, the yardsticks' PD start (about critically damped at gear 200)."""
+YARDSTICK_ROLLOUTS = 200
+"""Monte-Carlo rollouts per yardstick and condition."""
+
+
+@register_system
+class ReacherSystem(System):
+    """The two-link arm of gymnasium's ``Reacher-v5`` with fixed targets per condition (SPEC §12)."""
+
+    name = "reacher"
+    nx, nu = 4, 2
+    reference_names = {"oracle": "noise-aware iLQG", "lqr": "noise-blind iLQR"}
+    em_defaults = {"temperature": 10.0, "revert_on_rise": True}
+    """The step guard a nonlinear system needs (:attr:`EMSettings.revert_on_rise`); the temperature
+    scaled to costs ~1e3 times smaller than the point mass's."""
+    dynamics_defaults = {"exploration_variance": 0.05, "cost_scale": 1.0}
+    """Exploration of std 0.22 on torques bounded by 1 (the point mass's 2.0 would clip them all);
+    the cost channel at the scale of the Reacher's costs."""
+
+    def __init__(self, task):
+        super().__init__(task)
+        self.geometry = reacher_geometry()
+        c = task.cost
+        self._cost = ReacherCost(rho=c.rho, w_K=c.w_K, v_K=c.v_K, geometry=self.geometry)
+        self._conditions = [self._condition(i, cond) for i, cond in enumerate(task.conditions)]
+
+    def _condition(self, i: int, cond) -> ReacherCondition:
+        mean = np.asarray(cond.mean, dtype=float)
+        try:
+            return ReacherCondition(q0=mean[:2], qdot0=mean[2:], target=cond.target, geometry=self.geometry)
+        except UsageError as err:
+            raise UsageError(f"conditions[{i}]: {err}") from None
+
+    def reacher_condition(self, condition: int) -> ReacherCondition:
+        """The condition as the environment and the yardsticks take it."""
+        return self._conditions[condition]
+
+    def make_env(self) -> Reacher:
+        t = self.task
+        env = Reacher(self._conditions, noise=t.noise.variance, noise_mode=t.noise.mode, horizon=t.horizon,
+                      cost=self._cost, initial_covs=[c.cov for c in t.conditions])
+        env.task = t
+        return env
+
+    def cost(self, condition: int):
+        """The condition's cost with its target bound (:meth:`ReacherCost.for_target`), expanded with the task's Hessian."""
+        return self._cost.for_target(self._conditions[condition].target, self.task.cost.hessian)
+
+    def success_test(self) -> ReacherSuccessTest:
+        return ReacherSuccessTest([c.target for c in self._conditions], geometry=self.geometry)
+
+    def drift_controller(self, variance: float, condition: int | None = None) -> LinearGaussianController:
+        """A PD controller ``u = k_p (q* − q) − k_d q̇`` towards the inverse-kinematics solution nearest the start.
+
+        ``q*`` is ``condition``'s goal; without one, the mean of the conditions' goals (one
+        controller for every condition: a start, not a solution).
+        """
+        from ..trajopt.reacher_yardsticks import inverse_kinematics
+
+        conds = self._conditions if condition is None else [self._conditions[condition]]
+        goals = []
+        for cond in conds:
+            qs = inverse_kinematics(cond.target, self.geometry, q1_near=float(cond.q0[0]))
+            goals.append(min(qs, key=lambda q: float(np.linalg.norm(q - cond.q0))))
+        q_goal = np.mean(goals, axis=0)
+        kp, kd = PD_GAINS
+        F = np.hstack([-kp * np.eye(2), -kd * np.eye(2)])
+        return LinearGaussianController.constant(self.horizon, 4, 2, e=kp * q_goal, variance=variance, F=F)
+
+    def reference_costs(self, condition: int) -> dict | None:
+        """Noise-aware iLQG (``"oracle"``) and noise-blind iLQR (``"lqr"``), Monte Carlo on the environment (SPEC §12).
+
+        ``None`` under ``noise.mode = "initial"`` (the yardsticks plan for measurement noise).
+        The Monte Carlo starts from the condition's mean state.
+        """
+        from ..trajopt.reacher_yardsticks import evaluate, reacher_yardsticks
+
+        t = self.task
+        if t.noise.mode != "measurement":
+            return None
+        cond = self._conditions[condition]
+        ys = reacher_yardsticks(cond, t.noise.variance, self._cost, t.horizon)
+        out = {}
+        for key, res in (("oracle", ys.noise_aware), ("lqr", ys.noise_blind)):
+            ev = evaluate(res.controller, cond, t.noise.variance, YARDSTICK_ROLLOUTS, seed=condition,
+                          cost=self._cost).summary()
+            out[key] = ev["mean_cost"]
+            out[f"{key}_success"] = ev["success_rate"]
+        return out
