@@ -133,6 +133,9 @@ def cmd_em(args) -> int:
     _check_at_least("--iterations", args.iterations, 1)
     _check_at_least("--rollouts", args.rollouts, 1)
     _check_at_least("--eval-rollouts", args.eval_rollouts, 2)  # the true cost's standard error needs two
+    system = system_of(task)
+    if args.variance is None:
+        args.variance = system.initial_variance
     _check_positive("--variance", args.variance)
     _check_positive("--temperature", args.temperature)
     _check_at_least("--seed", args.seed, 0)
@@ -147,12 +150,12 @@ def cmd_em(args) -> int:
         newton_steps=args.newton_steps,
     ).items() if v is not None}
     try:
+        # the task's system's defaults first (EMSettings.for_task), then what the flags chose
         settings = preset(rollouts_per_condition=args.rollouts, evaluation_rollouts=args.eval_rollouts,
-                          seed=args.seed, **chosen)
+                          seed=args.seed, **{**system.em_defaults, **chosen})
     except UsageError as err:
         raise _flagged(err, EM_FLAGS) from None
     out = _output_folder(Path(args.out))
-    system = system_of(task)
     env = system.make_env()
     conditions = None if args.condition is None else [args.condition]
     chosen_conditions = range(n_conditions) if conditions is None else conditions
@@ -436,7 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dynamics", choices=METHODS, default="latent-ipopt", help="identification method (default latent-ipopt)")
     p.add_argument("--start", choices=("drift", "lqr"), default="drift",
                    help="initial controller: drift (no feedback, reaches the target at the end) or exact-model lqr")
-    p.add_argument("--variance", type=float, default=0.5, help="initial controller covariance (default 0.5)")
+    p.add_argument("--variance", type=float, default=None,
+                   help="initial controller covariance (default: the task's system's, 0.5 for the point mass)")
     p.add_argument("--iterations", type=int, default=9, help="EM iterations (default 9, as the paper)")
     p.add_argument("--rollouts", type=int, default=10, help="rollouts per condition and iteration (default 10)")
     p.add_argument("--eval-rollouts", type=int, default=100, help="fresh rollouts per evaluation (default 100)")

@@ -67,6 +67,11 @@ class QuadraticExpansion(NamedTuple):
     """[K]."""
     rows: int
 
+    def step_value(self, k: int, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Return the expansion of step ``k`` at states ``x [..., nx]`` and actions ``u [..., nu]``."""
+        y = np.concatenate([np.asarray(x, float), np.asarray(u, float)], axis=-1)
+        return 0.5 * np.einsum("...i,ij,...j->...", y, self.C[k], y) + y @ self.c[k] + self.const[k]
+
     def expected(self, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """Return ``E[ℓ_k]`` [K] for ``y_k ~ (mean [K, n], cov [K, n, n])``: ``½ tr C(Σ + μμᵀ) + cᵀμ + const``."""
         second = cov + np.einsum("ki,kj->kij", mean, mean)
@@ -123,6 +128,14 @@ def expand_along(cost, model, controller, m1=None) -> QuadraticExpansion:
     return fold_final(running, final, model.Ad[-1], model.Bd[-1], model.cd[-1], model.Sigma_P[-1, :nx, :nx])
 
 
+def local_quadratic(cost, model, controller, m1=None):
+    """Return ``cost`` as the learners' quadratic model of it: a :class:`QuadraticCost` as it is, any
+    other cost's :func:`expand_along` the controller's mean trajectory on ``model`` (SPEC §12)."""
+    if isinstance(cost, (QuadraticCost, QuadraticExpansion)):
+        return cost
+    return expand_along(cost, model, controller, m1)
+
+
 @dataclass(frozen=True)
 class QuadraticCost:
     """``Y_k = (x-x*)ᵀ Qx (x-x*) + (u-u*)ᵀ Qu (u-u*)``.
@@ -174,6 +187,10 @@ class QuadraticCost:
     def Y(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Return the quadratic cost ``Y_k`` (broadcast over leading dimensions)."""
         return self.state_cost(x) + self.action_cost(u)
+
+    def step_value(self, k: int, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Return ``Y_k(x, u)`` (the same at every step; the interface of :class:`QuadraticExpansion`)."""
+        return self.Y(x, u)
 
     def stage_costs(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Return the per-step costs ``[..., K]`` of states ``[..., K+1, nx]`` and actions ``[..., K, nu]`` (no final term)."""

@@ -275,6 +275,11 @@ def run_em_loop(
 
     refs = reference_costs(task, conditions) or {}
 
+    def eval_seed(i, j):
+        # a guarded run compares evaluations across iterations: on common random numbers (the same
+        # starts and measurement noise every iteration) a rise is the controller's, not the draw's
+        return int(seeds[0 if s.revert_on_rise else i, j, 0])
+
     def guarded(j, ctl, ev, events):
         # revert_on_rise: the controller to step from and its evaluation
         if not s.revert_on_rise or kept[j] is None:
@@ -293,7 +298,7 @@ def run_em_loop(
     def final_records(i):
         for j, c in enumerate(conditions):
             try:
-                ev = evaluate_controller(env, controllers[j], c, s.evaluation_rollouts, int(seeds[i, j, 0]))
+                ev = evaluate_controller(env, controllers[j], c, s.evaluation_rollouts, eval_seed(i, j))
             except FloatingPointError as err:
                 raise failed(err, i) from err
             events: list[str] = []
@@ -311,7 +316,7 @@ def run_em_loop(
             try:
                 events = []
                 ctl = controllers[j]
-                ev = evaluate_controller(env, ctl, c, s.evaluation_rollouts, int(seeds[i, j, 0]))
+                ev = evaluate_controller(env, ctl, c, s.evaluation_rollouts, eval_seed(i, j))
                 ctl, ev = guarded(j, ctl, ev, events)
                 kept[j] = (ctl, ev)
                 # the fit's rollouts explore at least at the exploration variance (SPEC §2.5: it helps the

@@ -147,6 +147,14 @@ class EMSettings:
 
         return cls().replace(**{**system_class(task.system).em_defaults, **changes})
 
+    def with_task_defaults(self, task) -> "EMSettings":
+        """Return these settings with the task's system's defaults where these are the package's defaults."""
+        from ..tasks import system_class
+
+        base = EMSettings()
+        changes = {k: v for k, v in system_class(task.system).em_defaults.items() if getattr(self, k) == getattr(base, k)}
+        return self.replace(**changes)
+
     def __post_init__(self):
         for name, options in (("step_rule", STEP_RULES), ("mode", OBSERVATION_MODES), ("covariance_update", COVARIANCE_UPDATES), ("latent", LATENTS)):
             if getattr(self, name) not in options:

@@ -36,7 +36,8 @@ from ..dynamics import DynamicsSettings
 from ..em import EMSettings, EMTrajectoryOptimizer, evaluate_controller
 from ..em.loop import LoopRecord
 from ..files import package_versions, write_json
-from ..policy import GaussianMLPPolicy, PolicyLearner, PolicySettings, targets_from_controllers
+from ..policy import (GaussianMLPPolicy, PolicyLearner, PolicySettings, for_condition, targets_from_controllers,
+                      with_condition_inputs)
 from ..rollouts import Trajectories
 from ..errors import UsageError
 
@@ -129,8 +130,9 @@ def run_emgps(
         raise UsageError(f"iterations: must be at least 1, got {iterations}")
     conditions = list(range(len(task.conditions))) if conditions is None else [int(c) for c in conditions]
     dyn = DynamicsSettings.for_task(task, method=s.dynamics_method)
-    em_settings = s.em.replace(seed=s.seed)
-    optimizer = EMTrajectoryOptimizer(env.unwrapped.cost, em_settings, cost_channel=dyn.cost_channel)
+    inputs = {c: system_of(task).target(c) for c in conditions}  # what the policy sees beside x̃ (SPEC §12)
+    em_settings = s.em.with_task_defaults(task).replace(seed=s.seed)
+    optimizer = EMTrajectoryOptimizer(system_of(task).cost(conditions[0]), em_settings, cost_channel=dyn.cost_channel)
     scratch = tempfile.TemporaryDirectory() if out_dir is None else None
     out = Path(scratch.name if scratch else out_dir)
     em_dir = out / "em"
@@ -152,10 +154,10 @@ def run_emgps(
             labels = load_controllers(em_dir / f"controllers_it{i + 1:02d}.npz")
             samples = {c: Trajectories.load(em_dir / f"rollouts_it{i:02d}_c{c}.npz") for c in conditions}
             batch = Trajectories.concatenate([samples[c] for c in conditions])
-            learner.fit(*targets_from_controllers(batch, dict(zip(conditions, labels))))
+            learner.fit(*with_condition_inputs(targets_from_controllers(batch, dict(zip(conditions, labels))), inputs))
             fit = learner.history_[-1]._asdict()
             for j, c in enumerate(conditions):
-                ev = evaluate_controller(env, learner.policy_, c, s.evaluation_rollouts,
+                ev = evaluate_controller(env, for_condition(learner.policy_, inputs[c]), c, s.evaluation_rollouts,
                                          int(seeds[i * len(conditions) + j]))
                 policy_records.append({"iteration": i + 1, "condition": c, **ev,
                                        "learning_samples": int(fit["n_samples"]), "fit": fit})

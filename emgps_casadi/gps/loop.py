@@ -37,13 +37,13 @@ from ..controllers import LinearGaussianController, save_controllers
 from ..dynamics import DynamicsFitter, DynamicsSettings
 from ..em.loop import evaluate_controller, reference_costs
 from ..files import check_same_run, package_versions, write_json
-from ..policy import GaussianMLPPolicy, PolicyLearner, targets_from_controllers
+from ..policy import GaussianMLPPolicy, PolicyLearner, for_condition, targets_from_controllers, with_condition_inputs
 from ..rollouts import Trajectories, drop_nonfinite, sample_rollouts
 from . import mdgps, pigps, pilqr_gps
 from .linearize import linearize_policy
 from .settings import GPSSettings
 from .state import load_states, save_states
-from ..tasks import system_of
+from ..tasks import system_class, system_of
 from ..errors import UsageError
 
 ALGORITHM_MODULES = {"gps-pi": pigps, "gps-ilqg": pilqr_gps, "gps-md": mdgps}
@@ -88,10 +88,20 @@ def dynamics_settings_for(task: Task, settings: GPSSettings) -> DynamicsSettings
     return dyn.replace(method="naive") if settings.identification == "gps" else dyn
 
 
-def initial_controller(task: Task, settings: GPSSettings) -> LinearGaussianController:
-    """Return the initial local controller of the settings' ``initialisation`` and ``initial_variance``."""
-    return system_of(task).initial_controller(settings.resolved("initialisation"),
-                                              float(settings.resolved("initial_variance")))
+def resolved(settings: GPSSettings, task: Task, name: str):
+    """Return the setting ``name``: as set, else the task's system's GPS default
+    (:attr:`~emgps_casadi.tasks.System.gps_defaults`), else the algorithm's (:meth:`GPSSettings.resolved`)."""
+    value = getattr(settings, name)
+    if value is None:
+        value = system_class(task.system).gps_defaults.get(name)
+    return settings.resolved(name) if value is None else value
+
+
+def initial_controller(task: Task, settings: GPSSettings, condition: int | None = None) -> LinearGaussianController:
+    """Return the initial local controller of the settings' ``initialisation`` and ``initial_variance``
+    (aimed at ``condition``'s target where the conditions' targets differ)."""
+    return system_of(task).initial_controller(resolved(settings, task, "initialisation"),
+                                              float(resolved(settings, task, "initial_variance")), condition)
 
 
 def run_gps(
@@ -131,14 +141,16 @@ def run_gps(
     algo = ALGORITHM_MODULES[s.algorithm]
     dyn = dynamics_settings_for(task, s) if dynamics_settings is None else dynamics_settings
     if controller0 is None:
-        controller0 = initial_controller(task, s)
+        controller0 = [initial_controller(task, s, c) for c in conditions]
     ctl0 = [controller0] * len(conditions) if isinstance(controller0, LinearGaussianController) else list(controller0)
     if len(ctl0) != len(conditions):
         raise UsageError(f"controller0: {len(ctl0)} controllers for {len(conditions)} conditions")
     states = [algo.initial_state(c, K) for c in ctl0]
     learner = PolicyLearner(K, s.policy)
     fitters = [DynamicsFitter(dyn) for _ in conditions] if algo.MODEL_BASED else None
-    cost = env.unwrapped.cost
+    system = system_of(task)
+    costs = {c: system.cost(c) for c in conditions}  # each condition's (its own target, SPEC §12)
+    inputs = {c: system.target(c) for c in conditions}  # what the policy sees beside x̃ (SPEC §12)
     records: list[GPSRecord] = []
     policy_fits: list[dict] = []
     config = {"algorithm": s.algorithm, "settings": s.to_dict(), "dynamics": dyn.to_dict() if algo.MODEL_BASED else None,
@@ -174,7 +186,8 @@ def run_gps(
             ctl = states[j].controller
             ev_c = evaluate_controller(env, ctl, c, s.evaluation_rollouts, int(seeds[i, j, 2]))
             ev_p = (None if not hasattr(learner, "policy_")
-                    else evaluate_controller(env, learner.policy_, c, s.evaluation_rollouts, int(seeds[i, j, 3])))
+                    else evaluate_controller(env, for_condition(learner.policy_, inputs[c]), c, s.evaluation_rollouts,
+                                             int(seeds[i, j, 3])))
             sec = dict(seconds[j]) if seconds else {}
             sec["evaluation"] = time.perf_counter() - t0
             records.append(GPSRecord(i, c, ev_c, ev_p, float(np.sum(ctl.chol**2)),
@@ -207,9 +220,10 @@ def run_gps(
         dropped_events = [[] for _ in conditions]
         for j, c in enumerate(conditions):
             # GPS:PI samples the global policy once it exists (GPS's sample_on_policy)
-            sampler = learner.policy_ if algo.ON_POLICY and hasattr(learner, "policy_") else states[j].controller
+            sampler = (for_condition(learner.policy_, inputs[c]) if algo.ON_POLICY and hasattr(learner, "policy_")
+                       else states[j].controller)
             t0 = time.perf_counter()
-            samples[c] = sample_rollouts(env, sampler, [c], int(s.resolved("rollouts_per_condition")),
+            samples[c] = sample_rollouts(env, sampler, [c], int(resolved(s, task, "rollouts_per_condition")),
                                          seed=int(seeds[i, j, 0]))
             seconds[j]["sampling"] = time.perf_counter() - t0
             samples[c], dropped = drop_nonfinite(samples[c])  # a simulator overflow: go on without them
@@ -226,7 +240,8 @@ def run_gps(
         if not hasattr(learner, "policy_"):
             # iteration 0: the policy first imitates the initial controllers (GPS)
             t0 = time.perf_counter()
-            learner.fit(*targets_from_controllers(batch, {c: st.controller for c, st in zip(conditions, states)}))
+            learner.fit(*with_condition_inputs(targets_from_controllers(
+                batch, {c: st.controller for c, st in zip(conditions, states)}), inputs))
             policy_fits.append({"iteration": i, "stage": "imitation", **learner.history_[-1]._asdict()})
             for sec in seconds:
                 sec["imitation"] = (time.perf_counter() - t0) / len(conditions)
@@ -237,18 +252,20 @@ def run_gps(
                 t0 = time.perf_counter()
                 X = samples[c].observations[:, :K]
                 rows = np.tile(np.arange(K), X.shape[0])  # linearize_policy's rows are (n, k), k fastest
-                lins[j] = linearize_policy(lambda x: policy.mean(x, rows), X, policy.cov,
+                seen = for_condition(policy, inputs[c])
+                lins[j] = linearize_policy(lambda x: seen.mean(x, rows), X, policy.cov,
                                            s.linearization_prior_strength)
                 seconds[j]["linearization"] = time.perf_counter() - t0
         step_infos = [{} for _ in conditions]
         if algo.SHARED_STEP_RULE:
             # one multiplier for all conditions, from their averaged improvements (GPS, SPEC §8)
-            states, step_infos = algo.adjust_steps(states, [models.get(c) for c in conditions], lins, cost, s)
+            states, step_infos = algo.adjust_steps(states, [models.get(c) for c in conditions], lins,
+                                                   [costs[c] for c in conditions], s)
         infos, events = [], []
         for j, c in enumerate(conditions):
             t0 = time.perf_counter()
             states[j], info = algo.c_step(states[j], samples[c], s, model=models.get(c), linearization=lins[j],
-                                          cost=cost, iteration=i)
+                                          cost=costs[c], iteration=i)
             info = {**step_infos[j], **info}
             ev = list(dropped_events[j])
             if info.get("status") not in (None, "converged", "inactive", "pi2"):
@@ -257,7 +274,8 @@ def run_gps(
             events.append(ev)
             seconds[j]["cstep"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        learner.fit(*targets_from_controllers(batch, {c: st.controller for c, st in zip(conditions, states)}))
+        learner.fit(*with_condition_inputs(targets_from_controllers(
+            batch, {c: st.controller for c, st in zip(conditions, states)}), inputs))
         policy_fits.append({"iteration": i, "stage": "s-step", **learner.history_[-1]._asdict()})
         for sec in seconds:
             sec["sstep"] = (time.perf_counter() - t0) / len(conditions)

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import UsageError
 from ..rollouts import Trajectories
+from ..costs import local_quadratic
 from ..trajopt.kl_lqr import kl_lqr
 from .settings import GPSSettings
 from .state import ConditionState, model_dynamics
@@ -30,9 +31,11 @@ def initial_state(controller, K: int) -> ConditionState:
     return ConditionState(controller, np.array(1.0), np.array(1.0))
 
 
-def adjust_steps(states: list[ConditionState], models, linearizations, cost,
+def adjust_steps(states: list[ConditionState], models, linearizations, costs,
                  settings: GPSSettings) -> tuple[list[ConditionState], list[dict]]:
     """Return the conditions' states with their next ``step_mult``, and what the rule saw per condition.
+
+    ``costs`` is the task's cost, or one per condition (where targets differ).
 
     Nothing changes before the first C-step (no ``previous``). Each condition's info holds its
     own predicted and actual improvements, their averages over the conditions and the one factor
@@ -44,8 +47,9 @@ def adjust_steps(states: list[ConditionState], models, linearizations, cost,
     if not all(have):
         raise UsageError("adjust_steps: every condition needs its previous C-step, but "
                          f"conditions {[j for j, h in enumerate(have) if not h]} have none")
+    costs = list(costs) if isinstance(costs, (list, tuple)) else [costs] * len(states)
     pairs = [laplace_improvements(cost, st.previous, lin, model)
-             for st, model, lin in zip(states, models, linearizations)]
+             for st, model, lin, cost in zip(states, models, linearizations, costs)]
     predicted, actual = (np.array(v) for v in zip(*pairs))
     step = laplace_step_multipliers(predicted, actual, [float(st.step_mult) for st in states],
                                     settings.min_step_mult, settings.max_step_mult)
@@ -66,6 +70,7 @@ def c_step(state: ConditionState, samples: Trajectories, settings: GPSSettings, 
     A, B, c, W, m1, P1 = model_dynamics(model)
     mult = float(state.step_mult)
     eps = settings.kl_step * mult * K
+    cost = local_quadratic(cost, model, state.controller, m1)  # a cost that is not quadratic: its expansion (SPEC §12)
     res = kl_lqr(A, B, c, W, cost, m1, P1, prev=linearization, epsilon=eps, eta0=float(state.eta))
     info = {"kl_bound": eps, "kl": float(res.kl), "eta": float(res.eta), "step_mult": mult, "status": res.status,
             "search_iterations": res.iterations}

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..rollouts import Trajectories
+from ..costs import local_quadratic
 from ..trajopt.pilqr import pilqr_update, replayed_costs
 from .settings import GPSSettings
 from .state import ConditionState, model_dynamics
@@ -36,6 +37,7 @@ def c_step(state: ConditionState, samples: Trajectories, settings: GPSSettings, 
     A, B, c, W, m1, P1 = model_dynamics(model)
     X, U, Y = samples.observations, samples.actions, samples.costs
     mult = np.asarray(state.step_mult, float)
+    cost = local_quadratic(cost, model, state.controller, m1)  # a cost that is not quadratic: its expansion (SPEC §12)
     residual = Y - replayed_costs(A, B, c, state.controller, X, U, cost, m1)  # from the mean x₀, as GPS
     if iteration > 0:  # GPS adjusts from the second iteration on
         mult = residual_step_multipliers(residual, Y, mult, linear_schedule(settings.pilqr_min_step_mult, K),

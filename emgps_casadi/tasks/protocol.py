@@ -45,6 +45,11 @@ class System(ABC):
     """EM settings this system changes from the defaults (:meth:`emgps_casadi.em.EMSettings.for_task`)."""
     dynamics_defaults: ClassVar[dict] = {}
     """Dynamics-fit settings this system changes (:meth:`emgps_casadi.dynamics.DynamicsSettings.for_task`)."""
+    gps_defaults: ClassVar[dict] = {}
+    """GPS settings left unset that this system fills before the algorithm's defaults
+    (``initialisation``, ``initial_variance``, ``rollouts_per_condition``; :func:`emgps_casadi.gps.loop.resolved`)."""
+    initial_variance: ClassVar[float] = 0.5
+    """The variance of EM's starting controller when a command does not say (``emgps em --variance``)."""
 
     def __init__(self, task):
         self.task = task
@@ -140,8 +145,11 @@ def register_system(cls: type[System]) -> type[System]:
     try:
         schema = task_schema(cls.name)
     except UsageError:
-        parents = [b.name for b in cls.__mro__[1:] if issubclass(b, System) and getattr(b, "name", None) in _SYSTEMS]
-        schema = task_schema(parents[0]) if parents else TaskSchema(nx=int(cls.nx), nu=int(cls.nu))
+        # a parent system's sections where the dimensions agree (a variant of it), else none
+        parents = [task_schema(b.name) for b in cls.__mro__[1:]
+                   if issubclass(b, System) and getattr(b, "name", None) in _SYSTEMS]
+        same = [p for p in parents if (p.nx, p.nu) == (cls.nx, cls.nu)]
+        schema = same[0] if same else TaskSchema(nx=int(cls.nx), nu=int(cls.nu))
         register_task_schema(cls.name, schema)
     if (schema.nx, schema.nu) != (cls.nx, cls.nu):
         raise UsageError(f"register_system: {cls.__name__} has (nx, nu) = {(cls.nx, cls.nu)}, its task schema "

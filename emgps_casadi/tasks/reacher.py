@@ -38,9 +38,15 @@ class ReacherSystem(System):
     em_defaults = {"temperature": 10.0, "revert_on_rise": True}
     """The step guard a nonlinear system needs (:attr:`EMSettings.revert_on_rise`); the temperature
     scaled to costs ~1e3 times smaller than the point mass's."""
-    dynamics_defaults = {"exploration_variance": 0.05, "cost_scale": 1.0}
-    """Exploration of std 0.22 on torques bounded by 1 (the point mass's 2.0 would clip them all);
-    the cost channel at the scale of the Reacher's costs."""
+    gps_defaults = {"initialisation": "drift", "initial_variance": 0.1}
+    """GPS starts from the PD controller with torque noise of std 0.32 (GPS's 5 would saturate the ±1 torques)."""
+    initial_variance = 1e-4
+    """EM starts from the PD controller with its noise at EM's floor (the fit explores on its own)."""
+    dynamics_defaults = {"exploration_variance": 0.2, "cost_scale": 1.0}
+    """Exploration of std 0.45 on torques bounded by 1 (the point mass's 2.0 would clip most of
+    them): measured on the drift start of condition 1, 10 rollouts, the fitted A is off the
+    simulator's by up to 55 at 0.05 (the PD feedback makes x and u nearly collinear) and by 1-2 at
+    0.2 and 0.5; the cost channel at the scale of the Reacher's costs."""
 
     def __init__(self, task):
         super().__init__(task)

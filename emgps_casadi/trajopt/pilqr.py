@@ -29,7 +29,6 @@ from typing import NamedTuple
 import numpy as np
 
 from ..controllers import LinearGaussianController
-from ..costs import QuadraticCost
 from .kl_lqr import KLLQRResult, _time_varying, kl_lqr_per_step
 from .pi2 import reward_weighted, temperature
 from ..errors import UsageError
@@ -55,12 +54,14 @@ def action_noise(prev: LinearGaussianController, states: np.ndarray, actions: np
     return noise
 
 
-def replayed_costs(A, B, c, prev: LinearGaussianController, states, actions, cost: QuadraticCost, m1) -> np.ndarray:
+def replayed_costs(A, B, c, prev: LinearGaussianController, states, actions, cost, m1) -> np.ndarray:
     """Return ``Ŷ`` [N, K]: each rollout's action noise replayed through ``prev`` and the model's mean dynamics.
 
     Every replay starts from ``m1``, the model's mean initial state (GPS's ``x0mu``, SPEC §8);
     an [N, nx] ``m1`` gives each rollout its own start. Neither the process noise nor the
     initial state's spread is replayed, so ``Y − Ŷ`` measures what the model does not explain.
+    ``cost`` is the cost model: a :class:`QuadraticCost` or a cost's expansion
+    (:class:`~emgps_casadi.costs.QuadraticExpansion`, SPEC §12).
     """
     X = np.asarray(states, float)
     noise = action_noise(prev, X, actions)
@@ -73,12 +74,12 @@ def replayed_costs(A, B, c, prev: LinearGaussianController, states, actions, cos
     out = np.empty((N, K))
     for k in range(K):
         u = x @ prev.F[k].T + prev.e[k] + noise[:, k] @ prev.chol[k]
-        out[:, k] = cost.Y(x, u)
+        out[:, k] = cost.step_value(k, x, u)
         x = x @ A[k].T + u @ B[k].T + c[k]
     return out
 
 
-def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController, states, actions, costs,
+def pilqr_update(A, B, c, W, cost, prev: LinearGaussianController, states, actions, costs,
                  epsilon, m1, P1, covariance_damping: float = 2.0, eta_min: float = 1e-3,
                  kl_reference: LinearGaussianController | None = None, eta0=1.0,
                  pi2_epsilon: float = 1.0, residual=None) -> PILQRResult:
@@ -87,7 +88,8 @@ def pilqr_update(A, B, c, W, cost: QuadraticCost, prev: LinearGaussianController
     Parameters
     ----------
     A, B, c, W : the fitted dynamics (time-varying or time-invariant)
-    cost : the quadratic cost model of every step
+    cost : the quadratic cost model of every step: a :class:`QuadraticCost`, or a cost's expansion
+        (:class:`~emgps_casadi.costs.QuadraticExpansion`)
     prev : the controller that produced the rollouts
     states, actions, costs : [N, K+1, nx], [N, K, nu], [N, K] (the states the controller acted on)
     epsilon : per-step KL bound(s) of the LQR step
