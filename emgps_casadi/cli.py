@@ -271,9 +271,10 @@ def cmd_run(args) -> int:
     last_it = max(r["iteration"] for r in rows)
     for r in (r for r in rows if r["iteration"] == last_it and r["policy"]):
         ref = r["reference"]
-        ref_s = f" (exact-model optimum {ref['oracle']:.1f}, noise-blind LQR {ref['lqr']:.1f})" if ref else ""
+        names = system_of(task).reference_names
+        ref_s = f" ({names['oracle']} {ref['oracle']:.4g}, {names['lqr']} {ref['lqr']:.4g})" if ref else ""
         print(f"condition {r['condition']} after {last_it} iterations: local controller "
-              f"{r['controller']['true_cost']:.1f}, global policy {r['policy']['true_cost']:.1f}{ref_s}; policy "
+              f"{r['controller']['true_cost']:.4g}, global policy {r['policy']['true_cost']:.4g}{ref_s}; policy "
               f"success {r['policy']['success_rate']:.0%}, final distance {r['policy']['final_distance']:.2f}")
     print(f"results in {out}/ (history.json, controllers.npz, policy.pt, learning_curve.png)")
     return 0
@@ -284,7 +285,8 @@ def cmd_evaluate(args) -> int:
 
     from .config import task_from_dict
     from .evaluation import evaluate_policy, make_test_set, reference_evaluations
-    from .policy import GaussianMLPPolicy
+    from .policy import GaussianMLPPolicy, for_condition
+    from .tasks import system_of
 
     run = Path(args.run_dir)
     hist_path = run / "history.json"
@@ -303,17 +305,20 @@ def cmd_evaluate(args) -> int:
         task = task.replace(noise__variance=args.noise)
     policy = GaussianMLPPolicy.load(run / "policy.pt")
     test_set = make_test_set(task, args.n_dists, args.test_spread, args.test_seed)
-    ev = evaluate_policy(task, policy, test_set, args.n_rollouts, seed=args.test_seed)
+    seen = system_of(test_set.task(task))  # the policy sees each test target where the task has targets
+    ev = evaluate_policy(task, [for_condition(policy, seen.target(j)) for j in range(test_set.n_dists)], test_set,
+                         args.n_rollouts, seed=args.test_seed)
     refs = reference_evaluations(task, test_set, args.n_rollouts, seed=args.test_seed)
     result = {"run": str(run), "algorithm": hist.get("algorithm"), "noise_variance": task.noise.variance,
               "test_set": test_set.to_dict(), "n_rollouts": args.n_rollouts, "policy": ev.summary(),
               "reference": {name: r.summary() for name, r in refs.items()}}
     out = Path(args.out) if args.out else run / "evaluation.json"
     write_json(out, result)
-    for name, summ in (("global policy", result["policy"]), ("exact-model optimum", result["reference"]["oracle"]),
-                       ("noise-blind LQR", result["reference"]["lqr"])):
-        print(f"{name:>20}: success {summ['success']}/{summ['n_experiments']}, cost median {summ['cost_median']:.1f} "
-              f"[{summ['cost_q1']:.1f}, {summ['cost_q3']:.1f}], final distance {summ['final_distance_mean']:.2f}")
+    names = seen.reference_names
+    for name, summ in (("global policy", result["policy"]), (names["oracle"], result["reference"]["oracle"]),
+                       (names["lqr"], result["reference"]["lqr"])):
+        print(f"{name:>20}: success {summ['success']}/{summ['n_experiments']}, cost median {summ['cost_median']:.4g} "
+              f"[{summ['cost_q1']:.4g}, {summ['cost_q3']:.4g}], final distance {summ['final_distance_mean']:.3g}")
     print(f"written to {out}")
     return 0
 
@@ -325,21 +330,26 @@ def cmd_reproduce(args) -> int:
         raise UsageError(f"--seeds: must be at least 1, got {args.seeds}")
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs: must be at least 1, got {args.jobs}")
-    config = StudyConfig.quick() if args.quick else StudyConfig()
+    from .config import load_task
+    from .study.reproduce import DEFAULT_TASK
+
+    task = load_task(DEFAULT_TASK if args.task is None else args.task)
+    config = StudyConfig.for_task(task, quick=args.quick)
     if args.seeds is not None:
         config = config.replace(seeds=tuple(range(args.seeds)))
-    out = Path(args.out if args.out else ("results/reproduce-quick" if args.quick else "results/reproduce"))
+    name = "reproduce" if args.task is None else f"reproduce-{task.name}"
+    out = Path(args.out if args.out else (f"results/{name}-quick" if args.quick else f"results/{name}"))
     mode = "quick" if args.quick else "full"
-    print(f"EM-GPS reproduction study ({mode}): {len(config.variants)} variants × {len(config.seeds)} seeds into {out}/",
-          flush=True)
-    summary = reproduce(out, config, jobs=args.jobs, progress=not args.quiet)
+    print(f"EM-GPS reproduction study ({task.name}, {mode}): {len(config.variants)} variants × {len(config.seeds)} "
+          f"seeds into {out}/", flush=True)
+    summary = reproduce(out, config, task, jobs=args.jobs, progress=not args.quiet)
     rows = summary["variants"]
     for name, r in rows.items():
         if r.get("failed"):
             print(f"{name:>26}: failed (see {out}/runs/)")
             continue
         print(f"{name:>26}: success {r['success']['mean']:.1f}/{r['success']['n_experiments']}, cost median "
-              f"{r['cost_median']:.1f}, final distance {r['final_distance_mean']:.2f}")
+              f"{r['cost_median']:.4g}, final distance {r['final_distance_mean']:.3g}")
     print(f"report in {out}/report.md (summary.json, figures) after {summary['seconds']['total'] / 60:.1f} min")
     return 1 if summary["failed_cells"] else 0
 
@@ -511,6 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--quick", action="store_true",
                    help="a small demo study (1 seed, the six paper variants, short runs, small test set)")
+    p.add_argument("--task", default=None, help="task file (default models/pointmass.toml; e.g. models/reacher.toml)")
     p.add_argument("--seeds", type=int, default=None, help="number of training seeds (default 3; quick: 1)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: the cores, at most 4)")
     p.add_argument("--out", default=None, help="output folder (default results/reproduce[-quick])")

@@ -62,3 +62,16 @@ def test_reacher_yardsticks_quick(tmp_path):
     # the noise-aware yardstick is planned for the noise it meets: it costs no more than the noise-blind one
     assert row["noise_aware"]["mean_cost"] <= row["noise_blind"]["mean_cost"] + 3 * row["noise_blind"]["se_cost"]
     assert "revision" in (tmp_path / "reacher_yardsticks.md").read_text()
+
+
+def test_reacher_em_quick(tmp_path):
+    study = load("reacher_em")
+    assert study.main(["--quick", "--out", str(tmp_path), "--doc", str(tmp_path)]) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    recs = results["results"]["0"]
+    first, last = (next(r for r in recs if r["iteration"] == i) for i in (0, 1))
+    # one EM iteration from the PD start lowers the true cost on fresh rollouts (0.102 -> 0.078 measured)
+    assert last["true_cost"] < first["true_cost"]
+    row = results["summary"]["0"]
+    assert row["oracle"] < row["lqr"] and row["oracle_success"] > row["lqr_success"]
+    assert results["git_revision"] in (tmp_path / "reacher_em.md").read_text()

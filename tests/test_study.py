@@ -133,3 +133,25 @@ def test_emgps_from_a_saved_baseline_and_its_evaluation_by_the_cli(tiny_study, t
     assert res["policy"]["n_experiments"] == 4 and set(res["reference"]) == {"oracle", "lqr"}
     assert main(["evaluate", str(tmp_path / "nothing")]) == 2
     assert "RUN_DIR" in capsys.readouterr().err
+
+
+def test_the_reacher_quick_study_runs_on_its_held_out_targets(tmp_path, capsys):
+    """`emgps reproduce --task models/reacher.toml --quick`: the pipeline on the second task (SPEC §12)."""
+    from pathlib import Path
+
+    task_file = Path(__file__).resolve().parents[1] / "models" / "reacher.toml"
+    out = tmp_path / "reacher"
+    assert main(["reproduce", "--task", str(task_file), "--quick", "--jobs", "2", "--out", str(out), "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    rows = summary["variants"]
+    assert set(rows) == {"GPS:MD", "EM-GPS:MD", "noise-aware iLQG", "noise-blind iLQR"}
+    test_set = summary["test_set"]
+    assert test_set["held_out"] and [c["target"] for c in test_set["conditions"]] == [
+        [0.16, 0.04], [-0.02, 0.16], [0.10, -0.10]]
+    assert rows["EM-GPS:MD"]["success"]["n_experiments"] == 3 * 3
+    # the local controllers are judged on the two training targets, one per condition
+    assert rows["EM-GPS:MD"]["local_controllers"]["n_experiments"] == 2 * 3
+    # the noise-aware yardstick, re-planned for each held-out target, puts the fingertip on it
+    assert rows["noise-aware iLQG"]["final_distance_mean"] < 0.01
+    assert "held-out targets" in (out / "report.md").read_text()
+    assert "noise-aware iLQG" in capsys.readouterr().out

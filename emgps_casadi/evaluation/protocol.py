@@ -25,16 +25,24 @@ from ..config import Condition, Task
 from ..tasks import system_of
 from ..metrics import SuccessTest, tested_state_and_action
 from ..rollouts import Policy, Trajectories, sample_rollouts
-from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
 from ..errors import UsageError
 
-_TEST_SET_KEYS = ("conditions", "source", "spread", "seed")
+_TEST_SET_KEYS = ("conditions", "source", "spread", "seed", "held_out")
 _EVALUATION_KEYS = ("cost_to_go", "final_position", "final_distance", "success", "action_variance",
                     "distribution", "test_set", "seed")
 
 
 def _condition_to_dict(c: Condition) -> dict:
-    return {"mean": [float(v) for v in c.mean], "cov": [[float(v) for v in row] for row in c.cov]}
+    out = {"mean": [float(v) for v in c.mean], "cov": [[float(v) for v in row] for row in c.cov]}
+    if c.target is not None:
+        out["target"] = [float(v) for v in c.target]
+    return out
+
+
+def _condition_from_dict(d: Mapping) -> Condition:
+    target = d.get("target")
+    return Condition(mean=tuple(float(v) for v in d["mean"]), cov=tuple(tuple(float(v) for v in row) for row in d["cov"]),
+                     target=None if target is None else tuple(float(v) for v in target))
 
 
 def _check_keys(name: str, data, keys) -> None:
@@ -53,9 +61,12 @@ class TestSet:
     Attributes
     ----------
     conditions : the test distributions, in the form of :class:`~emgps_casadi.config.Condition`
-    source : index of the training condition each test distribution was drawn around
-    spread : standard deviation of the position offsets of the means
-    seed : seed of the draw (``None``: not reproducible)
+    source : index of the training condition each test distribution was drawn around (for held-out
+        targets: the training condition of the nearest target)
+    spread : standard deviation of the position offsets of the means (0 for a task's own test conditions)
+    seed : seed of the draw (``None``: not reproducible, or not drawn)
+    held_out : the distributions are the task's ``test_conditions`` (held-out targets, SPEC §12): the
+        local controllers, each made for one training target, are then judged on the training conditions
     """
 
     # pytest would otherwise try to collect this class from any test module that imports it
@@ -65,6 +76,7 @@ class TestSet:
     source: tuple[int, ...]
     spread: float
     seed: int | None
+    held_out: bool = False
 
     def __post_init__(self):
         conditions = tuple(self.conditions)
@@ -107,7 +119,7 @@ class TestSet:
 
     def check_task(self, task: Task) -> None:
         """Raise ``ValueError`` unless the test distributions live in the state space of ``task``."""
-        nx = len(task.cost.x_target)
+        nx = task.nx
         if self.nx != nx:
             raise UsageError(f"test_set: its distributions have {self.nx} state entries, the task has {nx}")
         if max(self.source) >= len(task.conditions):
@@ -117,32 +129,36 @@ class TestSet:
     def to_dict(self) -> dict:
         """Return the test set as plain JSON data (round-trips through :meth:`from_dict`)."""
         return {"conditions": [_condition_to_dict(c) for c in self.conditions], "source": list(self.source),
-                "spread": self.spread, "seed": self.seed}
+                "spread": self.spread, "seed": self.seed, "held_out": self.held_out}
 
     @classmethod
     def from_dict(cls, data: Mapping) -> "TestSet":
         """Return the test set written by :meth:`to_dict`."""
+        data = {"held_out": False, **data}  # test sets written before held-out targets existed
         _check_keys("test_set", data, _TEST_SET_KEYS)
-        conditions = tuple(Condition(mean=tuple(float(v) for v in c["mean"]),
-                                     cov=tuple(tuple(float(v) for v in row) for row in c["cov"]))
-                           for c in data["conditions"])
+        conditions = tuple(_condition_from_dict(c) for c in data["conditions"])
         seed = None if data["seed"] is None else int(data["seed"])
-        return cls(conditions=conditions, source=tuple(data["source"]), spread=float(data["spread"]), seed=seed)
+        return cls(conditions=conditions, source=tuple(data["source"]), spread=float(data["spread"]), seed=seed,
+                   held_out=bool(data["held_out"]))
 
 
 def make_test_set(task: Task, n_dists: int = 10, spread: float = 0.5, seed: int | None = 0) -> TestSet:
-    """Return ``n_dists`` test distributions drawn around the training starts of ``task`` (SPEC §10).
+    """Return ``n_dists`` test distributions drawn around the training starts of ``task`` (SPEC §10),
+    or the task's own held-out ``test_conditions`` where it has them (SPEC §12; ``n_dists`` and
+    ``spread`` are then not used).
 
     Test distribution ``j`` comes from training condition ``c = j mod C`` (round robin: 5 around
     each of the two starts for ``n_dists = 10``). Its mean is ``s^c`` with ``N(0, spread²)``
     added to the position (the first two entries); the velocity part and the covariance are
     those of the training condition, so only where the mass starts changes.
     """
+    if task.test_conditions:
+        return held_out_test_set(task)
     if isinstance(n_dists, bool) or not isinstance(n_dists, (int, np.integer)) or n_dists < 1:
         raise UsageError(f"n_dists: must be a positive integer, got {n_dists!r}")
     if not (isinstance(spread, (int, float, np.floating)) and np.isfinite(spread) and spread >= 0):
         raise UsageError(f"spread: must be a non-negative number, got {spread!r}")
-    if len(task.cost.x_target) < 2:
+    if task.nx < 2:
         raise UsageError("task: the test set perturbs the position, the first two state entries")
     rng = np.random.default_rng(seed)
     offsets = rng.normal(0.0, float(spread), size=(int(n_dists), 2))
@@ -155,6 +171,25 @@ def make_test_set(task: Task, n_dists: int = 10, spread: float = 0.5, seed: int 
         source.append(c)
     return TestSet(conditions=tuple(conditions), source=tuple(source), spread=float(spread),
                    seed=None if seed is None else int(seed))
+
+
+def held_out_test_set(task: Task) -> TestSet:
+    """Return the task's ``test_conditions`` as a test set; each one's ``source`` is the training
+    condition whose target (else whose mean start) is nearest."""
+    if not task.test_conditions:
+        raise UsageError(f"task {task.name!r} has no test_conditions")
+
+    def key(c: Condition) -> np.ndarray:
+        return np.asarray(c.target if c.target is not None else c.mean, dtype=float)
+
+    train = np.stack([key(c) for c in task.conditions])
+    source = tuple(int(np.argmin(np.linalg.norm(train - key(c), axis=1))) for c in task.test_conditions)
+    return TestSet(conditions=task.test_conditions, source=source, spread=0.0, seed=None, held_out=True)
+
+
+def training_test_set(task: Task) -> TestSet:
+    """Return the task's training conditions as a test set (where a local controller of each is judged)."""
+    return TestSet(conditions=task.conditions, source=tuple(range(len(task.conditions))), spread=0.0, seed=None)
 
 
 def per_rollout_action_variance(actions: np.ndarray, distribution: np.ndarray) -> np.ndarray:
@@ -365,7 +400,6 @@ def reference_evaluations(task: Task, test_set: TestSet, n_rollouts: int = 10, s
     ``action_variance`` is the executed exploration ``Σ_k`` of both (the default of the references).
     """
     test_task = test_set.task(task)
-    oracle = [exact_model_optimum(test_task, j, action_variance).controller for j in range(test_set.n_dists)]
-    lqr = [noise_blind_lqr(test_task, j, action_variance).controller for j in range(test_set.n_dists)]
-    return {"oracle": evaluate_policy(task, oracle, test_set, n_rollouts, seed),
-            "lqr": evaluate_policy(task, lqr, test_set, n_rollouts, seed)}
+    system = system_of(test_task)
+    ctls = [system.yardstick_controllers(j, action_variance) for j in range(test_set.n_dists)]
+    return {key: evaluate_policy(task, [c[key] for c in ctls], test_set, n_rollouts, seed) for key in ("oracle", "lqr")}

@@ -18,10 +18,11 @@ from ..config import Task
 from ..controllers import load_controllers
 from ..em import EMSettings
 from ..evaluation import evaluate_policy
-from ..evaluation.protocol import TestSet
+from ..evaluation.protocol import TestSet, training_test_set
 from ..files import write_json
 from ..gps import EMGPS_ALGORITHMS, EMGPSSettings, GPSSettings, run_emgps, run_gps
-from ..policy import GaussianMLPPolicy, theorem1_bound
+from ..policy import GaussianMLPPolicy, for_condition, theorem1_bound
+from ..tasks import system_of
 from .config import StudyConfig
 from .variants import variant
 from ..errors import UsageError
@@ -69,7 +70,8 @@ def run_cell(task: Task, name: str, seed: int, config: StudyConfig, out: Path) -
             raise UsageError(f"{name}: {source} holds a {base_hist['algorithm']} run")
         controllers0 = load_controllers(source / "controllers.npz")
         em = EMSettings.paper if v.step_rule == "paper" else EMSettings
-        em = em(rollouts_per_condition=config.em_rollouts, evaluation_rollouts=config.evaluation_rollouts)
+        em = em(rollouts_per_condition=config.em_rollouts,
+                evaluation_rollouts=config.evaluation_rollouts).with_task_defaults(task)
         policy = dataclasses.replace(EMGPSSettings().policy, step_input=v.step_input)
         settings = EMGPSSettings(em=em, policy=policy, evaluation_rollouts=config.evaluation_rollouts, seed=seed)
         res = run_emgps(task, controllers0, settings, iterations=config.em_iterations, out_dir=folder)
@@ -96,8 +98,13 @@ def run_cell(task: Task, name: str, seed: int, config: StudyConfig, out: Path) -
     # training starts on the same test experiments (each test start uses its source condition's)
     test_set = TestSet.from_dict(json.loads((Path(out) / "test_set.json").read_text()))
     policy = GaussianMLPPolicy.load(folder / "policy.pt")
-    ev = evaluate_policy(task, policy, test_set, config.n_rollouts, seed=config.test_seed)
-    local = evaluate_policy(task, [res.controllers[c] for c in test_set.source], test_set, config.n_rollouts,
+    # the policy sees each test distribution's target where the task has targets (SPEC §12)
+    seen = system_of(test_set.task(task))
+    ev = evaluate_policy(task, [for_condition(policy, seen.target(j)) for j in range(test_set.n_dists)], test_set,
+                         config.n_rollouts, seed=config.test_seed)
+    # a local controller is made for one training condition: on held-out targets it is judged on those
+    local_set = training_test_set(task) if test_set.held_out else test_set
+    local = evaluate_policy(task, [res.controllers[c] for c in local_set.source], local_set, config.n_rollouts,
                             seed=config.test_seed)
     ev.trajectories.save(folder / "test_rollouts.npz")
     result = {"variant": name, "seed": seed, "policy": ev.to_dict(), "local": local.summary(),

@@ -67,6 +67,17 @@ class StudyConfig:
                     baseline_rollouts=10, em_rollouts=8, evaluation_rollouts=10, n_dists=4, n_rollouts=5)
         return cls(**{**base, **changes})
 
+    @classmethod
+    def for_task(cls, task, quick: bool = False, **changes) -> "StudyConfig":
+        """The full (or quick) study with the task's system's own settings
+        (:attr:`~emgps_casadi.tasks.System.study_defaults`, ``quick_study``), then ``changes``."""
+        from ..tasks import system_class
+
+        system = system_class(task.system)
+        if quick:
+            return cls.quick(**{**system.quick_study, **changes})
+        return cls(**{**system.study_defaults, **changes})
+
     def replace(self, **changes) -> "StudyConfig":
         return dataclasses.replace(self, **changes)
 

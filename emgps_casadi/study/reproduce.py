@@ -23,6 +23,7 @@ from scipy import stats
 from threadpoolctl import threadpool_limits
 
 from ..config import Task, load_task, to_dict
+from ..tasks import system_of
 from ..evaluation import make_test_set, reference_evaluations
 from ..evaluation.protocol import Evaluation
 from ..files import check_same_run, package_versions, write_json
@@ -35,6 +36,13 @@ from ..errors import UsageError
 from ..files import git_revision
 
 DEFAULT_TASK = Path(__file__).resolve().parents[2] / "models" / "pointmass.toml"
+REFERENCE_MEASURES = {
+    "exact-model optimum": "the best time-varying feedback on x̃ (exact model)",
+    "noise-blind LQR": "exact-model LQR that ignores the measurement noise",
+    "noise-aware iLQG": "iLQG on the simulator's derivatives, planning for the noise on x̃ (SPEC §12)",
+    "noise-blind iLQR": "iLQR on the simulator's derivatives that ignores the measurement noise",
+}
+"""What each yardstick row measures (the names are the systems' :attr:`~emgps_casadi.tasks.System.reference_names`)."""
 def default_jobs() -> int:
     """Worker processes when none are asked for: the machine's cores, at most 4."""
     return max(1, min(4, os.cpu_count() or 1))
@@ -106,6 +114,7 @@ def aggregate(results: dict, references: dict, config: StudyConfig, attempts: di
             "final_distance_mean": float(np.mean([e.final_distance.mean() for e in evs])),
             "learning_samples": int(np.mean([c["learning_samples"] for c in cells])),
             "local_controllers": {"success": float(np.mean([c["local"]["success"] for c in cells])),
+                                  "n_experiments": int(cells[0]["local"]["n_experiments"]),
                                   "cost_median": float(np.median([c["local"]["cost_median"] for c in cells]))},
             "learning_curve": [[p["learning_samples"], [c["learning_curve"][i]["success_rate"] for c in cells]]
                                for i, p in enumerate(cells[0]["learning_curve"])],
@@ -126,8 +135,7 @@ def aggregate(results: dict, references: dict, config: StudyConfig, attempts: di
                       "success_rate": s["success_rate"], "cost_median": s["cost_median"], "cost_q1": s["cost_q1"],
                       "cost_q3": s["cost_q3"], "cost_mean": s["cost_mean"], "action_var": s["action_var"],
                       "final_distance_mean": s["final_distance_mean"], "learning_samples": 0,
-                      "measures": {"exact-model optimum": "the best time-varying feedback on x̃ (exact model)",
-                                   "noise-blind LQR": "exact-model LQR that ignores the measurement noise"}[name]}
+                      "measures": REFERENCE_MEASURES.get(name, name)}
     return rows
 
 
@@ -171,7 +179,8 @@ def reproduce(out, config: StudyConfig | None = None, task: Task | None = None, 
             failures.append({"variant": name, "seed": seed, "error": error.strip().splitlines()[-1]})
             (cell_folder(out, name, seed)).mkdir(parents=True, exist_ok=True)
             (cell_folder(out, name, seed) / "error.txt").write_text(error)
-    references = {"exact-model optimum": refs["oracle"], "noise-blind LQR": refs["lqr"]}
+    names = system_of(task).reference_names
+    references = {names["oracle"]: refs["oracle"], names["lqr"]: refs["lqr"]}
     summary = {
         "variants": aggregate(results, references, config, attempts),
         "failed_cells": failures,

@@ -48,6 +48,10 @@ class System(ABC):
     gps_defaults: ClassVar[dict] = {}
     """GPS settings left unset that this system fills before the algorithm's defaults
     (``initialisation``, ``initial_variance``, ``rollouts_per_condition``; :func:`emgps_casadi.gps.loop.resolved`)."""
+    study_defaults: ClassVar[dict] = {}
+    """The reproduction study's settings this system changes (:meth:`emgps_casadi.study.StudyConfig.for_task`)."""
+    quick_study: ClassVar[dict] = {}
+    """The same for the quick study (``emgps reproduce --quick``)."""
     initial_variance: ClassVar[float] = 0.5
     """The variance of EM's starting controller when a command does not say (``emgps em --variance``)."""
 
@@ -89,6 +93,19 @@ class System(ABC):
 
         return {"oracle": exact_model_optimum(self.task, condition).expected_cost,
                 "lqr": noise_blind_lqr(self.task, condition).expected_cost}
+
+    def yardstick_controllers(self, condition: int, action_variance: float = 1e-4) -> dict:
+        """Return the yardsticks' controllers from ``condition``, ``{"oracle": …, "lqr": …}``, to evaluate like a policy.
+
+        By default the exact-model optimum and the noise-blind LQR (SPEC §10); a system without
+        an exact linear model must say its own or has none (:class:`~emgps_casadi.errors.UsageError`).
+        """
+        if self.exact_linear_model() is None:
+            raise UsageError(f"the {self.name} system has no exact linear model and no yardsticks of its own")
+        from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
+
+        return {"oracle": exact_model_optimum(self.task, condition, action_variance).controller,
+                "lqr": noise_blind_lqr(self.task, condition, action_variance).controller}
 
     @abstractmethod
     def success_test(self):

@@ -40,6 +40,12 @@ class ReacherSystem(System):
     scaled to costs ~1e3 times smaller than the point mass's."""
     gps_defaults = {"initialisation": "drift", "initial_variance": 0.1}
     """GPS starts from the PD controller with torque noise of std 0.32 (GPS's 5 would saturate the ±1 torques)."""
+    study_defaults = {"variants": ("GPS:PI", "GPS:iLQG", "GPS:MD", "EM-GPS:PI", "EM-GPS:iLQG", "EM-GPS:MD"),
+                      "baseline_iterations": 6, "em_iterations": 6, "evaluation_rollouts": 20}
+    """The paper's six rows (the departure rows are the point mass's); 6 + 6 iterations, about an hour on 2 cores."""
+    quick_study = {"variants": ("GPS:MD", "EM-GPS:MD"), "baseline_iterations": 1, "em_iterations": 1,
+                   "baseline_rollouts": 5, "em_rollouts": 5, "evaluation_rollouts": 4, "n_rollouts": 3}
+    """One baseline and EM-GPS from it, one iteration each (about 90 s): the pipeline working, not a result."""
     initial_variance = 1e-4
     """EM starts from the PD controller with its noise at EM's floor (the fit explores on its own)."""
     dynamics_defaults = {"exploration_variance": 0.2, "cost_scale": 1.0}
@@ -97,6 +103,15 @@ class ReacherSystem(System):
         kp, kd = PD_GAINS
         F = np.hstack([-kp * np.eye(2), -kd * np.eye(2)])
         return LinearGaussianController.constant(self.horizon, 4, 2, e=kp * q_goal, variance=variance, F=F)
+
+    def yardstick_controllers(self, condition: int, action_variance: float = 1e-6) -> dict:
+        """Noise-aware iLQG (``"oracle"``) and noise-blind iLQR (``"lqr"``) from ``condition`` (SPEC §12)."""
+        from ..trajopt.reacher_yardsticks import reacher_yardsticks
+
+        t = self.task
+        plan = t.noise.variance if t.noise.mode == "measurement" else 0.0
+        ys = reacher_yardsticks(self._conditions[condition], plan, self._cost, t.horizon, action_variance=action_variance)
+        return {"oracle": ys.noise_aware.controller, "lqr": ys.noise_blind.controller}
 
     def reference_costs(self, condition: int) -> dict | None:
         """Noise-aware iLQG (``"oracle"``) and noise-blind iLQR (``"lqr"``), Monte Carlo on the environment (SPEC §12).
