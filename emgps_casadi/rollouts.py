@@ -31,6 +31,9 @@ class Trajectories:
     condition : [N]   index of the initial-state condition of each rollout
     applied : [N, K, nu]   the actions as the environment applied them (clipped to its action
         space); ``None`` (the default) means the actions themselves
+    env_rewards : [N, K]   the environment's own reward per step (``info["env_reward"]`` where the
+        environment reports one beside the task's cost, as Reacher-v5's; else its reward);
+        ``None`` (the default): not recorded, NaN
     """
 
     states: np.ndarray
@@ -40,10 +43,13 @@ class Trajectories:
     observed_costs: np.ndarray
     condition: np.ndarray
     applied: np.ndarray | None = None
+    env_rewards: np.ndarray | None = None
 
     def __post_init__(self):
         if self.applied is None:
             object.__setattr__(self, "applied", self.actions)
+        if self.env_rewards is None:
+            object.__setattr__(self, "env_rewards", np.full(np.shape(self.costs), np.nan))
         N, K1, nx = np.shape(self.states)
         K = K1 - 1
         expected = {
@@ -53,6 +59,7 @@ class Trajectories:
             "observed_costs": (N, K),
             "condition": (N,),
             "applied": (N, K, np.shape(self.actions)[-1]),
+            "env_rewards": (N, K),
         }
         for name, shape in expected.items():
             if np.shape(getattr(self, name)) != shape:
@@ -161,29 +168,31 @@ def sample_rollouts(
     low, high = getattr(env.action_space, "low", None), getattr(env.action_space, "high", None)
     root = np.random.SeedSequence(seed)
     child_seeds = root.spawn(len(conditions) * n_per_condition)
-    states, obs_all, actions, cond_idx = [], [], [], []
+    states, obs_all, actions, cond_idx, rewards = [], [], [], [], []
     for j, c in enumerate(conditions):
         for s in range(n_per_condition):
             ss = child_seeds[j * n_per_condition + s]
             env_seed, pol_seed = ss.generate_state(2)
             rng = np.random.default_rng(int(pol_seed))
             obs, info = env.reset(seed=int(env_seed), options={"condition": c})
-            xs, os_, us = [info["state"]], [obs], []
+            xs, os_, us, rs = [info["state"]], [obs], [], []
             for k in range(K):
                 u = np.asarray(policy(k, obs, rng), dtype=float).reshape(-1)
                 if not np.all(np.isfinite(u)):
                     raise FloatingPointError(f"policy returned a non-finite action at step {k} (condition {c})")
-                obs, _, terminated, truncated, info = env.step(u)
+                obs, reward, terminated, truncated, info = env.step(u)
                 if terminated and k < K - 1:
                     # time-varying controllers and the fitted models need every rollout K steps long
                     raise UsageError(f"the environment terminated at step {k + 1} of {K} (condition {c}); the "
                                      "learners need fixed-horizon rollouts: turn the environment's termination off")
                 us.append(u)
+                rs.append(float(info.get("env_reward", reward)))
                 xs.append(info["state"])
                 os_.append(obs)
             states.append(xs)
             obs_all.append(os_)
             actions.append(us)
+            rewards.append(rs)
             cond_idx.append(c)
     states = np.asarray(states)
     actions = np.asarray(actions)
@@ -201,6 +210,7 @@ def sample_rollouts(
         observed_costs=np.exp(-Y),
         condition=cond_idx,
         applied=applied,
+        env_rewards=np.asarray(rewards, dtype=float),
     )
 
 

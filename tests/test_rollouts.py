@@ -109,3 +109,31 @@ def test_an_environment_that_terminates_early_is_refused_by_name():
     ctl = LinearGaussianController.constant(env.horizon, 4, 2, variance=0.1)
     with pytest.raises(UsageError, match=r"terminated at step 3 of 30 \(condition 0\)"):
         sample_rollouts(env, ctl, [0], 1, seed=0)
+
+
+def test_reacher_rollouts_record_applied_actions_costs_and_the_envs_own_reward():
+    """Clipped torques, the task's cost on what was applied, and Reacher-v5's reward beside it (SPEC §12)."""
+    from pathlib import Path
+
+    from emgps_casadi.config import load_task
+    from emgps_casadi.controllers import LinearGaussianController
+    from emgps_casadi.envs.reacher import fingertip
+    from emgps_casadi.tasks import system_of
+
+    task = load_task(Path(__file__).resolve().parents[1] / "models" / "reacher.toml").replace(horizon=6)
+    system = system_of(task)
+    ctl = LinearGaussianController.constant(6, 4, 2, e=np.array([3.0, -0.5]), variance=1e-12)
+    traj = sample_rollouts(system.make_env(), ctl, [0, 1], 2, seed=3)
+    np.testing.assert_allclose(traj.applied[..., 0], 1.0)  # 3 clipped to the bound
+    np.testing.assert_allclose(traj.applied[..., 1], traj.actions[..., 1])  # -0.5 inside it
+    np.testing.assert_array_equal(traj.clipped(), [6, 6, 6, 6])
+    targets = np.array([task.conditions[c].target for c in traj.condition])
+    tip = fingertip(traj.states)  # [N, K+1, 2]
+    dist2 = np.sum((tip - targets[:, None]) ** 2, axis=-1)
+    expected = dist2[:, :-1] + 1e-3 * np.sum(traj.applied**2, axis=-1)
+    expected[:, -1] += 10.0 * dist2[:, -1] + 1e-3 * np.sum(traj.states[:, -1, 2:] ** 2, axis=-1)
+    np.testing.assert_allclose(traj.costs, expected, rtol=1e-10)
+    own = -np.sqrt(dist2[:, 1:]) - np.sum(traj.applied**2, axis=-1)  # Reacher-v5: −‖p_{k+1} − t‖ − ‖u_k‖²
+    # to 1e-5: Reacher-v5 measures between the bodies' centres of mass, the fingertip here is its frame
+    np.testing.assert_allclose(traj.env_rewards, own, atol=1e-5)
+    assert np.abs(traj.env_rewards - own).max() > 0  # and it is the environment's own number, not ours

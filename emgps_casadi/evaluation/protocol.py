@@ -2,7 +2,7 @@
 
 A policy is judged on the true noisy system, never by a model's prediction: from each of the
 test initial-state distributions (drawn around the training starts) it runs ``n_rollouts``
-times on :class:`~emgps_casadi.envs.PointMass`, acting on the measured states, and every
+times on the task's environment (:meth:`~emgps_casadi.tasks.System.make_env`), acting on the measured states, and every
 experiment is scored on its *true* states: the cost-to-go ``Σ_k Y_k`` and the paper's success
 test (:mod:`emgps_casadi.metrics`). The exact-model optimum and the noise-blind LQR, re-solved
 for every test distribution, are evaluated the same way (:func:`reference_evaluations`).
