@@ -61,7 +61,7 @@ def check_same_run(saved: dict, config: dict, what: str = "run") -> None:
 
 
 VERSIONED_PACKAGES = ("emgps-casadi", "numpy", "scipy", "casadi", "torch", "scikit-learn", "pymunk", "gymnasium",
-                      "matplotlib")
+                      "mujoco", "matplotlib")
 """The packages whose versions every run stores beside its results."""
 
 

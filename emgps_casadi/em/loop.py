@@ -29,7 +29,8 @@ import numpy as np
 from ..config import UsageError, to_dict
 from ..controllers import LinearGaussianController, load_controllers, save_controllers, with_exploration
 from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values
-from ..files import check_same_run, package_versions, write_json
+from .. import run_folder
+from ..files import package_versions, write_json
 from ..metrics import summarize
 from ..tasks import system_of
 from ..rollouts import Trajectories, drop_nonfinite, sample_rollouts
@@ -113,33 +114,6 @@ _RECORD_REQUIRED = {f.name for f in dataclasses.fields(LoopRecord)
                     if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
 
 
-def _read_history(path: Path) -> dict:
-    """Return the saved ``history.json``, checked: a damaged file is one line naming it and the key."""
-    try:
-        saved = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise UsageError(f"{path}: not valid JSON ({err}); choose another output folder") from None
-    if not isinstance(saved, dict):
-        raise UsageError(f"{path}: expected a JSON object, got {type(saved).__name__}")
-    for key in ("completed_iterations", "records") + CONFIG_KEYS:
-        if key not in saved:
-            raise UsageError(f"{path}: missing key {key!r} (a damaged file, or one written by an older version); "
-                             "choose another output folder")
-    done = saved["completed_iterations"]
-    if isinstance(done, bool) or not isinstance(done, int) or done < 0:
-        raise UsageError(f"{path}: completed_iterations: expected a non-negative integer, got {done!r}")
-    if not isinstance(saved["records"], list):
-        raise UsageError(f"{path}: records: expected a list, got {type(saved['records']).__name__}")
-    for n, r in enumerate(saved["records"]):
-        if not isinstance(r, dict):
-            raise UsageError(f"{path}: records[{n}]: expected an object, got {type(r).__name__}")
-        missing, unknown = sorted(_RECORD_REQUIRED - set(r)), sorted(set(r) - _RECORD_FIELDS)
-        if missing or unknown:
-            what = f"missing key {missing[0]!r}" if missing else f"unknown key {unknown[0]!r}"
-            raise UsageError(f"{path}: records[{n}]: {what}")
-    return saved
-
-
 def run_em_loop(
     optimizer,
     env,
@@ -187,12 +161,7 @@ def run_em_loop(
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
         raise UsageError(f"iterations: must be an integer of at least 1, got {iterations!r}")
     iterations = int(iterations)
-    n_task = len(task.conditions)
-    conditions = list(range(n_task)) if conditions is None else list(conditions)
-    if (not conditions or len(set(conditions)) != len(conditions)
-            or any(isinstance(c, bool) or not isinstance(c, (int, np.integer)) or not 0 <= c < n_task for c in conditions)):
-        raise UsageError(f"conditions: {conditions} is not a non-empty list of distinct indices below the task's {n_task}")
-    conditions = [int(c) for c in conditions]
+    conditions = run_folder.check_conditions(conditions, len(task.conditions))
     dyn = DynamicsSettings.for_task(task) if dynamics_settings is None else dynamics_settings
     if dyn.cost_channel != optimizer.cost_channel:
         raise UsageError(
@@ -225,23 +194,14 @@ def run_em_loop(
     out = None if out_dir is None else Path(out_dir)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        hist_path = out / "history.json"
-        if hist_path.exists():
-            saved = _read_history(hist_path)
-            check_same_run(saved, config)
-            start = saved["completed_iterations"]
-            if start > iterations:
-                # keeping the later controllers would report a longer run than the one asked for
-                raise UsageError(f"iterations: the output folder already holds {start} iterations, more than the "
-                                 f"{iterations} asked for; ask for at least {start} or choose another output folder")
+        saved, start = run_folder.resume(out, config, iterations, required=CONFIG_KEYS, record_fields=_RECORD_FIELDS,
+                                         record_required=_RECORD_REQUIRED)
+        if saved is not None:
             needed = [out / "controllers.npz"] + [out / f"rollouts_it{i:02d}_c{c}.npz" for c in conditions
                                                   for i in range(max(0, start - dyn.buffer_length), start)]
             if s.revert_on_rise and start > 0:
                 needed.append(out / "kept_controllers.npz")
-            for path in needed:
-                if not path.is_file():
-                    raise UsageError(f"{path}: missing, though {hist_path.name} records {start} completed iterations; "
-                                     "choose another output folder")
+            run_folder.check_files(needed, start)
             # the final evaluation of a shorter run is redone as part of the next iteration
             records = [LoopRecord(**r) for r in saved["records"] if r["iteration"] < start]
             controllers = load_controllers(out / "controllers.npz")

@@ -24,7 +24,7 @@ naming the first setting that differs.
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +36,8 @@ from ..config import Task, to_dict
 from ..controllers import LinearGaussianController, save_controllers
 from ..dynamics import DynamicsFitter, DynamicsSettings
 from ..em.loop import evaluate_controller, reference_costs
-from ..files import check_same_run, package_versions, write_json
+from .. import run_folder
+from ..files import package_versions, write_json
 from ..policy import GaussianMLPPolicy, PolicyLearner, for_condition, targets_from_controllers, with_condition_inputs
 from ..rollouts import Trajectories, drop_nonfinite, sample_rollouts
 from . import mdgps, pigps, pilqr_gps
@@ -80,6 +81,11 @@ class GPSResult(NamedTuple):
     records: list[GPSRecord]
     policy_fits: list[dict]
     """One entry per S-step: pairs, epochs, objective, seconds."""
+
+
+_RECORD_FIELDS = {f.name for f in dataclasses.fields(GPSRecord)}
+_RECORD_REQUIRED = {f.name for f in dataclasses.fields(GPSRecord)
+                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
 
 
 def dynamics_settings_for(task: Task, settings: GPSSettings) -> DynamicsSettings:
@@ -135,9 +141,7 @@ def run_gps(
     iterations = task.iterations if iterations is None else int(iterations)
     if iterations < 1:
         raise UsageError(f"iterations: must be at least 1, got {iterations}")
-    conditions = list(range(len(task.conditions))) if conditions is None else [int(c) for c in conditions]
-    if not conditions or any(not 0 <= c < len(task.conditions) for c in conditions):
-        raise UsageError(f"conditions: {conditions} is not a non-empty subset of the task's {len(task.conditions)}")
+    conditions = run_folder.check_conditions(conditions, len(task.conditions))
     algo = ALGORITHM_MODULES[s.algorithm]
     dyn = dynamics_settings_for(task, s) if dynamics_settings is None else dynamics_settings
     if controller0 is None:
@@ -160,13 +164,13 @@ def run_gps(
     start = 0
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        if (out / "history.json").exists():
-            saved = json.loads((out / "history.json").read_text())
-            check_same_run(saved, config)
-            start = saved["completed_iterations"]
-            if start > iterations:
-                raise UsageError(f"the output folder already holds {start} iterations, more than the {iterations} "
-                                 "asked for; ask for at least as many or choose another output folder")
+        saved, start = run_folder.resume(out, config, iterations, required=tuple(config) + ("policy_fits",),
+                                         record_fields=_RECORD_FIELDS, record_required=_RECORD_REQUIRED)
+        if saved is not None:
+            needed = [out / "controllers.npz", out / "state.npz"] + ([out / "policy.pt"] if start > 0 else [])
+            needed += [out / f"rollouts_it{i:02d}_c{c}.npz" for c in (conditions if fitters else [])
+                       for i in range(max(0, start - dyn.buffer_length), start)]
+            run_folder.check_files(needed, start)
             records = [GPSRecord(**r) for r in saved["records"]]
             policy_fits = saved["policy_fits"]
             states = load_states(out / "state.npz")
