@@ -50,3 +50,27 @@ def test_a_missing_file_of_the_resume_is_named(tmp_path):
     check_files([tmp_path / "controllers.npz"], 2)
     with pytest.raises(UsageError, match=r"state.npz: missing, though history.json records 2 completed iterations"):
         check_files([tmp_path / "controllers.npz", tmp_path / "state.npz"], 2)
+
+
+def test_emgps_in_memory_equals_emgps_from_its_folder_and_after_a_resume(tmp_path):
+    """EM-GPS's guided step takes its pairs from the EM loop in memory; a folder run, resumed or not, gives the same."""
+    import numpy as np
+
+    from emgps_casadi.em import EMSettings
+    from emgps_casadi.gps import EMGPSSettings, run_emgps
+    from emgps_casadi.tasks import system_of
+
+    task = Task(horizon=5)
+    ctl0 = system_of(task).initial_controller("drift", 0.5)
+    settings = EMGPSSettings(em=EMSettings(rollouts_per_condition=4, evaluation_rollouts=3), evaluation_rollouts=3)
+    memory = run_emgps(task, [ctl0, ctl0], settings, iterations=2)
+    folder = run_emgps(task, [ctl0, ctl0], settings, iterations=2, out_dir=tmp_path / "whole")
+    assert [p["true_cost"] for p in memory.policy_records] == [p["true_cost"] for p in folder.policy_records]
+    np.testing.assert_array_equal(memory.controllers[0].F, folder.controllers[0].F)
+    # a folder run stopped after one EM iteration, then resumed to two: iteration 0's pairs come from its files
+    run_emgps(task, [ctl0, ctl0], settings, iterations=1, out_dir=tmp_path / "resumed")
+    resumed = run_emgps(task, [ctl0, ctl0], settings, iterations=2, out_dir=tmp_path / "resumed")
+    assert [p["learning_samples"] for p in resumed.policy_records] == [p["learning_samples"]
+                                                                      for p in memory.policy_records]
+    # the resumed EM refits its buffer from the saved rollouts (the GMM prior again): equal to rounding at first
+    assert resumed.em_records[0].true_cost == memory.em_records[0].true_cost

@@ -123,6 +123,7 @@ def run_em_loop(
     conditions: Sequence[int] | None = None,
     out_dir=None,
     progress: bool = False,
+    on_iteration=None,
 ):
     """Return ``(controllers, records)`` of the real EM loop (see the module docstring).
 
@@ -138,6 +139,9 @@ def run_em_loop(
         every iteration; a run finding them there resumes after the last completed iteration,
         provided the folder's configuration is this one and it holds at most ``iterations``
     progress : show a progress bar
+    on_iteration : called as ``on_iteration(i, controllers, rollouts)`` after every iteration ``i`` this
+        call runs, with the controllers it made and ``{condition: Trajectories}`` it fitted them on
+        (EM-GPS's guided step takes its pairs from here, SPEC §9)
 
     Returns
     -------
@@ -272,6 +276,7 @@ def run_em_loop(
 
         steps = tqdm(steps, desc=f"EM ({s.mode})", initial=start, total=iterations)
     for i in steps:
+        fitted_on = {}
         for j, c in enumerate(conditions):
             try:
                 events = []
@@ -317,6 +322,7 @@ def run_em_loop(
                         reference=refs.get(c), seconds=seconds, events=events, step_fraction=fraction[j], **ev,
                     )
                 )
+                fitted_on[c] = traj
                 if out is not None:
                     traj.save(out / f"rollouts_it{i:02d}_c{c}.npz")
             except FloatingPointError as err:  # its message names the condition
@@ -331,6 +337,8 @@ def run_em_loop(
             save_controllers(out / f"controllers_it{i + 1:02d}.npz", controllers)
             save_controllers(out / "controllers.npz", controllers)
             write_json(out / "history.json", history(i + 1))
+        if on_iteration is not None:
+            on_iteration(i, list(controllers), fitted_on)
     if not any(r.iteration == iterations for r in records):
         final_records(iterations)
         if out is not None:

@@ -385,7 +385,7 @@ class EMTrajectoryOptimizer:
 
     # -- the real loop -------------------------------------------------------------------------
     def run(self, env, controller0, iterations: int = 9, dynamics_settings=None, conditions=None,
-            out_dir=None, progress: bool = False):
+            out_dir=None, progress: bool = False, on_iteration=None):
         """Return ``(controllers, records)`` of the real loop on ``env`` (see :func:`~.loop.run_em_loop`).
 
         ``env`` is the true system, or a :class:`~emgps_casadi.config.Task` whose system
@@ -398,4 +398,5 @@ class EMTrajectoryOptimizer:
             from ..tasks import system_of
 
             env = system_of(env).make_env()
-        return run_em_loop(self, env, controller0, iterations, dynamics_settings, conditions, out_dir, progress)
+        return run_em_loop(self, env, controller0, iterations, dynamics_settings, conditions, out_dir, progress,
+                           on_iteration)

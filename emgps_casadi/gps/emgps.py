@@ -22,7 +22,6 @@ policy keeps of what EM gained.
 from __future__ import annotations
 
 import dataclasses
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -117,7 +116,8 @@ def run_emgps(
     iterations : EM iterations ``I`` (default: the task's ``iterations``)
     conditions : condition indices (default: all of the task's)
     out_dir : folder for ``history.json``, ``controllers.npz``, ``policy.pt`` and the EM loop's
-        files (``em/``, resumable); a temporary folder when ``None``
+        files (``em/``, resumable); ``None``: nothing is written, the guided step takes its pairs from
+        the EM loop in memory
     """
     from ..tasks import system_of
 
@@ -133,43 +133,45 @@ def run_emgps(
     inputs = {c: system_of(task).target(c) for c in conditions}  # what the policy sees beside x̃ (SPEC §12)
     em_settings = s.em.with_task_defaults(task).replace(seed=s.seed)
     optimizer = EMTrajectoryOptimizer(system_of(task).cost(conditions[0]), em_settings, cost_channel=dyn.cost_channel)
-    scratch = tempfile.TemporaryDirectory() if out_dir is None else None
-    out = Path(scratch.name if scratch else out_dir)
-    em_dir = out / "em"
-    try:
-        t0 = time.perf_counter()
-        controllers, em_records = optimizer.run(env, controllers0, iterations, dynamics_settings=dyn,
-                                                conditions=conditions, out_dir=em_dir, progress=progress)
-        em_seconds = time.perf_counter() - t0
-        # the guided step, once per EM iteration, on the pairs of every iteration so far (SPEC §9)
-        learner = PolicyLearner(task.horizon, s.policy)
-        seeds = np.random.SeedSequence([s.seed, 1]).generate_state(iterations * len(conditions))
-        policy_records = []
-        steps = range(iterations)
-        if progress:
-            from tqdm.auto import tqdm
+    out = None if out_dir is None else Path(out_dir)
+    em_dir = None if out is None else out / "em"
+    # the guided step's pairs, in memory: θ^{i+1} and the rollouts it was fitted on (a resumed run
+    # reads those of the iterations it does not run again from the EM loop's folder)
+    pairs: dict[int, tuple] = {}
+    t0 = time.perf_counter()
+    controllers, em_records = optimizer.run(env, controllers0, iterations, dynamics_settings=dyn,
+                                            conditions=conditions, out_dir=em_dir, progress=progress,
+                                            on_iteration=lambda i, ctls, trajs: pairs.__setitem__(i, (ctls, trajs)))
+    em_seconds = time.perf_counter() - t0
+    for i in range(iterations):
+        if i not in pairs:
+            pairs[i] = (load_controllers(em_dir / f"controllers_it{i + 1:02d}.npz"),
+                        {c: Trajectories.load(em_dir / f"rollouts_it{i:02d}_c{c}.npz") for c in conditions})
+    # the guided step, once per EM iteration, on the pairs of every iteration so far (SPEC §9)
+    learner = PolicyLearner(task.horizon, s.policy)
+    seeds = np.random.SeedSequence([s.seed, 1]).generate_state(iterations * len(conditions))
+    policy_records = []
+    steps = range(iterations)
+    if progress:
+        from tqdm.auto import tqdm
 
-            steps = tqdm(steps, desc="EM-GPS policy")
-        for i in steps:
-            labels = load_controllers(em_dir / f"controllers_it{i + 1:02d}.npz")
-            samples = {c: Trajectories.load(em_dir / f"rollouts_it{i:02d}_c{c}.npz") for c in conditions}
-            batch = Trajectories.concatenate([samples[c] for c in conditions])
-            learner.fit(*with_condition_inputs(targets_from_controllers(batch, dict(zip(conditions, labels))), inputs))
-            fit = learner.history_[-1]._asdict()
-            for j, c in enumerate(conditions):
-                ev = evaluate_controller(env, for_condition(learner.policy_, inputs[c]), c, s.evaluation_rollouts,
-                                         int(seeds[i * len(conditions) + j]))
-                policy_records.append({"iteration": i + 1, "condition": c, **ev,
-                                       "learning_samples": int(fit["n_samples"]), "fit": fit})
-        if scratch is None:
-            save_controllers(out / "controllers.npz", controllers)
-            learner.policy_.save(out / "policy.pt")
-            write_json(out / "history.json", {
-                "algorithm": "emgps", "settings": s.to_dict(), "task": to_dict(task), "conditions": conditions,
-                "versions": package_versions(),
-                "iterations": iterations, "completed_iterations": iterations, "em_seconds": em_seconds,
-                "em_records": [r.__dict__ for r in em_records], "policy_records": policy_records})
-        return EMGPSResult(controllers, learner.policy_, em_records, policy_records)
-    finally:
-        if scratch is not None:
-            scratch.cleanup()
+        steps = tqdm(steps, desc="EM-GPS policy")
+    for i in steps:
+        labels, samples = pairs[i]
+        batch = Trajectories.concatenate([samples[c] for c in conditions])
+        learner.fit(*with_condition_inputs(targets_from_controllers(batch, dict(zip(conditions, labels))), inputs))
+        fit = learner.history_[-1]._asdict()
+        for j, c in enumerate(conditions):
+            ev = evaluate_controller(env, for_condition(learner.policy_, inputs[c]), c, s.evaluation_rollouts,
+                                     int(seeds[i * len(conditions) + j]))
+            policy_records.append({"iteration": i + 1, "condition": c, **ev,
+                                   "learning_samples": int(fit["n_samples"]), "fit": fit})
+    if out is not None:
+        save_controllers(out / "controllers.npz", controllers)
+        learner.policy_.save(out / "policy.pt")
+        write_json(out / "history.json", {
+            "algorithm": "emgps", "settings": s.to_dict(), "task": to_dict(task), "conditions": conditions,
+            "versions": package_versions(),
+            "iterations": iterations, "completed_iterations": iterations, "em_seconds": em_seconds,
+            "em_records": [r.__dict__ for r in em_records], "policy_records": policy_records})
+    return EMGPSResult(controllers, learner.policy_, em_records, policy_records)
