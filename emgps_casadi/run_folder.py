@@ -91,3 +91,40 @@ def check_files(paths: Iterable[Path], start: int) -> None:
         if not Path(path).is_file():
             raise UsageError(f"{path}: missing, though {HISTORY} records {start} completed iterations; "
                              "choose another output folder")
+
+
+def rollout_file(out: Path, iteration: int, condition: int) -> Path:
+    """The rollouts a loop fitted at ``iteration`` for ``condition`` (what a resume refits its buffer from)."""
+    return Path(out) / f"rollouts_it{iteration:02d}_c{condition}.npz"
+
+
+def buffered_rollout_files(out: Path, conditions: Sequence[int], start: int, buffer_length: int) -> list[Path]:
+    """The rollout files of the dynamics buffers at ``start``: the last ``buffer_length`` iterations'."""
+    return [rollout_file(out, i, c) for c in conditions for i in range(max(0, start - buffer_length), start)]
+
+
+def refill_buffers(fitters, out: Path, conditions: Sequence[int], start: int, buffer_length: int) -> None:
+    """Refit each condition's dynamics fitter on its saved rollouts of the buffered iterations, in order
+    (the GMM prior is refitted: a resumed run equals an uninterrupted one to rounding)."""
+    from .rollouts import Trajectories
+
+    for fitter, c in zip(fitters, conditions):
+        for i in range(max(0, start - buffer_length), start):
+            fitter.fit(Trajectories.load(rollout_file(out, i, c)))
+
+
+def iteration_seeds(seed, iterations: int, n_conditions: int) -> np.ndarray:
+    """Return ``[iterations + 1, n_conditions, 4]`` seeds from one run seed: every iteration, condition and
+    use (evaluation, sampling, ...) its own, so a resumed run draws what the uninterrupted one did."""
+    return np.random.SeedSequence(seed).generate_state(4 * (iterations + 1) * n_conditions).reshape(
+        iterations + 1, n_conditions, 4)
+
+
+def iterations_to_run(start: int, iterations: int, progress: bool, desc: str):
+    """The iterations ``start .. iterations − 1``, behind a progress bar when ``progress``."""
+    steps = range(start, iterations)
+    if progress:
+        from tqdm.auto import tqdm
+
+        steps = tqdm(steps, desc=desc, initial=start, total=iterations)
+    return steps

@@ -33,7 +33,7 @@ from .. import run_folder
 from ..files import package_versions, write_json
 from ..metrics import summarize
 from ..tasks import system_of
-from ..rollouts import Trajectories, drop_nonfinite, sample_rollouts
+from ..rollouts import drop_nonfinite, sample_rollouts
 
 log = logging.getLogger(__name__)
 
@@ -201,8 +201,8 @@ def run_em_loop(
         saved, start = run_folder.resume(out, config, iterations, required=CONFIG_KEYS, record_fields=_RECORD_FIELDS,
                                          record_required=_RECORD_REQUIRED)
         if saved is not None:
-            needed = [out / "controllers.npz"] + [out / f"rollouts_it{i:02d}_c{c}.npz" for c in conditions
-                                                  for i in range(max(0, start - dyn.buffer_length), start)]
+            needed = [out / "controllers.npz"] + run_folder.buffered_rollout_files(out, conditions, start,
+                                                                                     dyn.buffer_length)
             if s.revert_on_rise and start > 0:
                 needed.append(out / "kept_controllers.npz")
             run_folder.check_files(needed, start)
@@ -215,10 +215,7 @@ def run_em_loop(
                 for j, c in enumerate(conditions):
                     kept[j] = (kept_ctls[j], {k: getattr(last[c], k) for k in EVALUATION_KEYS})
                     fraction[j] = last[c].step_fraction
-            # rebuild the dynamics buffers from the saved rollouts (the GMM prior is refitted)
-            for j, c in enumerate(conditions):
-                for i in range(max(0, start - dyn.buffer_length), start):
-                    fitters[j].fit(Trajectories.load(out / f"rollouts_it{i:02d}_c{c}.npz"))
+            run_folder.refill_buffers(fitters, out, conditions, start, dyn.buffer_length)
     if out is not None and start == 0:
         save_controllers(out / "controllers_it00.npz", controllers)
 
@@ -234,8 +231,7 @@ def run_em_loop(
             return type(err)(f"{err} at iteration {i}{kept}")
         return type(err)(f"at iteration {i}, condition {c}{kept}: {err}")
 
-    root = np.random.SeedSequence(s.seed)
-    seeds = root.generate_state(4 * (iterations + 1) * len(conditions)).reshape(iterations + 1, len(conditions), 4)
+    seeds = run_folder.iteration_seeds(s.seed, iterations, len(conditions))
 
     refs = reference_costs(task, conditions) or {}
 
@@ -270,11 +266,7 @@ def run_em_loop(
             records.append(LoopRecord(i, c, trace_sum=float(np.sum(controllers[j].chol ** 2)), reference=refs.get(c),
                                       events=events, step_fraction=fraction[j], **ev))
 
-    steps = range(start, iterations)
-    if progress:
-        from tqdm.auto import tqdm
-
-        steps = tqdm(steps, desc=f"EM ({s.mode})", initial=start, total=iterations)
+    steps = run_folder.iterations_to_run(start, iterations, progress, f"EM ({s.mode})")
     for i in steps:
         fitted_on = {}
         for j, c in enumerate(conditions):
@@ -324,7 +316,7 @@ def run_em_loop(
                 )
                 fitted_on[c] = traj
                 if out is not None:
-                    traj.save(out / f"rollouts_it{i:02d}_c{c}.npz")
+                    traj.save(run_folder.rollout_file(out, i, c))
             except FloatingPointError as err:  # its message names the condition
                 raise failed(err, i) from err
             except RuntimeError as err:

@@ -34,6 +34,7 @@ from ..controllers import LinearGaussianController, load_controllers, save_contr
 from ..dynamics import DynamicsSettings
 from ..em import EMSettings, EMTrajectoryOptimizer, evaluate_controller
 from ..em.loop import LoopRecord
+from .. import run_folder
 from ..files import package_versions, write_json
 from ..policy import (GaussianMLPPolicy, PolicyLearner, PolicySettings, for_condition, targets_from_controllers,
                       with_condition_inputs)
@@ -146,16 +147,12 @@ def run_emgps(
     for i in range(iterations):
         if i not in pairs:
             pairs[i] = (load_controllers(em_dir / f"controllers_it{i + 1:02d}.npz"),
-                        {c: Trajectories.load(em_dir / f"rollouts_it{i:02d}_c{c}.npz") for c in conditions})
+                        {c: Trajectories.load(run_folder.rollout_file(em_dir, i, c)) for c in conditions})
     # the guided step, once per EM iteration, on the pairs of every iteration so far (SPEC §9)
     learner = PolicyLearner(task.horizon, s.policy)
     seeds = np.random.SeedSequence([s.seed, 1]).generate_state(iterations * len(conditions))
     policy_records = []
-    steps = range(iterations)
-    if progress:
-        from tqdm.auto import tqdm
-
-        steps = tqdm(steps, desc="EM-GPS policy")
+    steps = run_folder.iterations_to_run(0, iterations, progress, "EM-GPS policy")
     for i in steps:
         labels, samples = pairs[i]
         batch = Trajectories.concatenate([samples[c] for c in conditions])

@@ -168,20 +168,18 @@ def run_gps(
                                          record_fields=_RECORD_FIELDS, record_required=_RECORD_REQUIRED)
         if saved is not None:
             needed = [out / "controllers.npz", out / "state.npz"] + ([out / "policy.pt"] if start > 0 else [])
-            needed += [out / f"rollouts_it{i:02d}_c{c}.npz" for c in (conditions if fitters else [])
-                       for i in range(max(0, start - dyn.buffer_length), start)]
+            if fitters:
+                needed += run_folder.buffered_rollout_files(out, conditions, start, dyn.buffer_length)
             run_folder.check_files(needed, start)
             records = [GPSRecord(**r) for r in saved["records"]]
             policy_fits = saved["policy_fits"]
             states = load_states(out / "state.npz")
             if start > 0:
                 learner.warm_start(GaussianMLPPolicy.load(out / "policy.pt"))
-            for j, c in enumerate(conditions if fitters else []):
-                for i in range(max(0, start - dyn.buffer_length), start):
-                    fitters[j].fit(Trajectories.load(out / f"rollouts_it{i:02d}_c{c}.npz"))
+            if fitters:
+                run_folder.refill_buffers(fitters, out, conditions, start, dyn.buffer_length)
 
-    root = np.random.SeedSequence(s.seed)
-    seeds = root.generate_state(4 * (iterations + 1) * len(conditions)).reshape(iterations + 1, len(conditions), 4)
+    seeds = run_folder.iteration_seeds(s.seed, iterations, len(conditions))
     refs = reference_costs(task, conditions) or {}
 
     def evaluate(i, infos=None, events=None, reports=None, seconds=None):
@@ -214,11 +212,7 @@ def run_gps(
         evaluate(0)
         checkpoint(0)
 
-    steps = range(start, iterations)
-    if progress:
-        from tqdm.auto import tqdm
-
-        steps = tqdm(steps, desc=s.algorithm, initial=start, total=iterations)
+    steps = run_folder.iterations_to_run(start, iterations, progress, s.algorithm)
     for i in steps:
         samples, models, reports, seconds = {}, {}, [None] * len(conditions), [{} for _ in conditions]
         dropped_events = [[] for _ in conditions]
@@ -239,7 +233,7 @@ def run_gps(
                 models[c], reports[j] = fitted.model_, getattr(fitted, "report_", None)
                 seconds[j]["fit"] = time.perf_counter() - t0
             if out is not None:
-                samples[c].save(out / f"rollouts_it{i:02d}_c{c}.npz")
+                samples[c].save(run_folder.rollout_file(out, i, c))
         batch = Trajectories.concatenate([samples[c] for c in conditions])  # the S-step's inputs
         if not hasattr(learner, "policy_"):
             # iteration 0: the policy first imitates the initial controllers (GPS)
