@@ -164,6 +164,7 @@ def reproduce(out, config: StudyConfig | None = None, task: Task | None = None, 
         check_same_run(json.loads(meta_path.read_text()), meta, what="study")
     write_json(meta_path, meta)
     t_start = time.perf_counter()
+    revision = git_revision()  # the code the cells ran, not whatever is checked out when they end
     test_set = make_test_set(task, config.n_dists, config.test_spread, config.test_seed)
     write_json(out / "test_set.json", test_set.to_dict())
     jobs = default_jobs() if jobs is None else int(jobs)
@@ -188,7 +189,7 @@ def reproduce(out, config: StudyConfig | None = None, task: Task | None = None, 
         "task": to_dict(task),
         "test_set": test_set.to_dict(),
         "versions": package_versions(),
-        "git_revision": git_revision(),
+        "git_revision": revision,
         "seconds": {"total": time.perf_counter() - t_start, "references": ref_seconds},
     }
     write_json(out / "summary.json", summary)
