@@ -135,14 +135,17 @@ def test_emgps_from_a_saved_baseline_and_its_evaluation_by_the_cli(tiny_study, t
     assert "RUN_DIR" in capsys.readouterr().err
 
 
-def test_the_reacher_quick_study_runs_on_its_held_out_targets(tmp_path, capsys):
-    """`emgps reproduce --task models/reacher.toml --quick`: the pipeline on the second task (SPEC §12)."""
+def test_the_reacher_quick_study_runs_on_its_held_out_targets(tmp_path):
+    """The Reacher's quick study (``emgps reproduce --task models/reacher.toml --quick``'s settings), at K = 20
+    to keep the suite short: the pipeline on the second task (SPEC §12)."""
     from pathlib import Path
 
-    task_file = Path(__file__).resolve().parents[1] / "models" / "reacher.toml"
+    from emgps_casadi.config import load_task
+
+    task = load_task(Path(__file__).resolve().parents[1] / "models" / "reacher.toml").replace(horizon=20)
     out = tmp_path / "reacher"
-    assert main(["reproduce", "--task", str(task_file), "--quick", "--jobs", "2", "--out", str(out), "--quiet"]) == 0
-    summary = json.loads((out / "summary.json").read_text())
+    summary = reproduce(out, StudyConfig.for_task(task, quick=True), task, jobs=2)
+    assert not summary["failed_cells"]
     rows = summary["variants"]
     assert set(rows) == {"GPS:MD", "EM-GPS:MD", "noise-aware iLQG", "noise-blind iLQR"}
     test_set = summary["test_set"]
@@ -154,4 +157,19 @@ def test_the_reacher_quick_study_runs_on_its_held_out_targets(tmp_path, capsys):
     # the noise-aware yardstick, re-planned for each held-out target, puts the fingertip on it
     assert rows["noise-aware iLQG"]["final_distance_mean"] < 0.01
     assert "held-out targets" in (out / "report.md").read_text()
-    assert "noise-aware iLQG" in capsys.readouterr().out
+
+
+def test_reproduce_takes_a_task_file():
+    """``emgps reproduce --task``: the system's study settings (its quick one here), not the point mass's."""
+    from pathlib import Path
+
+    from emgps_casadi.config import load_task
+
+    task = load_task(Path(__file__).resolve().parents[1] / "models" / "reacher.toml")
+    quick = StudyConfig.for_task(task, quick=True)
+    assert quick.variants == ("GPS:MD", "EM-GPS:MD") and quick.baseline_iterations == 1
+    full = StudyConfig.for_task(task)
+    assert len(full.variants) == 6 and full.em_iterations == 6
+    assert StudyConfig.for_task(Task(), quick=True) == StudyConfig.quick()
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--task"])
