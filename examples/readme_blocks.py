@@ -19,6 +19,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCKS = {
+    "study": "docs/study/report.md",
     "reacher-em": "docs/reacher_em.md",
     "reacher-study": "docs/reacher_study/report.md",
 }
