@@ -113,12 +113,12 @@ def main(argv=None) -> int:
     ap.add_argument("--rollouts", type=int, default=10)
     ap.add_argument("--eval-rollouts", type=int, default=50)
     ap.add_argument("--doc", default=None, help="write DIR/reacher_em.md")
-    ap.add_argument("--quick", action="store_true", help="1 seed, 1 condition, 1 iteration of 5 rollouts")
+    ap.add_argument("--quick", action="store_true", help="1 seed, 1 condition, K = 20, 1 iteration of 5 rollouts")
     args = ap.parse_args(argv)
     task = load_task(TASK)
     if args.quick:
         task = task.replace(conditions=[{"mean": list(task.conditions[0].mean), "target": list(task.conditions[0].target)}],
-                            test_conditions=[])
+                            test_conditions=[], horizon=20)
         args.seeds, args.iterations, args.rollouts, args.eval_rollouts = 1, 1, 5, 5
     out = Path(args.out)
     t0 = time.perf_counter()

@@ -70,7 +70,7 @@ def test_reacher_em_quick(tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     recs = results["results"]["0"]
     first, last = (next(r for r in recs if r["iteration"] == i) for i in (0, 1))
-    # one EM iteration from the PD start lowers the true cost on fresh rollouts (0.102 -> 0.078 measured)
+    # one EM iteration from the PD start lowers the true cost on fresh rollouts
     assert last["true_cost"] < first["true_cost"]
     row = results["summary"]["0"]
     assert row["oracle"] < row["lqr"] and row["oracle_success"] > row["lqr_success"]

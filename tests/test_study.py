@@ -144,7 +144,7 @@ def test_the_reacher_quick_study_runs_on_its_held_out_targets(tmp_path):
 
     task = load_task(Path(__file__).resolve().parents[1] / "models" / "reacher.toml").replace(horizon=20)
     out = tmp_path / "reacher"
-    summary = reproduce(out, StudyConfig.for_task(task, quick=True), task, jobs=2)
+    summary = reproduce(out, StudyConfig.for_task(task, quick=True), task, jobs=1)  # no workers to start
     assert not summary["failed_cells"]
     rows = summary["variants"]
     assert set(rows) == {"GPS:MD", "EM-GPS:MD", "noise-aware iLQG", "noise-blind iLQR"}

@@ -15,6 +15,8 @@ on the environment (:mod:`emgps_casadi.trajopt.reacher_yardsticks`).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ..controllers import LinearGaussianController
@@ -117,19 +119,24 @@ class ReacherSystem(System):
         """Noise-aware iLQG (``"oracle"``) and noise-blind iLQR (``"lqr"``), Monte Carlo on the environment (SPEC §12).
 
         ``None`` under ``noise.mode = "initial"`` (the yardsticks plan for measurement noise).
-        The Monte Carlo starts from the condition's mean state.
+        The Monte Carlo starts from the condition's mean state. Computed once per task and
+        condition in a process (a baseline and the EM-GPS run after it meet the same ones).
         """
-        from ..trajopt.reacher_yardsticks import evaluate, reacher_yardsticks
-
-        t = self.task
-        if t.noise.mode != "measurement":
+        if self.task.noise.mode != "measurement":
             return None
-        cond = self._conditions[condition]
-        ys = reacher_yardsticks(cond, t.noise.variance, self._cost, t.horizon)
-        out = {}
-        for key, res in (("oracle", ys.noise_aware), ("lqr", ys.noise_blind)):
-            ev = evaluate(res.controller, cond, t.noise.variance, YARDSTICK_ROLLOUTS, seed=condition,
-                          cost=self._cost).summary()
-            out[key] = ev["mean_cost"]
-            out[f"{key}_success"] = ev["success_rate"]
-        return out
+        return dict(_reference_costs(self.task, condition))
+
+
+@functools.lru_cache(maxsize=64)
+def _reference_costs(task, condition: int) -> tuple:
+    from ..trajopt.reacher_yardsticks import evaluate, reacher_yardsticks
+
+    system = ReacherSystem(task)
+    cond = system.reacher_condition(condition)
+    ys = reacher_yardsticks(cond, task.noise.variance, system._cost, task.horizon)
+    out = []
+    for key, res in (("oracle", ys.noise_aware), ("lqr", ys.noise_blind)):
+        ev = evaluate(res.controller, cond, task.noise.variance, YARDSTICK_ROLLOUTS, seed=condition,
+                      cost=system._cost).summary()
+        out += [(key, ev["mean_cost"]), (f"{key}_success", ev["success_rate"])]
+    return tuple(out)
