@@ -14,6 +14,7 @@ from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.costs import QuadraticCost, QuadraticExpansion, expand_along, fold_final
 from emgps_casadi.em import EMSettings, EMTrajectoryOptimizer, predicted_cost_to_go
 from emgps_casadi.em.observations import pseudo_observations
+from finite_differences import numerical_gradient_hessian
 from random_problems import rand_model
 
 NX, NU, K = 3, 2, 4
@@ -29,17 +30,6 @@ def nonlinear_cost(least_squares=True, hessian=None, final=True):
     else:
         run, fin = ca.Function("l", [x, u, p], [ca.sumsqr(r)]), ca.Function("lK", [x, p], [ca.sumsqr(rK)])
     return CasadiCost(run, fin if final else None, params=[0.4, -0.7], least_squares=least_squares, hessian=hessian)
-
-
-def fd_gradient_hessian(f, y, h=1e-4):
-    n = y.size
-    g, H = np.zeros(n), np.zeros((n, n))
-    E = np.eye(n) * h
-    for i in range(n):
-        g[i] = (f(y + E[i]) - f(y - E[i])) / (2 * h)
-        for j in range(n):
-            H[i, j] = (f(y + E[i] + E[j]) - f(y + E[i] - E[j]) - f(y - E[i] + E[j]) + f(y - E[i] - E[j])) / (4 * h * h)
-    return g, H
 
 
 def step_cost(cost, y):
@@ -59,7 +49,7 @@ def test_exact_expansion_matches_finite_differences_and_gauss_newton_keeps_the_g
         assert final is None and run.C.shape == (K, NX + NU, NX + NU)
         for k in range(K):
             y = np.concatenate([X[k], U[k]])
-            g, H = fd_gradient_hessian(lambda v: step_cost(cost, v), y)
+            g, H = numerical_gradient_hessian(lambda v: step_cost(cost, v), y)
             # the expansion's value and gradient at its own point are ℓ's
             assert 0.5 * y @ run.C[k] @ y + run.c[k] @ y + run.const[k] == pytest.approx(step_cost(cost, y), rel=1e-10)
             np.testing.assert_allclose(run.C[k] @ y + run.c[k], g, rtol=1e-6, atol=1e-7)
@@ -86,7 +76,7 @@ def test_final_term_is_counted_in_the_last_step_and_expanded():
     _, (Cf, cf, kf) = cost.expand(X[0], U[0])
     x = X[0, -1]
     lK = lambda v: (np.cos(v[0]) - 0.4) ** 2 + (v[1] * v[2]) ** 2  # noqa: E731
-    g, H = fd_gradient_hessian(lK, x)
+    g, H = numerical_gradient_hessian(lK, x)
     np.testing.assert_allclose(Cf @ x + cf, g, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(Cf, H, rtol=1e-4, atol=1e-5)
     assert 0.5 * x @ Cf @ x + cf @ x + kf == pytest.approx(lK(x), rel=1e-10)

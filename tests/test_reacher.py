@@ -8,6 +8,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
+from finite_differences import numerical_gradient_hessian
 
 from emgps_casadi.envs.reacher import (
     Reacher,
@@ -216,17 +217,6 @@ def test_gymnasium_checker_and_registration():
 
 
 # -- cost -------------------------------------------------------------------------------------
-def numerical_gradient_hessian(f, y, h=1e-4):
-    n = y.size
-    g, H = np.zeros(n), np.zeros((n, n))
-    E = np.eye(n) * h
-    for i in range(n):
-        g[i] = (f(y + E[i]) - f(y - E[i])) / (2 * h)
-        for j in range(n):
-            H[i, j] = (f(y + E[i] + E[j]) - f(y + E[i] - E[j]) - f(y - E[i] + E[j]) + f(y - E[i] - E[j])) / (4 * h * h)
-    return g, H
-
-
 def test_cost_equals_numpy_from_the_fingertip_xpos():
     cost = ReacherCost()
     rng = np.random.default_rng(2)

@@ -5,6 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from finite_differences import numerical_gradient_hessian
+
 from emgps_casadi import UsageError
 from emgps_casadi.config import Task, load_task
 from emgps_casadi.controllers import LinearGaussianController
@@ -97,15 +99,6 @@ def test_a_system_of_ones_own_drives_the_loops_through_the_protocol():
         register_system(object)
 
 
-def _fd_gradient_hessian(f, y, h=1e-4):
-    n = y.size
-    E = np.eye(n) * h
-    g = np.array([(f(y + E[i]) - f(y - E[i])) / (2 * h) for i in range(n)])
-    H = np.array([[(f(y + E[i] + E[j]) - f(y + E[i] - E[j]) - f(y - E[i] + E[j]) + f(y - E[i] - E[j])) / (4 * h * h)
-                   for j in range(n)] for i in range(n)])
-    return g, H
-
-
 def _exact_hessian_task(task: Task) -> Task:
     return task.replace(cost__hessian="exact") if hasattr(task.cost, "hessian") else task
 
@@ -128,7 +121,7 @@ def test_every_task_cost_expansion_matches_finite_differences(path):
                 return float(cost.stage_costs(Xs, Us)[k])
 
             y = np.concatenate([X[1], U[1]])
-            g, H = _fd_gradient_hessian(step, y)
+            g, H = numerical_gradient_hessian(step, y)
             assert 0.5 * y @ running.C[1] @ y + running.c[1] @ y + running.const[1] == pytest.approx(step(y), rel=1e-9)
             np.testing.assert_allclose(running.C[1] @ y + running.c[1], g, rtol=1e-6, atol=1e-7)
             if t is not task or not hasattr(task.cost, "hessian"):
@@ -139,7 +132,7 @@ def test_every_task_cost_expansion_matches_finite_differences(path):
                     Xs[-1] = x
                     return float(cost.stage_costs(Xs, U)[-1] - cost.stage_costs(X, U)[-1])
 
-                gK, _ = _fd_gradient_hessian(last, X[-1])
+                gK, _ = numerical_gradient_hessian(last, X[-1])
                 np.testing.assert_allclose(final[0] @ X[-1] + final[1], gK, rtol=1e-6, atol=1e-7)
 
 
