@@ -100,10 +100,15 @@ def cmd_rollout(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     traj.save(out / "rollouts.npz")
-    fig = plot_trajectories(traj, task.cost.x_target, title=f"{task.name}: {args.controller} controller",
-                            radii=system.success_test().position_radii)
-    fig.savefig(out / "trajectories.png", dpi=110)
-    dist = system.success_test().distance(traj)  # at the tested state, as every other report
+    test = system.success_test()
+    figure = ""
+    if hasattr(test, "position_center"):
+        # the paths in the plane of the test's position ellipse (the point mass's positions)
+        fig = plot_trajectories(traj, test.position_center, title=f"{task.name}: {args.controller} controller",
+                                radii=test.position_radii)
+        fig.savefig(out / "trajectories.png", dpi=110)
+        figure = ", trajectories.png"
+    dist = test.distance(traj)  # at the tested state, as every other report
     summary = {
         "task": task.name,
         "controller": args.controller,
@@ -117,7 +122,7 @@ def cmd_rollout(args) -> int:
         f"{traj.N} rollouts of the {args.controller} controller on {task.name}: mean cost-to-go "
         f"{summary['mean_cost_to_go']:.1f}, median final distance {summary['median_final_distance']:.2f}"
     )
-    print(f"results in {out}/ (rollouts.npz, trajectories.png, summary.json)")
+    print(f"results in {out}/ (rollouts.npz{figure}, summary.json)")
     return 0
 
 
