@@ -206,7 +206,7 @@ def test_a_rollout_batch_with_non_finite_states_is_fitted_without_them_and_recor
     def overflowing(env_, policy, conditions, n, seed=None, **kw):
         traj = real(env_, policy, conditions, n, seed=seed, **kw)
         calls["n"] += 1
-        if calls["n"] == 2:  # the first fit batch (call 1 is the evaluation)
+        if calls["n"] == 1:  # the first fit batch (the evaluations sample through learning_loop.evaluation)
             traj.states[1, 5:] = np.inf
             traj.costs[1, 5:] = np.nan
         return traj

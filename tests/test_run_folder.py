@@ -1,13 +1,14 @@
-"""The resume rules both learning loops share (emgps_casadi.run_folder), and the GPS loop keeping them."""
+"""The resume rules both learning loops share (emgps_casadi.learning_loop.run_folder), and the GPS loop keeping them."""
 
 import json
+from dataclasses import dataclass
 
 import pytest
 
 from emgps_casadi import UsageError
 from emgps_casadi.config import Task
 from emgps_casadi.gps import GPSSettings, run_gps
-from emgps_casadi.run_folder import check_conditions, check_files, resume
+from emgps_casadi.learning_loop.run_folder import check_conditions, check_files, resume
 
 
 @pytest.mark.parametrize("conditions", [[], [0, 0], [2], [-1], [True], [0.5]])
@@ -74,3 +75,73 @@ def test_emgps_in_memory_equals_emgps_from_its_folder_and_after_a_resume(tmp_pat
                                                                       for p in memory.policy_records]
     # the resumed EM refits its buffer from the saved rollouts (the GMM prior again): equal to rounding at first
     assert resumed.em_records[0].true_cost == memory.em_records[0].true_cost
+
+
+@dataclass
+class CountRecord:
+    iteration: int
+    condition: int
+    value: int
+
+
+class CountingStep:
+    """A toy step: its controllers are counters, each iteration adds the iteration's first seed (a draw)."""
+
+    record_type = CountRecord
+    description = "count"
+    fitters = None
+    buffer_length = 0
+
+    def __init__(self, fail_at=None):
+        self.conditions, self.config, self.records = [0, 1], {"kind": "count"}, []
+        self.controllers, self.fail_at = [0, 0], fail_at
+
+    def resume_files(self, out, start):
+        return [out / "counters.json"]
+
+    def restore(self, out, saved, start):
+        self.records = [CountRecord(**r) for r in saved["records"]]
+        self.controllers = json.loads((out / "counters.json").read_text())
+
+    def begin(self, seeds):
+        self.records += [CountRecord(0, c, 0) for c in self.conditions]
+
+    def iterate(self, i, seeds):
+        from emgps_casadi.learning_loop import in_condition
+
+        for j, c in enumerate(self.conditions):
+            with in_condition(c):
+                if i == self.fail_at and c == 1:
+                    raise RuntimeError("the solver broke")
+                self.controllers[j] += int(seeds[i, j, 0]) % 1000
+            self.records.append(CountRecord(i + 1, c, self.controllers[j]))
+        return {}
+
+    def save(self, out, completed):
+        (out / "counters.json").write_text(json.dumps(self.controllers))
+
+    def history(self):
+        return {}
+
+    def finish(self, iterations, seeds):
+        return False
+
+
+def test_the_skeleton_names_the_failing_iteration_and_condition_and_resumes_to_the_same_records(tmp_path):
+    from emgps_casadi.learning_loop import run_loop
+
+    whole = run_loop(CountingStep(), 4, seed=7)
+    with pytest.raises(RuntimeError, match=r"^at iteration 2, condition 1; .* holds the 2 completed iterations: "
+                                           r"the solver broke$") as caught:
+        run_loop(CountingStep(fail_at=2), 4, tmp_path, seed=7)
+    assert type(caught.value.__cause__) is RuntimeError  # the original stays chained
+    seen = []
+    resumed = run_loop(CountingStep(), 4, tmp_path, seed=7, on_iteration=lambda i, ctls, trajs: seen.append(i))
+    assert seen == [2, 3]  # only the iterations the folder did not hold
+    assert [r.__dict__ for r in resumed] == [r.__dict__ for r in whole]
+    assert json.loads((tmp_path / "history.json").read_text())["completed_iterations"] == 4
+    (tmp_path / "counters.json").unlink()
+    with pytest.raises(UsageError, match="counters.json: missing, though history.json records 4"):
+        run_loop(CountingStep(), 4, tmp_path, seed=7)
+    with pytest.raises(UsageError, match="^iterations: the output folder already holds 4 iterations"):
+        run_loop(CountingStep(), 3, tmp_path, seed=7)

@@ -5,7 +5,9 @@ raised to the dynamics settings' ``exploration_variance``), a refit of
 the dynamics with the true states latent (SPEC §2.5), ``inner_iterations`` EM iterations on
 that model, and an evaluation of the controller on fresh rollouts of the true system (true
 cost-to-go, the paper's success test, the distance at the tested state), beside the
-exact-model optimum and the noise-blind LQR (SPEC §10). With ``out_dir`` every iteration is
+exact-model optimum and the noise-blind LQR (SPEC §10). This is EM's :class:`EMStep` in the
+skeleton every learning loop shares (:mod:`emgps_casadi.learning_loop`), which owns the resume,
+the seeds, the buffers and the files. With ``out_dir`` every iteration is
 written atomically (the controllers of every iteration too) and an interrupted run resumes
 from the last completed iteration. ``history.json`` also holds the run's configuration (the EM
 and dynamics settings, the task, the conditions and a digest of the initial controllers): a
@@ -15,13 +17,10 @@ refused with a :class:`~emgps_casadi.config.UsageError` naming the first setting
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
-import json
 import logging
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -29,9 +28,9 @@ import numpy as np
 from ..config import UsageError, to_dict
 from ..controllers import LinearGaussianController, load_controllers, save_controllers, with_exploration
 from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values
-from .. import run_folder
-from ..files import package_versions, write_json
-from ..metrics import summarize
+from ..learning_loop import (EVALUATION_KEYS, as_saved, check_iterations, evaluate_controller, in_condition,
+                             reference_costs, run_loop)
+from ..learning_loop import run_folder
 from ..tasks import system_of
 from ..rollouts import drop_nonfinite, sample_rollouts
 
@@ -68,27 +67,6 @@ class LoopRecord:
     """The fraction of the EM step taken from this iteration's controller (``revert_on_rise``)."""
 
 
-EVALUATION_KEYS = ("true_cost", "true_cost_se", "final_distance", "success_rate")
-
-
-def evaluate_controller(env, controller, condition: int, n: int, seed) -> dict:
-    """Return the true cost-to-go (mean, s.e.), success rate and distance of ``controller`` on ``n`` fresh rollouts."""
-    traj = sample_rollouts(env, controller, [condition], n, seed=seed)
-    m = summarize(traj, system_of(env.unwrapped.task).success_test())
-    return {k: m[k] for k in EVALUATION_KEYS}
-
-
-def reference_costs(task, conditions) -> dict[int, dict] | None:
-    """Return per condition the yardsticks' expected costs (SPEC §10, §12): :meth:`System.reference_costs`.
-
-    The point mass: the exact-model optimum and the noise-blind LQR; the Reacher: noise-aware
-    iLQG and noise-blind iLQR by Monte Carlo. ``None`` when the task's system has none.
-    """
-    system = system_of(task)
-    refs = {c: system.reference_costs(c) for c in conditions}
-    return None if all(r is None for r in refs.values()) else refs
-
-
 CONFIG_KEYS = ("settings", "task", "dynamics", "conditions", "initial_controllers")
 """The configuration ``history.json`` stores and a resumed run must match, in the order compared."""
 
@@ -102,16 +80,162 @@ def controllers_digest(controllers: Sequence[LinearGaussianController]) -> str:
     return h.hexdigest()[:16]
 
 
-def _plain(value):
-    # NumPy scalars and arrays that settings accept, as JSON data
-    if isinstance(value, (np.generic, np.ndarray)):
-        return value.tolist()
-    raise TypeError(f"{type(value).__name__} is not JSON data")
+class EMStep:
+    """EM's step in the learning-loop skeleton (:func:`~emgps_casadi.learning_loop.run_loop`).
 
+    Each iteration and condition: evaluate the controller entering it (with ``revert_on_rise``, go
+    back to the one before when its true cost rose), sample the explorer, refit the dynamics, run
+    ``inner_iterations`` EM iterations on that model. After the last iteration the final
+    controllers are evaluated (the record of iteration ``iterations``, without EM records).
+    """
 
-_RECORD_FIELDS = {f.name for f in dataclasses.fields(LoopRecord)}
-_RECORD_REQUIRED = {f.name for f in dataclasses.fields(LoopRecord)
-                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+    record_type = LoopRecord
+
+    def __init__(self, optimizer, env, controller0, dynamics_settings=None, conditions=None):
+        s = self.settings = optimizer.settings
+        self.optimizer, self.env = optimizer, env
+        task = env.unwrapped.task
+        self.conditions = conditions = run_folder.check_conditions(conditions, len(task.conditions))
+        dyn = self.dynamics = DynamicsSettings.for_task(task) if dynamics_settings is None else dynamics_settings
+        if dyn.cost_channel != optimizer.cost_channel:
+            raise UsageError(f"cost_channel: the optimizer's {optimizer.cost_channel!r} differs from the dynamics "
+                             f"fit's {dyn.cost_channel!r}")
+        if isinstance(controller0, LinearGaussianController):
+            controllers = [controller0] * len(conditions)
+        else:
+            controllers = list(controller0)
+            if len(controllers) != len(conditions):
+                raise UsageError(f"controller0 has {len(controllers)} controllers for {len(conditions)} conditions")
+        for ctl in controllers:
+            if (ctl.K, ctl.nx, ctl.nu) != (task.horizon, task.nx, task.nu):
+                raise UsageError(f"controller0: (K, nx, nu) = {(ctl.K, ctl.nx, ctl.nu)} does not match the task's "
+                                 f"{(task.horizon, task.nx, task.nu)}")
+        self.controllers = controllers
+        self.config = as_saved({
+            "settings": s.to_dict(), "task": to_dict(task), "dynamics": dyn.to_dict(), "conditions": conditions,
+            "initial_controllers": controllers_digest(controllers),
+        })
+        system = system_of(task)
+        self.costs = {c: system.cost(c) for c in conditions}
+        self.fitters = [DynamicsFitter(dyn) for _ in conditions]
+        self.buffer_length = dyn.buffer_length
+        self.description = f"EM ({s.mode})"
+        # revert_on_rise: per condition the controller the last step started from with its evaluation,
+        # and the fraction of the EM step the next one takes
+        self.kept: list = [None] * len(conditions)
+        self.fraction = [1.0] * len(conditions)
+        self.records: list[LoopRecord] = []
+        self.refs = reference_costs(task, conditions) or {}
+
+    # --- the folder --------------------------------------------------------------------------
+    def resume_files(self, out, start):
+        return [out / "controllers.npz"] + ([out / "kept_controllers.npz"] if self.settings.revert_on_rise
+                                            and start > 0 else [])
+
+    def restore(self, out, saved, start):
+        # the final evaluation of a shorter run is redone as part of the next iteration
+        self.records = [LoopRecord(**r) for r in saved["records"] if r["iteration"] < start]
+        self.controllers = load_controllers(out / "controllers.npz")
+        if self.settings.revert_on_rise and start > 0:
+            kept = load_controllers(out / "kept_controllers.npz")
+            last = {r.condition: r for r in self.records if r.iteration == start - 1}
+            for j, c in enumerate(self.conditions):
+                self.kept[j] = (kept[j], {k: getattr(last[c], k) for k in EVALUATION_KEYS})
+                self.fraction[j] = last[c].step_fraction
+
+    def save(self, out, completed):
+        if completed == 0:
+            save_controllers(out / "controllers_it00.npz", self.controllers)
+            return
+        if self.settings.revert_on_rise:
+            save_controllers(out / "kept_controllers.npz", [k[0] for k in self.kept])
+        save_controllers(out / f"controllers_it{completed:02d}.npz", self.controllers)
+        save_controllers(out / "controllers.npz", self.controllers)
+
+    def history(self):
+        return {}
+
+    # --- the iterations ----------------------------------------------------------------------
+    def _eval_seed(self, seeds, i, j):
+        # a guarded run compares evaluations across iterations: on common random numbers (the same
+        # starts and measurement noise every iteration) a rise is the controller's, not the draw's
+        return int(seeds[0 if self.settings.revert_on_rise else i, j, 0])
+
+    def _evaluate(self, seeds, i, j, ctl, events):
+        """Evaluate ``ctl``; with ``revert_on_rise`` return the controller to step from and its evaluation."""
+        c = self.conditions[j]
+        ev = evaluate_controller(self.env, ctl, c, self.settings.evaluation_rollouts, self._eval_seed(seeds, i, j))
+        if not self.settings.revert_on_rise or self.kept[j] is None:
+            return ctl, ev
+        prev_ctl, prev_ev = self.kept[j]
+        margin = 2.0 * float(np.hypot(ev["true_cost_se"], prev_ev["true_cost_se"]))
+        if ev["true_cost"] > prev_ev["true_cost"] + margin:
+            self.fraction[j] /= 2.0
+            events.append(f"step-reverted: the true cost rose from {prev_ev['true_cost']:.6g} to {ev['true_cost']:.6g} "
+                          f"(by more than {margin:.3g}, two standard errors); back to the controller before the step, "
+                          f"the next step {self.fraction[j]:g} of EM's")
+            return prev_ctl, prev_ev
+        self.fraction[j] = min(1.0, 2.0 * self.fraction[j])
+        return ctl, ev
+
+    def begin(self, seeds):
+        pass
+
+    def iterate(self, i, seeds):
+        s, dyn = self.settings, self.dynamics
+        fitted_on = {}
+        for j, c in enumerate(self.conditions):
+            with in_condition(c):
+                events: list[str] = []
+                ctl, ev = self._evaluate(seeds, i, j, self.controllers[j], events)
+                self.kept[j] = (ctl, ev)
+                # the fit's rollouts explore at least at the exploration variance (SPEC §2.5: it helps the
+                # identification more than more rollouts); the evaluation above uses the controller as is
+                explorer = with_exploration(ctl, dyn.exploration_variance) if dyn.exploration_variance else ctl
+                t0 = time.perf_counter()
+                traj = sample_rollouts(self.env, explorer, [c], s.rollouts_per_condition, seed=int(seeds[i, j, 1]))
+                t_sample = time.perf_counter() - t0
+                traj, dropped = drop_nonfinite(traj)
+                if dropped:
+                    events.append(dropped)
+                    log.warning("%s", dropped)
+                t0 = time.perf_counter()
+                fitted = self.fitters[j].fit(traj)
+                t_fit = time.perf_counter() - t0
+                y = cost_channel_values(traj.costs, dyn.cost_channel, dyn.cost_scale)[:, :, None]
+                # the data mode conditions on the rollouts' costs, so its θ^i is the controller that
+                # produced them (the explorer), not the one it was derived from
+                start_ctl = explorer if s.mode == "data" else ctl
+                new, hist = self.optimizer.fit(
+                    fitted.model_, start_ctl, y=y, iterations=s.inner_iterations,
+                    rng=np.random.default_rng(int(seeds[i, j, 2])), cost=self.costs[c],
+                )
+                if self.fraction[j] < 1.0:
+                    # half steps after a reverted one: F and e part of the way, Σ the EM solution's
+                    f = self.fraction[j]
+                    new = new.with_params(F=ctl.F + f * (new.F - ctl.F), e=ctl.e + f * (new.e - ctl.e))
+                self.controllers[j] = new
+                em_dicts = hist.to_dicts()
+                seconds = {"sampling": t_sample, "fit": t_fit}
+                for key in ("build", "estep", "mstep", "covariance"):
+                    seconds[key] = float(sum(it["seconds"][key] for it in em_dicts))
+                self.records.append(LoopRecord(
+                    i, c, trace_sum=float(np.sum(ctl.chol**2)), em=em_dicts, fit_report=getattr(fitted, "report_", None),
+                    reference=self.refs.get(c), seconds=seconds, events=events, step_fraction=self.fraction[j], **ev,
+                ))
+                fitted_on[c] = traj
+        return fitted_on
+
+    def finish(self, iterations, seeds):
+        if any(r.iteration == iterations for r in self.records):
+            return False
+        for j, c in enumerate(self.conditions):
+            events: list[str] = []
+            self.controllers[j], ev = self._evaluate(seeds, iterations, j, self.controllers[j], events)
+            self.records.append(LoopRecord(iterations, c, trace_sum=float(np.sum(self.controllers[j].chol ** 2)),
+                                           reference=self.refs.get(c), events=events,
+                                           step_fraction=self.fraction[j], **ev))
+        return True
 
 
 def run_em_loop(
@@ -130,7 +254,7 @@ def run_em_loop(
     Parameters
     ----------
     optimizer : EMTrajectoryOptimizer
-    env : PointMass (the true, noisily measured system)
+    env : the true, noisily measured system (a task's environment)
     controller0 : LinearGaussianController, or one per condition
     iterations : number of sample–fit–EM iterations (paper: I = 9)
     dynamics_settings : settings of the dynamics fit (default: noise-aware, for the env's task)
@@ -160,179 +284,7 @@ def run_em_loop(
     RuntimeError
         A CasADi/IPOPT failure, prefixed with the iteration and condition.
     """
-    s = optimizer.settings
-    task = env.unwrapped.task
-    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
-        raise UsageError(f"iterations: must be an integer of at least 1, got {iterations!r}")
-    iterations = int(iterations)
-    conditions = run_folder.check_conditions(conditions, len(task.conditions))
-    dyn = DynamicsSettings.for_task(task) if dynamics_settings is None else dynamics_settings
-    if dyn.cost_channel != optimizer.cost_channel:
-        raise UsageError(
-            f"cost_channel: the optimizer's {optimizer.cost_channel!r} differs from the dynamics fit's {dyn.cost_channel!r}"
-        )
-    if isinstance(controller0, LinearGaussianController):
-        controllers = [controller0] * len(conditions)
-    else:
-        controllers = list(controller0)
-        if len(controllers) != len(conditions):
-            raise UsageError(f"controller0 has {len(controllers)} controllers for {len(conditions)} conditions")
-    for ctl in controllers:
-        if (ctl.K, ctl.nx, ctl.nu) != (task.horizon, task.nx, task.nu):
-            raise UsageError(f"controller0: (K, nx, nu) = {(ctl.K, ctl.nx, ctl.nu)} does not match the task's "
-                             f"{(task.horizon, task.nx, task.nu)}")
-    # compared like with like: as history.json holds it
-    config = json.loads(json.dumps({
-        "settings": s.to_dict(), "task": to_dict(task), "dynamics": dyn.to_dict(), "conditions": conditions,
-        "initial_controllers": controllers_digest(controllers),
-    }, default=_plain))
-    system = system_of(task)
-    costs = {c: system.cost(c) for c in conditions}
-    fitters = [DynamicsFitter(dyn) for _ in conditions]
-    # revert_on_rise: per condition the controller the last step started from with its evaluation, and
-    # the fraction of the EM step the next one takes
-    kept: list = [None] * len(conditions)
-    fraction = [1.0] * len(conditions)
-    records: list[LoopRecord] = []
-    start = 0
-    out = None if out_dir is None else Path(out_dir)
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        saved, start = run_folder.resume(out, config, iterations, required=CONFIG_KEYS, record_fields=_RECORD_FIELDS,
-                                         record_required=_RECORD_REQUIRED)
-        if saved is not None:
-            needed = [out / "controllers.npz"] + run_folder.buffered_rollout_files(out, conditions, start,
-                                                                                     dyn.buffer_length)
-            if s.revert_on_rise and start > 0:
-                needed.append(out / "kept_controllers.npz")
-            run_folder.check_files(needed, start)
-            # the final evaluation of a shorter run is redone as part of the next iteration
-            records = [LoopRecord(**r) for r in saved["records"] if r["iteration"] < start]
-            controllers = load_controllers(out / "controllers.npz")
-            if s.revert_on_rise and start > 0:
-                kept_ctls = load_controllers(out / "kept_controllers.npz")
-                last = {r.condition: r for r in records if r.iteration == start - 1}
-                for j, c in enumerate(conditions):
-                    kept[j] = (kept_ctls[j], {k: getattr(last[c], k) for k in EVALUATION_KEYS})
-                    fraction[j] = last[c].step_fraction
-            run_folder.refill_buffers(fitters, out, conditions, start, dyn.buffer_length)
-    if out is not None and start == 0:
-        save_controllers(out / "controllers_it00.npz", controllers)
-
-    def history(completed):
-        return {**config, "versions": package_versions(), "iterations": iterations, "completed_iterations": completed,
-                "records": [r.__dict__ for r in records]}
-
-    def failed(err, i, c=None):
-        # where it happened, and what is kept; the original error stays chained for its traceback.
-        # A solver's message may run over lines, so it comes last; a diverged action's is one line.
-        kept = f"; {out} holds the {i} completed iterations" if out is not None and i > 0 else ""
-        if c is None:
-            return type(err)(f"{err} at iteration {i}{kept}")
-        return type(err)(f"at iteration {i}, condition {c}{kept}: {err}")
-
-    seeds = run_folder.iteration_seeds(s.seed, iterations, len(conditions))
-
-    refs = reference_costs(task, conditions) or {}
-
-    def eval_seed(i, j):
-        # a guarded run compares evaluations across iterations: on common random numbers (the same
-        # starts and measurement noise every iteration) a rise is the controller's, not the draw's
-        return int(seeds[0 if s.revert_on_rise else i, j, 0])
-
-    def guarded(j, ctl, ev, events):
-        # revert_on_rise: the controller to step from and its evaluation
-        if not s.revert_on_rise or kept[j] is None:
-            return ctl, ev
-        prev_ctl, prev_ev = kept[j]
-        margin = 2.0 * float(np.hypot(ev["true_cost_se"], prev_ev["true_cost_se"]))
-        if ev["true_cost"] > prev_ev["true_cost"] + margin:
-            fraction[j] /= 2.0
-            events.append(f"step-reverted: the true cost rose from {prev_ev['true_cost']:.6g} to {ev['true_cost']:.6g} "
-                          f"(by more than {margin:.3g}, two standard errors); back to the controller before the step, "
-                          f"the next step {fraction[j]:g} of EM's")
-            return prev_ctl, prev_ev
-        fraction[j] = min(1.0, 2.0 * fraction[j])
-        return ctl, ev
-
-    def final_records(i):
-        for j, c in enumerate(conditions):
-            try:
-                ev = evaluate_controller(env, controllers[j], c, s.evaluation_rollouts, eval_seed(i, j))
-            except FloatingPointError as err:
-                raise failed(err, i) from err
-            events: list[str] = []
-            controllers[j], ev = guarded(j, controllers[j], ev, events)
-            records.append(LoopRecord(i, c, trace_sum=float(np.sum(controllers[j].chol ** 2)), reference=refs.get(c),
-                                      events=events, step_fraction=fraction[j], **ev))
-
-    steps = run_folder.iterations_to_run(start, iterations, progress, f"EM ({s.mode})")
-    for i in steps:
-        fitted_on = {}
-        for j, c in enumerate(conditions):
-            try:
-                events = []
-                ctl = controllers[j]
-                ev = evaluate_controller(env, ctl, c, s.evaluation_rollouts, eval_seed(i, j))
-                ctl, ev = guarded(j, ctl, ev, events)
-                kept[j] = (ctl, ev)
-                # the fit's rollouts explore at least at the exploration variance (SPEC §2.5: it helps the
-                # identification more than more rollouts); the evaluation above uses the controller as is
-                explorer = with_exploration(ctl, dyn.exploration_variance) if dyn.exploration_variance else ctl
-                t0 = time.perf_counter()
-                traj = sample_rollouts(env, explorer, [c], s.rollouts_per_condition, seed=int(seeds[i, j, 1]))
-                t_sample = time.perf_counter() - t0
-                traj, dropped = drop_nonfinite(traj)
-                if dropped:
-                    events.append(dropped)
-                    log.warning("%s", dropped)
-                t0 = time.perf_counter()
-                fitted = fitters[j].fit(traj)
-                model = fitted.model_
-                t_fit = time.perf_counter() - t0
-                report = getattr(fitted, "report_", None)
-                y = cost_channel_values(traj.costs, dyn.cost_channel, dyn.cost_scale)[:, :, None]
-                # the data mode conditions on the rollouts' costs, so its θ^i is the controller that
-                # produced them (the explorer), not the one it was derived from
-                start_ctl = explorer if s.mode == "data" else ctl
-                new, hist = optimizer.fit(
-                    model, start_ctl, y=y, iterations=s.inner_iterations, rng=np.random.default_rng(int(seeds[i, j, 2])),
-                    cost=costs[c],
-                )
-                if fraction[j] < 1.0:
-                    # half steps after a reverted one: F and e part of the way, Σ the EM solution's
-                    f = fraction[j]
-                    new = new.with_params(F=ctl.F + f * (new.F - ctl.F), e=ctl.e + f * (new.e - ctl.e))
-                controllers[j] = new
-                em_dicts = hist.to_dicts()
-                seconds = {"sampling": t_sample, "fit": t_fit}
-                for key in ("build", "estep", "mstep", "covariance"):
-                    seconds[key] = float(sum(it["seconds"][key] for it in em_dicts))
-                records.append(
-                    LoopRecord(
-                        i, c, trace_sum=float(np.sum(ctl.chol**2)), em=em_dicts, fit_report=report,
-                        reference=refs.get(c), seconds=seconds, events=events, step_fraction=fraction[j], **ev,
-                    )
-                )
-                fitted_on[c] = traj
-                if out is not None:
-                    traj.save(run_folder.rollout_file(out, i, c))
-            except FloatingPointError as err:  # its message names the condition
-                raise failed(err, i) from err
-            except RuntimeError as err:
-                if type(err) is not RuntimeError:
-                    raise
-                raise failed(err, i, c) from err
-        if out is not None:
-            if s.revert_on_rise:
-                save_controllers(out / "kept_controllers.npz", [k[0] for k in kept])
-            save_controllers(out / f"controllers_it{i + 1:02d}.npz", controllers)
-            save_controllers(out / "controllers.npz", controllers)
-            write_json(out / "history.json", history(i + 1))
-        if on_iteration is not None:
-            on_iteration(i, list(controllers), fitted_on)
-    if not any(r.iteration == iterations for r in records):
-        final_records(iterations)
-        if out is not None:
-            write_json(out / "history.json", history(iterations))
-    return controllers, records
+    iterations = check_iterations(iterations)
+    step = EMStep(optimizer, env, controller0, dynamics_settings, conditions)
+    records = run_loop(step, iterations, out_dir, progress, on_iteration, seed=optimizer.settings.seed)
+    return step.controllers, records

@@ -32,9 +32,9 @@ import numpy as np
 from ..config import Task, to_dict
 from ..controllers import LinearGaussianController, load_controllers, save_controllers
 from ..dynamics import DynamicsSettings
-from ..em import EMSettings, EMTrajectoryOptimizer, evaluate_controller
+from ..em import EMSettings, EMTrajectoryOptimizer
 from ..em.loop import LoopRecord
-from .. import run_folder
+from ..learning_loop import check_iterations, evaluate_controller, run_folder
 from ..files import package_versions, write_json
 from ..policy import (GaussianMLPPolicy, PolicyLearner, PolicySettings, for_condition, targets_from_controllers,
                       with_condition_inputs)
@@ -126,10 +126,8 @@ def run_emgps(
     if isinstance(env, Task):
         env = system_of(env).make_env()
     task = env.unwrapped.task
-    iterations = task.iterations if iterations is None else int(iterations)
-    if iterations < 1:
-        raise UsageError(f"iterations: must be at least 1, got {iterations}")
-    conditions = list(range(len(task.conditions))) if conditions is None else [int(c) for c in conditions]
+    iterations = check_iterations(task.iterations if iterations is None else iterations)
+    conditions = run_folder.check_conditions(conditions, len(task.conditions))
     dyn = DynamicsSettings.for_task(task, method=s.dynamics_method)
     inputs = {c: system_of(task).target(c) for c in conditions}  # what the policy sees beside x̃ (SPEC §12)
     em_settings = s.em.with_task_defaults(task).replace(seed=s.seed)

@@ -16,7 +16,8 @@ Every controller and policy here acts on the measured states (SPEC §1), and so 
 rollout with non-finite states or costs (a simulator overflow) is dropped from the iteration and
 recorded in its events, where GPS would pass the NaN on to every fit.
 
-With ``out_dir`` each iteration is checkpointed atomically (``history.json``,
+The baselines' :class:`GPSStep` plugs into the skeleton every learning loop shares
+(:mod:`emgps_casadi.learning_loop`), EM's too. With ``out_dir`` each iteration is checkpointed atomically (``history.json``,
 ``controllers.npz``, ``policy.pt``, ``state.npz``, the rollouts), and an interrupted run resumes
 after its last completed iteration; a folder that holds a run with other settings is refused,
 naming the first setting that differs.
@@ -24,10 +25,8 @@ naming the first setting that differs.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import NamedTuple, Sequence
 
 import numpy as np
@@ -35,9 +34,8 @@ import numpy as np
 from ..config import Task, to_dict
 from ..controllers import LinearGaussianController, save_controllers
 from ..dynamics import DynamicsFitter, DynamicsSettings
-from ..em.loop import evaluate_controller, reference_costs
-from .. import run_folder
-from ..files import package_versions, write_json
+from ..learning_loop import as_saved, check_iterations, evaluate_controller, in_condition, reference_costs, run_loop
+from ..learning_loop import run_folder
 from ..policy import GaussianMLPPolicy, PolicyLearner, for_condition, targets_from_controllers, with_condition_inputs
 from ..rollouts import Trajectories, drop_nonfinite, sample_rollouts
 from . import mdgps, pigps, pilqr_gps
@@ -83,11 +81,6 @@ class GPSResult(NamedTuple):
     """One entry per S-step: pairs, epochs, objective, seconds."""
 
 
-_RECORD_FIELDS = {f.name for f in dataclasses.fields(GPSRecord)}
-_RECORD_REQUIRED = {f.name for f in dataclasses.fields(GPSRecord)
-                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
-
-
 def dynamics_settings_for(task: Task, settings: GPSSettings) -> DynamicsSettings:
     """Return the dynamics fit of the baseline: GPS's regression on the measured states, or the noise-aware one."""
     dyn = DynamicsSettings.for_task(task)
@@ -110,6 +103,164 @@ def initial_controller(task: Task, settings: GPSSettings, condition: int | None 
                                               float(resolved(settings, task, "initial_variance")), condition)
 
 
+class GPSStep:
+    """A GPS baseline's step in the learning-loop skeleton (:func:`~emgps_casadi.learning_loop.run_loop`).
+
+    Before iteration 0 the initial controllers are evaluated (the records of iteration 0, no
+    policy yet); every iteration then samples, fits, updates and trains (the module docstring) and
+    evaluates the local controllers and the global policy (the records of iteration ``i + 1``).
+    """
+
+    record_type = GPSRecord
+
+    def __init__(self, env, settings: GPSSettings, conditions=None, controller0=None, dynamics_settings=None):
+        s = self.settings = settings
+        self.env = env
+        task = self.task = env.unwrapped.task
+        self.conditions = conditions = run_folder.check_conditions(conditions, len(task.conditions))
+        algo = self.algo = ALGORITHM_MODULES[s.algorithm]
+        dyn = dynamics_settings_for(task, s) if dynamics_settings is None else dynamics_settings
+        if controller0 is None:
+            controller0 = [initial_controller(task, s, c) for c in conditions]
+        ctl0 = [controller0] * len(conditions) if isinstance(controller0, LinearGaussianController) else list(controller0)
+        if len(ctl0) != len(conditions):
+            raise UsageError(f"controller0: {len(ctl0)} controllers for {len(conditions)} conditions")
+        self.states = [algo.initial_state(c, task.horizon) for c in ctl0]
+        self.learner = PolicyLearner(task.horizon, s.policy)
+        self.fitters = [DynamicsFitter(dyn) for _ in conditions] if algo.MODEL_BASED else None
+        self.buffer_length = dyn.buffer_length
+        system = system_of(task)
+        self.costs = {c: system.cost(c) for c in conditions}  # each condition's (its own target, SPEC §12)
+        self.inputs = {c: system.target(c) for c in conditions}  # what the policy sees beside x̃ (SPEC §12)
+        self.records: list[GPSRecord] = []
+        self.policy_fits: list[dict] = []
+        self.config = as_saved({"algorithm": s.algorithm, "settings": s.to_dict(),
+                                "dynamics": dyn.to_dict() if algo.MODEL_BASED else None, "task": to_dict(task),
+                                "conditions": conditions})
+        self.description = s.algorithm
+        self.refs = reference_costs(task, conditions) or {}
+
+    @property
+    def controllers(self) -> list[LinearGaussianController]:
+        return [st.controller for st in self.states]
+
+    # --- the folder --------------------------------------------------------------------------
+    def resume_files(self, out, start):
+        return [out / "controllers.npz", out / "state.npz"] + ([out / "policy.pt"] if start > 0 else [])
+
+    def restore(self, out, saved, start):
+        self.records = [GPSRecord(**r) for r in saved["records"]]
+        self.policy_fits = saved["policy_fits"]
+        self.states = load_states(out / "state.npz")
+        if start > 0:
+            self.learner.warm_start(GaussianMLPPolicy.load(out / "policy.pt"))
+
+    def save(self, out, completed):
+        save_controllers(out / "controllers.npz", self.controllers)
+        save_controllers(out / f"controllers_it{completed:02d}.npz", self.controllers)
+        save_states(out / "state.npz", self.states)
+        if hasattr(self.learner, "policy_"):
+            self.learner.policy_.save(out / "policy.pt")
+
+    def history(self):
+        return {"policy_fits": self.policy_fits}
+
+    # --- the iterations ----------------------------------------------------------------------
+    def _seen(self, c):
+        return for_condition(self.learner.policy_, self.inputs[c])
+
+    def _evaluate(self, seeds, i, infos=None, events=None, reports=None, seconds=None):
+        n = self.settings.evaluation_rollouts
+        for j, c in enumerate(self.conditions):
+            t0 = time.perf_counter()
+            ctl = self.states[j].controller
+            ev_c = evaluate_controller(self.env, ctl, c, n, int(seeds[i, j, 2]))
+            ev_p = (None if not hasattr(self.learner, "policy_")
+                    else evaluate_controller(self.env, self._seen(c), c, n, int(seeds[i, j, 3])))
+            sec = dict(seconds[j]) if seconds else {}
+            sec["evaluation"] = time.perf_counter() - t0
+            self.records.append(GPSRecord(i, c, ev_c, ev_p, float(np.sum(ctl.chol**2)),
+                                          cstep=infos[j] if infos else {}, events=events[j] if events else [],
+                                          fit_report=reports[j] if reports else None, reference=self.refs.get(c),
+                                          seconds=sec))
+
+    def _fit_policy(self, batch, stage, i):
+        # the S-step: the global policy on the local controllers' actions at all the samples (GPS)
+        self.learner.fit(*with_condition_inputs(targets_from_controllers(
+            batch, {c: st.controller for c, st in zip(self.conditions, self.states)}), self.inputs))
+        self.policy_fits.append({"iteration": i, "stage": stage, **self.learner.history_[-1]._asdict()})
+
+    def begin(self, seeds):
+        self._evaluate(seeds, 0)
+
+    def iterate(self, i, seeds):
+        s, algo, task, conditions = self.settings, self.algo, self.task, self.conditions
+        K = task.horizon
+        samples, models, reports, seconds = {}, {}, [None] * len(conditions), [{} for _ in conditions]
+        dropped_events = [[] for _ in conditions]
+        for j, c in enumerate(conditions):
+            with in_condition(c):
+                # GPS:PI samples the global policy once it exists (GPS's sample_on_policy)
+                sampler = (self._seen(c) if algo.ON_POLICY and hasattr(self.learner, "policy_")
+                           else self.states[j].controller)
+                t0 = time.perf_counter()
+                samples[c] = sample_rollouts(self.env, sampler, [c], int(resolved(s, task, "rollouts_per_condition")),
+                                             seed=int(seeds[i, j, 0]))
+                seconds[j]["sampling"] = time.perf_counter() - t0
+                samples[c], dropped = drop_nonfinite(samples[c])  # a simulator overflow: go on without them
+                if dropped:
+                    dropped_events[j].append(dropped)
+                if self.fitters:
+                    t0 = time.perf_counter()
+                    fitted = self.fitters[j].fit(samples[c])
+                    models[c], reports[j] = fitted.model_, getattr(fitted, "report_", None)
+                    seconds[j]["fit"] = time.perf_counter() - t0
+        batch = Trajectories.concatenate([samples[c] for c in conditions])  # the S-step's inputs
+        if not hasattr(self.learner, "policy_"):
+            # iteration 0: the policy first imitates the initial controllers (GPS)
+            t0 = time.perf_counter()
+            self._fit_policy(batch, "imitation", i)
+            for sec in seconds:
+                sec["imitation"] = (time.perf_counter() - t0) / len(conditions)
+        lins = [None] * len(conditions)
+        if algo.NEEDS_LINEARIZATION:
+            for j, c in enumerate(conditions):
+                t0 = time.perf_counter()
+                X = samples[c].observations[:, :K]
+                rows = np.tile(np.arange(K), X.shape[0])  # linearize_policy's rows are (n, k), k fastest
+                seen = self._seen(c)
+                lins[j] = linearize_policy(lambda x: seen.mean(x, rows), X, self.learner.policy_.cov,
+                                           s.linearization_prior_strength)
+                seconds[j]["linearization"] = time.perf_counter() - t0
+        step_infos = [{} for _ in conditions]
+        if algo.SHARED_STEP_RULE:
+            # one multiplier for all conditions, from their averaged improvements (GPS, SPEC §8)
+            self.states, step_infos = algo.adjust_steps(self.states, [models.get(c) for c in conditions], lins,
+                                                        [self.costs[c] for c in conditions], s)
+        infos, events = [], []
+        for j, c in enumerate(conditions):
+            t0 = time.perf_counter()
+            with in_condition(c):
+                self.states[j], info = algo.c_step(self.states[j], samples[c], s, model=models.get(c),
+                                                   linearization=lins[j], cost=self.costs[c], iteration=i)
+            info = {**step_infos[j], **info}
+            ev = list(dropped_events[j])
+            if info.get("status") not in (None, "converged", "inactive", "pi2"):
+                ev.append(f"kl-lqr: the η search ended with status {info['status']!r}")
+            infos.append(info)
+            events.append(ev)
+            seconds[j]["cstep"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        self._fit_policy(batch, "s-step", i)
+        for sec in seconds:
+            sec["sstep"] = (time.perf_counter() - t0) / len(conditions)
+        self._evaluate(seeds, i + 1, infos, events, reports, seconds)
+        return samples
+
+    def finish(self, iterations, seeds):
+        return False
+
+
 def run_gps(
     env,
     settings: GPSSettings | None = None,
@@ -124,7 +275,7 @@ def run_gps(
 
     Parameters
     ----------
-    env : PointMass (the true, noisily measured system), or a Task to build one of
+    env : the true, noisily measured system (a task's environment), or a Task to build one of
     settings : GPSSettings (its ``algorithm`` picks GPS:PI, GPS:iLQG or GPS:MD)
     iterations : number of iterations (default: the task's ``iterations``)
     conditions : condition indices (default: all of the task's)
@@ -137,146 +288,7 @@ def run_gps(
     if isinstance(env, Task):
         env = system_of(env).make_env()
     task = env.unwrapped.task
-    K = task.horizon
-    iterations = task.iterations if iterations is None else int(iterations)
-    if iterations < 1:
-        raise UsageError(f"iterations: must be at least 1, got {iterations}")
-    conditions = run_folder.check_conditions(conditions, len(task.conditions))
-    algo = ALGORITHM_MODULES[s.algorithm]
-    dyn = dynamics_settings_for(task, s) if dynamics_settings is None else dynamics_settings
-    if controller0 is None:
-        controller0 = [initial_controller(task, s, c) for c in conditions]
-    ctl0 = [controller0] * len(conditions) if isinstance(controller0, LinearGaussianController) else list(controller0)
-    if len(ctl0) != len(conditions):
-        raise UsageError(f"controller0: {len(ctl0)} controllers for {len(conditions)} conditions")
-    states = [algo.initial_state(c, K) for c in ctl0]
-    learner = PolicyLearner(K, s.policy)
-    fitters = [DynamicsFitter(dyn) for _ in conditions] if algo.MODEL_BASED else None
-    system = system_of(task)
-    costs = {c: system.cost(c) for c in conditions}  # each condition's (its own target, SPEC §12)
-    inputs = {c: system.target(c) for c in conditions}  # what the policy sees beside x̃ (SPEC §12)
-    records: list[GPSRecord] = []
-    policy_fits: list[dict] = []
-    config = {"algorithm": s.algorithm, "settings": s.to_dict(), "dynamics": dyn.to_dict() if algo.MODEL_BASED else None,
-              "task": to_dict(task), "conditions": conditions}
-
-    out = None if out_dir is None else Path(out_dir)
-    start = 0
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        saved, start = run_folder.resume(out, config, iterations, required=tuple(config) + ("policy_fits",),
-                                         record_fields=_RECORD_FIELDS, record_required=_RECORD_REQUIRED)
-        if saved is not None:
-            needed = [out / "controllers.npz", out / "state.npz"] + ([out / "policy.pt"] if start > 0 else [])
-            if fitters:
-                needed += run_folder.buffered_rollout_files(out, conditions, start, dyn.buffer_length)
-            run_folder.check_files(needed, start)
-            records = [GPSRecord(**r) for r in saved["records"]]
-            policy_fits = saved["policy_fits"]
-            states = load_states(out / "state.npz")
-            if start > 0:
-                learner.warm_start(GaussianMLPPolicy.load(out / "policy.pt"))
-            if fitters:
-                run_folder.refill_buffers(fitters, out, conditions, start, dyn.buffer_length)
-
-    seeds = run_folder.iteration_seeds(s.seed, iterations, len(conditions))
-    refs = reference_costs(task, conditions) or {}
-
-    def evaluate(i, infos=None, events=None, reports=None, seconds=None):
-        for j, c in enumerate(conditions):
-            t0 = time.perf_counter()
-            ctl = states[j].controller
-            ev_c = evaluate_controller(env, ctl, c, s.evaluation_rollouts, int(seeds[i, j, 2]))
-            ev_p = (None if not hasattr(learner, "policy_")
-                    else evaluate_controller(env, for_condition(learner.policy_, inputs[c]), c, s.evaluation_rollouts,
-                                             int(seeds[i, j, 3])))
-            sec = dict(seconds[j]) if seconds else {}
-            sec["evaluation"] = time.perf_counter() - t0
-            records.append(GPSRecord(i, c, ev_c, ev_p, float(np.sum(ctl.chol**2)),
-                                     cstep=infos[j] if infos else {}, events=events[j] if events else [],
-                                     fit_report=reports[j] if reports else None, reference=refs.get(c), seconds=sec))
-
-    def checkpoint(i):
-        if out is None:
-            return
-        save_controllers(out / "controllers.npz", [st.controller for st in states])
-        save_controllers(out / f"controllers_it{i:02d}.npz", [st.controller for st in states])
-        save_states(out / "state.npz", states)
-        if hasattr(learner, "policy_"):
-            learner.policy_.save(out / "policy.pt")
-        write_json(out / "history.json", {**config, "versions": package_versions(), "iterations": iterations,
-                                          "completed_iterations": i,
-                                          "records": [r.__dict__ for r in records], "policy_fits": policy_fits})
-
-    if start == 0 and not records:
-        evaluate(0)
-        checkpoint(0)
-
-    steps = run_folder.iterations_to_run(start, iterations, progress, s.algorithm)
-    for i in steps:
-        samples, models, reports, seconds = {}, {}, [None] * len(conditions), [{} for _ in conditions]
-        dropped_events = [[] for _ in conditions]
-        for j, c in enumerate(conditions):
-            # GPS:PI samples the global policy once it exists (GPS's sample_on_policy)
-            sampler = (for_condition(learner.policy_, inputs[c]) if algo.ON_POLICY and hasattr(learner, "policy_")
-                       else states[j].controller)
-            t0 = time.perf_counter()
-            samples[c] = sample_rollouts(env, sampler, [c], int(resolved(s, task, "rollouts_per_condition")),
-                                         seed=int(seeds[i, j, 0]))
-            seconds[j]["sampling"] = time.perf_counter() - t0
-            samples[c], dropped = drop_nonfinite(samples[c])  # a simulator overflow: go on without them
-            if dropped:
-                dropped_events[j].append(dropped)
-            if fitters:
-                t0 = time.perf_counter()
-                fitted = fitters[j].fit(samples[c])
-                models[c], reports[j] = fitted.model_, getattr(fitted, "report_", None)
-                seconds[j]["fit"] = time.perf_counter() - t0
-            if out is not None:
-                samples[c].save(run_folder.rollout_file(out, i, c))
-        batch = Trajectories.concatenate([samples[c] for c in conditions])  # the S-step's inputs
-        if not hasattr(learner, "policy_"):
-            # iteration 0: the policy first imitates the initial controllers (GPS)
-            t0 = time.perf_counter()
-            learner.fit(*with_condition_inputs(targets_from_controllers(
-                batch, {c: st.controller for c, st in zip(conditions, states)}), inputs))
-            policy_fits.append({"iteration": i, "stage": "imitation", **learner.history_[-1]._asdict()})
-            for sec in seconds:
-                sec["imitation"] = (time.perf_counter() - t0) / len(conditions)
-        lins = [None] * len(conditions)
-        if algo.NEEDS_LINEARIZATION:
-            policy = learner.policy_
-            for j, c in enumerate(conditions):
-                t0 = time.perf_counter()
-                X = samples[c].observations[:, :K]
-                rows = np.tile(np.arange(K), X.shape[0])  # linearize_policy's rows are (n, k), k fastest
-                seen = for_condition(policy, inputs[c])
-                lins[j] = linearize_policy(lambda x: seen.mean(x, rows), X, policy.cov,
-                                           s.linearization_prior_strength)
-                seconds[j]["linearization"] = time.perf_counter() - t0
-        step_infos = [{} for _ in conditions]
-        if algo.SHARED_STEP_RULE:
-            # one multiplier for all conditions, from their averaged improvements (GPS, SPEC §8)
-            states, step_infos = algo.adjust_steps(states, [models.get(c) for c in conditions], lins,
-                                                   [costs[c] for c in conditions], s)
-        infos, events = [], []
-        for j, c in enumerate(conditions):
-            t0 = time.perf_counter()
-            states[j], info = algo.c_step(states[j], samples[c], s, model=models.get(c), linearization=lins[j],
-                                          cost=costs[c], iteration=i)
-            info = {**step_infos[j], **info}
-            ev = list(dropped_events[j])
-            if info.get("status") not in (None, "converged", "inactive", "pi2"):
-                ev.append(f"kl-lqr: the η search ended with status {info['status']!r}")
-            infos.append(info)
-            events.append(ev)
-            seconds[j]["cstep"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        learner.fit(*with_condition_inputs(targets_from_controllers(
-            batch, {c: st.controller for c, st in zip(conditions, states)}), inputs))
-        policy_fits.append({"iteration": i, "stage": "s-step", **learner.history_[-1]._asdict()})
-        for sec in seconds:
-            sec["sstep"] = (time.perf_counter() - t0) / len(conditions)
-        evaluate(i + 1, infos, events, reports, seconds)
-        checkpoint(i + 1)
-    return GPSResult([st.controller for st in states], learner.policy_, records, policy_fits)
+    iterations = check_iterations(task.iterations if iterations is None else iterations)
+    step = GPSStep(env, s, conditions, controller0, dynamics_settings)
+    records = run_loop(step, iterations, out_dir, progress, seed=s.seed)
+    return GPSResult(step.controllers, step.learner.policy_, records, step.policy_fits)

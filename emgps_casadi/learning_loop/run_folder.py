@@ -20,8 +20,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from .errors import UsageError
-from .files import check_same_run
+from ..errors import UsageError
+from ..files import check_same_run
 
 HISTORY = "history.json"
 
@@ -106,7 +106,7 @@ def buffered_rollout_files(out: Path, conditions: Sequence[int], start: int, buf
 def refill_buffers(fitters, out: Path, conditions: Sequence[int], start: int, buffer_length: int) -> None:
     """Refit each condition's dynamics fitter on its saved rollouts of the buffered iterations, in order
     (the GMM prior is refitted: a resumed run equals an uninterrupted one to rounding)."""
-    from .rollouts import Trajectories
+    from ..rollouts import Trajectories
 
     for fitter, c in zip(fitters, conditions):
         for i in range(max(0, start - buffer_length), start):

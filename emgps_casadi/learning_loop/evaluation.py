@@ -1,0 +1,27 @@
+"""What every learning loop measures after its updates: fresh rollouts of the true system (SPEC §10)."""
+
+from __future__ import annotations
+
+from ..metrics import summarize
+from ..rollouts import sample_rollouts
+from ..tasks import system_of
+
+EVALUATION_KEYS = ("true_cost", "true_cost_se", "final_distance", "success_rate")
+
+
+def evaluate_controller(env, controller, condition: int, n: int, seed) -> dict:
+    """Return the true cost-to-go (mean, s.e.), success rate and distance of ``controller`` on ``n`` fresh rollouts."""
+    traj = sample_rollouts(env, controller, [condition], n, seed=seed)
+    m = summarize(traj, system_of(env.unwrapped.task).success_test())
+    return {k: m[k] for k in EVALUATION_KEYS}
+
+
+def reference_costs(task, conditions) -> dict[int, dict] | None:
+    """Return per condition the yardsticks' expected costs (SPEC §10, §12): :meth:`System.reference_costs`.
+
+    The point mass: the exact-model optimum and the noise-blind LQR; the Reacher: noise-aware
+    iLQG and noise-blind iLQR by Monte Carlo. ``None`` when the task's system has none.
+    """
+    system = system_of(task)
+    refs = {c: system.reference_costs(c) for c in conditions}
+    return None if all(r is None for r in refs.values()) else refs
