@@ -204,19 +204,10 @@ def _gps_settings(args, algorithm: str):
 
 def _baseline_controllers(source: Path, baseline: str, conditions):
     """Return the final local controllers of the baseline run in ``source`` (``--from``), checked."""
-    import json
-
     from .controllers import load_controllers
+    from .learning_loop.run_folder import finished_run
 
-    hist_path = source / "history.json"
-    if not hist_path.is_file() or not (source / "controllers.npz").is_file():
-        raise UsageError(f"--from: {source} holds no finished baseline run (history.json, controllers.npz)")
-    hist = json.loads(hist_path.read_text())
-    if hist.get("algorithm") != baseline:
-        raise UsageError(f"--from: {source} holds a {hist.get('algorithm')!r} run; this variant starts from {baseline!r}")
-    if hist.get("completed_iterations") != hist.get("iterations"):
-        raise UsageError(f"--from: the run in {source} stopped after {hist.get('completed_iterations')} of "
-                         f"{hist.get('iterations')} iterations; finish it first")
+    hist = finished_run(source, "--from", needs=("controllers.npz",), algorithm=baseline, what="baseline run")
     saved = hist["conditions"]
     wanted = saved if conditions is None else conditions
     missing = sorted(set(wanted) - set(saved))
@@ -286,17 +277,14 @@ def cmd_run(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    import json
-
     from .config import task_from_dict
     from .evaluation import evaluate_policy, make_test_set, reference_evaluations
+    from .learning_loop.run_folder import finished_run
     from .policy import GaussianMLPPolicy, for_condition
     from .tasks import system_of
 
     run = Path(args.run_dir)
-    hist_path = run / "history.json"
-    if not hist_path.is_file() or not (run / "policy.pt").is_file():
-        raise UsageError(f"RUN_DIR: {run} holds no finished run with a policy (history.json, policy.pt)")
+    hist = finished_run(run, "RUN_DIR", needs=("policy.pt",), what="run with a policy")
     for flag, value, low in (("--n-dists", args.n_dists, 1), ("--n-rollouts", args.n_rollouts, 2)):
         if value < low:
             raise UsageError(f"{flag}: must be at least {low}, got {value}")
@@ -304,7 +292,6 @@ def cmd_evaluate(args) -> int:
         raise UsageError(f"--test-spread: must be non-negative, got {args.test_spread}")
     if args.noise is not None and args.noise < 0:
         raise UsageError(f"--noise: must be a non-negative variance, got {args.noise}")
-    hist = json.loads(hist_path.read_text())
     task = task_from_dict(hist["task"])
     if args.noise is not None:
         task = task.replace(noise__variance=args.noise)

@@ -145,3 +145,21 @@ def test_the_skeleton_names_the_failing_iteration_and_condition_and_resumes_to_t
         run_loop(CountingStep(), 4, tmp_path, seed=7)
     with pytest.raises(UsageError, match="^iterations: the output folder already holds 4 iterations"):
         run_loop(CountingStep(), 3, tmp_path, seed=7)
+
+
+def test_a_later_stage_starts_only_from_a_finished_run_of_the_right_algorithm(tmp_path):
+    from emgps_casadi.learning_loop.run_folder import finished_run
+
+    with pytest.raises(UsageError, match=r"^--from: .* holds no finished baseline run \(history.json, controllers.npz\)"):
+        finished_run(tmp_path, "--from", needs=("controllers.npz",), what="baseline run")
+    (tmp_path / "controllers.npz").write_bytes(b"")
+    write(tmp_path, algorithm="gps-md", iterations=3, completed_iterations=2, task={}, conditions=[0])
+    with pytest.raises(UsageError, match="^--from: .* holds a 'gps-md' run; this needs a 'gps-pi' run"):
+        finished_run(tmp_path, "--from", needs=("controllers.npz",), algorithm="gps-pi")
+    with pytest.raises(UsageError, match="^--from: the run in .* stopped after 2 of 3 iterations; finish it first"):
+        finished_run(tmp_path, "--from", algorithm="gps-md")
+    write(tmp_path, algorithm="gps-md", iterations=3, completed_iterations=3, task={}, conditions=[0])
+    assert finished_run(tmp_path, "--from", algorithm="gps-md")["conditions"] == [0]
+    write(tmp_path, algorithm="gps-md", iterations=3, completed_iterations=3, conditions=[0])
+    with pytest.raises(UsageError, match="history.json: missing key 'task'"):
+        finished_run(tmp_path, "--from")

@@ -37,21 +37,23 @@ def check_conditions(conditions: Sequence[int] | None, n_task: int) -> list[int]
 
 
 def read_history(path: Path, required: Iterable[str], record_fields: set[str] | None = None,
-                 record_required: set[str] | None = None, records_key: str = "records") -> dict:
-    """Return the saved ``history.json``, checked (see the module docstring)."""
+                 record_required: set[str] | None = None, records_key: str | None = "records") -> dict:
+    """Return the saved ``history.json``, checked (see the module docstring; ``records_key=None``: not its records)."""
     try:
         saved = json.loads(Path(path).read_text())
     except json.JSONDecodeError as err:
         raise UsageError(f"{path}: not valid JSON ({err}); choose another output folder") from None
     if not isinstance(saved, dict):
         raise UsageError(f"{path}: expected a JSON object, got {type(saved).__name__}")
-    for key in ("completed_iterations", records_key, *required):
+    for key in ("completed_iterations", *([records_key] if records_key else []), *required):
         if key not in saved:
             raise UsageError(f"{path}: missing key {key!r} (a damaged file, or one written by an older version); "
                              "choose another output folder")
     done = saved["completed_iterations"]
     if isinstance(done, bool) or not isinstance(done, int) or done < 0:
         raise UsageError(f"{path}: completed_iterations: expected a non-negative integer, got {done!r}")
+    if records_key is None:
+        return saved
     if not isinstance(saved[records_key], list):
         raise UsageError(f"{path}: {records_key}: expected a list, got {type(saved[records_key]).__name__}")
     for n, r in enumerate(saved[records_key]):
@@ -128,3 +130,23 @@ def iterations_to_run(start: int, iterations: int, progress: bool, desc: str):
 
         steps = tqdm(steps, desc=desc, initial=start, total=iterations)
     return steps
+
+
+def finished_run(folder, flag: str, needs: Sequence[str] = (), algorithm: str | None = None,
+                 what: str = "run") -> dict:
+    """Return the ``history.json`` of the finished run in ``folder`` (what a later stage starts from).
+
+    Refused under ``flag`` (the CLI's argument): a folder without ``history.json`` or one of
+    ``needs``, a damaged history, a run of another ``algorithm``, a run stopped before its last iteration.
+    """
+    folder = Path(folder)
+    files = (HISTORY, *needs)
+    if not all((folder / name).is_file() for name in files):
+        raise UsageError(f"{flag}: {folder} holds no finished {what} ({', '.join(files)})")
+    saved = read_history(folder / HISTORY, required=("iterations", "task", "conditions"), records_key=None)
+    if algorithm is not None and saved.get("algorithm") != algorithm:
+        raise UsageError(f"{flag}: {folder} holds a {saved.get('algorithm')!r} run; this needs a {algorithm!r} run")
+    if saved["completed_iterations"] != saved["iterations"]:
+        raise UsageError(f"{flag}: the run in {folder} stopped after {saved['completed_iterations']} of "
+                         f"{saved['iterations']} iterations; finish it first")
+    return saved

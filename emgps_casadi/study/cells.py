@@ -20,12 +20,12 @@ from ..em import EMSettings
 from ..evaluation import evaluate_policy
 from ..evaluation.protocol import TestSet, training_test_set
 from ..files import write_json
+from ..learning_loop.run_folder import finished_run
 from ..gps import EMGPS_ALGORITHMS, EMGPSSettings, GPSSettings, run_emgps, run_gps
 from ..policy import GaussianMLPPolicy, for_condition, theorem1_bound
 from ..tasks import system_of
 from .config import StudyConfig
 from .variants import variant
-from ..errors import UsageError
 
 
 def cell_folder(out: Path, name: str, seed: int) -> Path:
@@ -60,14 +60,12 @@ def run_cell(task: Task, name: str, seed: int, config: StudyConfig, out: Path) -
         settings = GPSSettings(algorithm=v.algorithm, identification=v.identification, seed=seed,
                                evaluation_rollouts=config.evaluation_rollouts, **rollouts)
         res = run_gps(task, settings, iterations=config.baseline_iterations, out_dir=folder)
-        history = json.loads((folder / "history.json").read_text())
-        curve = _learning_curve_baseline(history)
+        curve = _learning_curve_baseline(finished_run(folder, name))
         rollouts_used = curve[-1]["learning_samples"]
     else:
         source = cell_folder(out, v.start_from, seed)
-        base_hist = json.loads((source / "history.json").read_text())
-        if base_hist["algorithm"] != EMGPS_ALGORITHMS[v.algorithm]:
-            raise UsageError(f"{name}: {source} holds a {base_hist['algorithm']} run")
+        base_hist = finished_run(source, name, needs=("controllers.npz",), algorithm=EMGPS_ALGORITHMS[v.algorithm],
+                                 what="baseline run")
         controllers0 = load_controllers(source / "controllers.npz")
         em = EMSettings.paper if v.step_rule == "paper" else EMSettings
         em = em(rollouts_per_condition=config.em_rollouts,
