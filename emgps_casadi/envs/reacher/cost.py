@@ -21,40 +21,21 @@ from ...errors import UsageError
 from .model import ReacherGeometry, fingertip_expr, reacher_geometry
 
 NX, NU = 4, 2
-HESSIANS = ("gauss-newton", "exact")
 
 
 class CostFunctions(NamedTuple):
     """The CasADi Functions of one set of cost constants.
 
-    ``running(x, u, t) -> l``, ``final(x, t) -> l``; each ``*_expansion[hessian]`` maps
-    ``(x̄, ū, t)`` (``(x̄, t)`` at the end) to ``(C, c, const)``.
+    ``running(x, u, t) -> l``, ``final(x, t) -> l``; their expansions are
+    :class:`~emgps_casadi.casadi_cost.CasadiCost`'s, of the residuals.
     """
 
     running: ca.Function
     final: ca.Function
-    running_expansion: dict
-    final_expansion: dict
     running_residual: ca.Function
     """``(x, u, t) -> r`` with ``ℓ = ‖r‖²``."""
     final_residual: ca.Function
     """``(x, t) -> r`` with ``ℓ_K = ‖r‖²``."""
-
-
-def _expansion(name: str, y, r, args, arg_names) -> dict:
-    """Expansions of ``‖r(y)‖²`` around the point ``y`` (a symbol), for both Hessians."""
-    l = ca.sumsqr(r)
-    J = ca.jacobian(r, y)
-    grad = 2.0 * ca.mtimes(J.T, r)
-    hess = {"gauss-newton": 2.0 * ca.mtimes(J.T, J), "exact": ca.hessian(l, y)[0]}
-    out = {}
-    for key, H in hess.items():
-        H = 0.5 * (H + H.T)
-        c = grad - ca.mtimes(H, y)
-        const = l - ca.dot(grad, y) + 0.5 * ca.dot(y, ca.mtimes(H, y))
-        out[key] = ca.Function(f"{name}_{key.replace('-', '_')}", args, [H, c, const],
-                               arg_names, ["C", "c", "const"])
-    return out
 
 
 @functools.lru_cache(maxsize=32)
@@ -66,14 +47,9 @@ def cost_functions(rho: float, w_K: float, v_K: float, geometry: ReacherGeometry
     r_fin = ca.vertcat(np.sqrt(w_K) * e, np.sqrt(v_K) * x[2:4])
     running = ca.Function("reacher_running_cost", [x, u, t], [ca.sumsqr(r_run)], ["x", "u", "target"], ["l"])
     final = ca.Function("reacher_final_cost", [x, t], [ca.sumsqr(r_fin)], ["x", "target"], ["l"])
-    # the running expansion is taken in y = [x; u]: rebuild the residual on one symbol
-    y = ca.SX.sym("y", NX + NU)
-    r_run_y = ca.substitute(r_run, ca.vertcat(x, u), y)
-    run_exp = _expansion("reacher_running_expansion", y, r_run_y, [y, t], ["y", "target"])
-    fin_exp = _expansion("reacher_final_expansion", x, r_fin, [x, t], ["x", "target"])
     run_res = ca.Function("reacher_running_residual", [x, u, t], [r_run], ["x", "u", "target"], ["r"])
     fin_res = ca.Function("reacher_final_residual", [x, t], [r_fin], ["x", "target"], ["r"])
-    return CostFunctions(running, final, run_exp, fin_exp, run_res, fin_res)
+    return CostFunctions(running, final, run_res, fin_res)
 
 
 def _batch(name: str, value, n: int) -> tuple[np.ndarray, bool]:
@@ -155,27 +131,18 @@ class ReacherCost:
         U, _ = _batch("u", u, NU)
         if U.shape[0] != X.shape[0]:
             raise UsageError(f"x and u must have as many rows, got {X.shape[0]} and {U.shape[0]}")
-        f = self._pick(self.functions.running_expansion, hessian)
-        return self._expand(f, np.hstack([X, U]), _target(target), single)
+        C, c, const = self._expand("running", np.hstack([X, U]), _target(target), hessian)
+        return (C[0], c[0], float(const[0])) if single else (C, c, const)
 
     def expand_final(self, x, target, hessian: str = "gauss-newton"):
         """Return ``(C [4, 4], c [4], const)``, ``ℓ_K ≈ ½ xᵀ C x + cᵀ x + const`` around ``x̄`` (batches too)."""
         X, single = _batch("x", x, NX)
-        f = self._pick(self.functions.final_expansion, hessian)
-        return self._expand(f, X, _target(target), single)
+        C, c, const = self._expand("final", X, _target(target), hessian)
+        return (C[0], c[0], float(const[0])) if single else (C, c, const)
 
-    @staticmethod
-    def _pick(table: dict, hessian: str) -> ca.Function:
-        if hessian not in table:
-            raise UsageError(f"hessian: unknown value {hessian!r} (choose from {', '.join(HESSIANS)})")
-        return table[hessian]
-
-    @staticmethod
-    def _expand(f: ca.Function, Y: np.ndarray, t: np.ndarray, single: bool):
+    def _expand(self, which: str, Y: np.ndarray, t: np.ndarray, hessian: str):
+        # CasadiCost's expansion functions of the residuals (built once per Hessian), mapped over the rows
+        f = getattr(self.for_target(t, hessian)._expanders, which)
         n, N = Y.shape[1], Y.shape[0]
         Cs, cs, ks = f(Y.T, t)  # one call over the columns: C comes as [n, N·n]
-        C = np.asarray(Cs).reshape(n, N, n).transpose(1, 0, 2)
-        c, const = np.asarray(cs).T, np.asarray(ks).ravel()
-        if single:
-            return C[0], c[0], float(const[0])
-        return C, c, const
+        return np.asarray(Cs).reshape(n, N, n).transpose(1, 0, 2), np.asarray(cs).T, np.asarray(ks).ravel()
