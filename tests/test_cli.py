@@ -73,10 +73,16 @@ def test_run_a_gps_baseline_writes_its_artifacts_and_refuses_bad_input(tmp_path,
     assert "--out" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("args", [["--help"], ["rollout", "--help"], ["em", "--help"], ["run", "--help"]])
-def test_help(args):
-    res = subprocess.run([sys.executable, "-m", "emgps_casadi.cli", *args], capture_output=True, text=True)
+def test_the_command_runs_as_a_module():
+    res = subprocess.run([sys.executable, "-m", "emgps_casadi.cli", "--help"], capture_output=True, text=True)
     assert res.returncode == 0 and "usage: emgps" in res.stdout
+
+
+@pytest.mark.parametrize("command", ["rollout", "em", "run", "evaluate", "reproduce", "study", "bench"])
+def test_help(command, capsys):
+    with pytest.raises(SystemExit) as done:
+        main([command, "--help"])
+    assert done.value.code == 0 and capsys.readouterr().out.startswith(f"usage: emgps {command}")
 
 
 # -- bad input gets one clear line ---------------------------------------------------------------
@@ -302,8 +308,8 @@ def test_a_killed_em_run_resumes_to_the_uninterrupted_result(tmp_path):
 
     from emgps_casadi.controllers import load_controllers
 
-    task = Path(__file__).resolve().parents[1] / "models" / "pointmass.toml"
-    base = [sys.executable, "-m", "emgps_casadi.cli", "em", str(task), "--iterations", "4", "--condition", "0",
+    task = short_task(tmp_path)  # K = 10: three iterations leave seconds between the first and the last
+    base = [sys.executable, "-m", "emgps_casadi.cli", "em", str(task), "--iterations", "3", "--condition", "0",
             "--rollouts", "5", "--eval-rollouts", "4", "--newton-steps", "2", "--quiet"]
     full, killed = tmp_path / "full", tmp_path / "killed"
     subprocess.run(base + ["--out", str(full)], check=True, capture_output=True)
@@ -316,14 +322,15 @@ def test_a_killed_em_run_resumes_to_the_uninterrupted_result(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = json.loads(hist.read_text())["completed_iterations"]  # written atomically: always whole
-    assert 1 <= done < 4
+    assert 1 <= done < 3
     subprocess.run(base + ["--out", str(killed)], check=True, capture_output=True)
     a, b = (json.loads((d / "history.json").read_text()) for d in (full, killed))
-    assert b["completed_iterations"] == 4
+    assert b["completed_iterations"] == 3
     # equal to rounding: the resumed fitter's warm start is refitted from the saved rollouts, which
-    # IPOPT reproduces to its tolerance, not bit for bit (measured: 4e-14 relative in the costs)
+    # IPOPT reproduces to its tolerance, not bit for bit (measured: 4e-14 relative in the costs at K = 30,
+    # 1.1e-9 at K = 10; a resume that refitted nothing, or the wrong rollouts, differs by whole per cent)
     np.testing.assert_allclose([r["true_cost"] for r in b["records"]], [r["true_cost"] for r in a["records"]],
-                               rtol=1e-9)
+                               rtol=1e-7)
     for ca_, cb in zip(load_controllers(full / "controllers.npz"), load_controllers(killed / "controllers.npz")):
         np.testing.assert_allclose(cb.F, ca_.F, rtol=1e-7, atol=1e-9)
         np.testing.assert_allclose(cb.e, ca_.e, rtol=1e-7, atol=1e-9)

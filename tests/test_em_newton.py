@@ -96,7 +96,9 @@ def test_exact_model_from_the_noise_blind_lqr(task, oracle):
     new, hist = EMTrajectoryOptimizer(task.make_cost()).fit(model, lqr, iterations=5)
     _check_against_oracle(task, oracle, new, 0.005, 0.65)
     # the paper's iteration, at its temperature and with its noise-blind closed loop, stays at the LQR
-    paper, _ = EMTrajectoryOptimizer(task.make_cost(), EMSettings.paper()).fit(model, lqr, iterations=5)
+    # (two iterations: each raises 𝓛 by about 1e-6 with IPOPT stopping at Error_In_Step_Computation after
+    # 120-170 iterations, 10 s each, so five show the same as two)
+    paper, _ = EMTrajectoryOptimizer(task.make_cost(), EMSettings.paper()).fit(model, lqr, iterations=2)
     assert expected_cost(task, paper, 0) > oracle.expected_cost * 1.05
     assert success(sample_rollouts(PointMass(task), paper, [0], 200, seed=21)).mean() < 0.05
 
