@@ -113,6 +113,8 @@ def main(argv=None) -> int:
 
     rows = [
         run("default", PolicySettings(schedule="default", **common), K, train, test),
+        run("default, no hold-out", PolicySettings(schedule="default", validation_fraction=0.0, **common), K, train,
+            test),
         run("adam-full-batch", PolicySettings(schedule="adam-full-batch", **common), K, train, test),
     ]
     paper = run(
@@ -126,10 +128,10 @@ def main(argv=None) -> int:
     full_paper_seconds = paper["seconds"] * 4000 / paper_epochs
 
     print()
-    print(f"{'schedule':<18}{'optimizer':<10}{'epochs':>7}{'steps':>9}{'time [s]':>10}{'J':>10}{'data':>10}"
+    print(f"{'schedule':<22}{'optimizer':<10}{'epochs':>7}{'steps':>9}{'time [s]':>10}{'J':>10}{'data':>10}"
           f"{'held-out':>10}{'J/J_paper':>11}{'time/paper':>11}")
     for r in rows:
-        print(f"{r['name']:<18}{r['optimizer']:<10}{r['epochs']:>7}{r['steps']:>9}{r['seconds']:>10.2f}"
+        print(f"{r['name']:<22}{r['optimizer']:<10}{r['epochs']:>7}{r['steps']:>9}{r['seconds']:>10.2f}"
               f"{r['J']:>10.4f}{r['data']:>10.4f}{r['test']:>10.4f}"
               f"{r['J'] / paper['J']:>11.3f}{r['seconds'] / paper['seconds']:>11.4f}")
     print()

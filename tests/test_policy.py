@@ -19,7 +19,7 @@ from emgps_casadi.policy import (
 )
 
 # Small budgets keep the module fast; the full schedules are measured in benchmarks/bench_policy.py.
-QUICK = dict(epochs=15, batches_per_epoch=20)
+QUICK = dict(epochs=15, batches_per_epoch=20, validation_fraction=0.0)  # the fit of the training objective alone
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -274,7 +274,7 @@ def test_seeding_gives_identical_results(schedule):
 
 def test_data_accumulates_and_standardisation_freezes():
     X, M, P, k = small_targets(seed=2, n=80)
-    learner = PolicyLearner(5, PolicySettings(epochs=2, batches_per_epoch=5))
+    learner = PolicyLearner(5, PolicySettings(epochs=2, batches_per_epoch=5, validation_fraction=0.0))
     learner.fit(X, M, P, k)
     mean0 = learner.policy_.input_mean.clone()
     np.testing.assert_allclose(mean0.numpy(), X.mean(0))
@@ -283,9 +283,42 @@ def test_data_accumulates_and_standardisation_freezes():
     assert learner.n_samples_ == 160 and len(learner.history_) == 2
     assert torch.equal(learner.policy_.input_mean, mean0)
     assert learner.training_data()[0].shape == (160, 3)
-    alone = PolicyLearner(5, PolicySettings(epochs=2, batches_per_epoch=5, accumulate=False))
+    alone = PolicyLearner(5, PolicySettings(epochs=2, batches_per_epoch=5, accumulate=False, validation_fraction=0.0))
     alone.fit(X, M, P, k).fit(X + 10.0, M, P, k)
     assert alone.n_samples_ == 80
+
+
+def test_held_out_rollouts_stop_the_fit_at_its_best_epoch_and_stay_out():
+    """validation_fraction: whole rollouts held out; the fit ends at the epoch of their lowest loss."""
+    from emgps_casadi.policy.learner import rollout_groups
+
+    K = 15
+    ctrl = [tracking_controller(K), tracking_controller(K, scale=1.2)]
+    starts = [[0.0, 0.0, 0.0, 0.0], [1.5, -0.5, 0.0, 0.0]]
+    pairs = targets_from_controllers(linear_rollouts(ctrl, starts, 10, K, seed=0), ctrl)  # 20 rollouts
+    np.testing.assert_array_equal(rollout_groups(pairs.step_index), np.repeat(np.arange(20), K))
+    learner = PolicyLearner(K, PolicySettings(epochs=40, batches_per_epoch=5, validation_fraction=0.2))
+    learner.fit(*pairs)
+    rec = learner.history_[-1]
+    assert rec.n_validation == 4 * K and learner.n_samples_ == 16 * K  # 4 whole rollouts out of 20
+    held = ~np.isin(np.arange(len(pairs.states)), [np.flatnonzero(np.all(pairs.states == x, axis=1))[0]
+                                                   for x in learner.training_data()[0]])
+    assert held.sum() == 4 * K and len(set(rollout_groups(pairs.step_index)[held])) == 4
+    # the held-out loss, computed independently, is the one recorded: the lowest the fit reached
+    loss = precision_weighted_loss(learner.policy_, pairs.states[held], pairs.means[held],
+                                   pairs.precisions[held], step_index=pairs.step_index[held])
+    assert rec.validation_loss == pytest.approx(loss, rel=1e-9)
+    untrained = PolicyLearner(K, PolicySettings(epochs=1, batches_per_epoch=1, learning_rate=1e-12,
+                                                validation_fraction=0.2)).fit(*pairs)
+    assert rec.validation_loss < 0.05 * untrained.history_[-1].validation_loss
+    # a later fit adds its own held-out rollouts; the earlier ones stay out
+    learner.fit(*targets_from_controllers(linear_rollouts(ctrl, starts, 10, K, seed=5), ctrl))
+    assert learner.n_samples_ == 32 * K and learner.history_[-1].n_validation == 8 * K
+    # too few rollouts to hold any out: the training objective alone (10 rollouts is the least)
+    few = targets_from_controllers(linear_rollouts(ctrl, starts, 4, K, seed=2), ctrl)
+    assert PolicyLearner(K, PolicySettings(epochs=2, validation_fraction=0.2)).fit(*few).history_[-1].n_validation == 0
+    with pytest.raises(ValueError, match=r"validation_fraction must be a number in \[0, 0.5\]"):
+        PolicySettings(validation_fraction=0.7)
 
 
 def test_early_stopping_ends_the_fit():

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+import zlib
 from typing import NamedTuple
 
 import numpy as np
@@ -18,11 +19,22 @@ import torch
 from .covariance import policy_variance_from_precisions
 from .loss import precision_weighted_loss
 from .network import DTYPE, GaussianMLPPolicy
-from .optimisers import train_adam, train_lbfgs
+from .optimisers import Validation, train_adam, train_lbfgs
 from .settings import PolicySettings
 from ..errors import UsageError
 
 log = logging.getLogger(__name__)
+
+MIN_VALIDATION_ROLLOUTS = 10
+"""Rollouts a fit needs before it holds any out (``PolicySettings.validation_fraction``): with
+fewer, one or two held-out rollouts would decide the fit."""
+
+
+def rollout_groups(step_index: np.ndarray) -> np.ndarray:
+    """Return the rollout of each pair, int [N]: pairs come rollout by rollout, steps ascending
+    (:func:`~emgps_casadi.policy.targets_from_controllers`), so a new one starts where ``k`` does not rise."""
+    k = np.asarray(step_index)
+    return np.concatenate([[0], np.cumsum(np.diff(k) <= 0)]) if k.size else np.zeros(0, int)
 
 
 # -- input checks ---------------------------------------------------------------------------------
@@ -55,6 +67,10 @@ class FitRecord(NamedTuple):
     data_loss: float
     seconds: float
     stopped_early: bool
+    validation_loss: float = float("nan")
+    """The held-out rollouts' precision-weighted loss at the epoch the fit ended on (NaN: none held out)."""
+    n_validation: int = 0
+    """Pairs held out of this fit."""
 
 
 class PolicyLearner:
@@ -79,7 +95,8 @@ class PolicyLearner:
     n_epochs_ : int
         Epochs run by the last fit.
     n_samples_ : int
-        Pairs trained on in the last fit (all accumulated pairs unless ``accumulate=False``).
+        Pairs trained on in the last fit (all accumulated pairs unless ``accumulate=False``), less
+        the held-out ones (``validation_fraction``).
     fit_seconds_ : float
         Wall time of the last fit's optimisation.
     history_ : list of FitRecord
@@ -135,6 +152,19 @@ class PolicyLearner:
                 f"{(self.policy_.nx, self.policy_.nu)}"
             )
         return X, M, P, k, c, w
+
+    def _held_out(self, states: np.ndarray, step_index: np.ndarray) -> np.ndarray:
+        """Which of a fit's new pairs are held out: whole rollouts, ``validation_fraction`` of them (bool [N])."""
+        groups = rollout_groups(step_index)
+        n = int(groups.max()) + 1 if groups.size else 0
+        n_val = int(round(self.settings.validation_fraction * n))
+        if n < MIN_VALIDATION_ROLLOUTS or n_val == 0 or self.settings.resolved_schedule().tolerance == 0:
+            return np.zeros(len(groups), bool)
+        # its own stream, fixed by the seed and the pairs themselves: a resumed run, whose learner has
+        # not seen the earlier fits, holds out the same rollouts as the uninterrupted one
+        digest = zlib.crc32(np.ascontiguousarray(states, dtype=np.float64).tobytes())
+        rng = np.random.default_rng([self.settings.seed, digest])
+        return np.isin(groups, rng.choice(n, n_val, replace=False))
 
     def warm_start(self, policy: GaussianMLPPolicy) -> "PolicyLearner":
         """Continue from a trained ``policy`` (e.g. one loaded to resume a run): the next fit starts from it.
@@ -221,13 +251,13 @@ class PolicyLearner:
         new_var[has] = var[has]
         self.policy_.set_variance(new_var)
 
-        if s.accumulate:
-            self._data.append((X, k, M, P * w[:, None, None]))
-        else:
-            self._data = [(X, k, M, P * w[:, None, None])]
-        Xa, ka, Ma, Pa = (np.concatenate(parts) for parts in zip(*self._data))
+        part = (X, k, M, P * w[:, None, None], self._held_out(X, k))
+        self._data = self._data + [part] if s.accumulate else [part]
+        Xa, ka, Ma, Pa, va = (np.concatenate(parts) for parts in zip(*self._data))
         Za = self.policy_.features(Xa, ka)
-        data = tuple(torch.as_tensor(a, dtype=DTYPE) for a in (Za, Ma, Pa))
+        tensors = tuple(torch.as_tensor(a, dtype=DTYPE) for a in (Za, Ma, Pa))
+        data = tuple(t[torch.as_tensor(~va)] for t in tensors)
+        validation = Validation(tuple(t[torch.as_tensor(va)] for t in tensors), sched, s.validation_patience) if va.any() else None
 
         threads = torch.get_num_threads()
         if s.num_threads is not None:
@@ -235,9 +265,10 @@ class PolicyLearner:
         try:
             t0 = time.perf_counter()
             if sched.optimizer == "adam":
-                history, clock, stopped = train_adam(self.policy_, data, sched, s.weight_decay, self._generator)
+                history, clock, stopped = train_adam(self.policy_, data, sched, s.weight_decay, self._generator,
+                                                     validation)
             else:
-                history, clock, stopped = train_lbfgs(self.policy_, data, sched, s.weight_decay)
+                history, clock, stopped = train_lbfgs(self.policy_, data, sched, s.weight_decay, validation)
             self.fit_seconds_ = time.perf_counter() - t0
         finally:
             torch.set_num_threads(threads)
@@ -245,12 +276,14 @@ class PolicyLearner:
         self.loss_history_ = np.asarray(history)
         self.time_history_ = np.asarray(clock) - clock[0]
         self.n_epochs_ = len(history) - 1
-        self.n_samples_ = len(Xa)
-        self.data_loss_ = precision_weighted_loss(self.policy_, Xa, Ma, Pa, step_index=ka)
+        self.n_samples_ = int((~va).sum())
+        self.data_loss_ = precision_weighted_loss(self.policy_, Xa[~va], Ma[~va], Pa[~va], step_index=ka[~va])
         self.objective_ = float(history[-1])
+        self.validation_loss_ = validation.loss(self.policy_) if validation is not None else float("nan")
         self.history_.append(
             FitRecord(
-                len(X), self.n_samples_, self.n_epochs_, self.objective_, self.data_loss_, self.fit_seconds_, stopped
+                len(X), self.n_samples_, self.n_epochs_, self.objective_, self.data_loss_, self.fit_seconds_, stopped,
+                self.validation_loss_, int(va.sum()),
             )
         )
         log.debug(
@@ -277,14 +310,14 @@ class PolicyLearner:
         """
         if not self._data:
             raise RuntimeError("PolicyLearner has no data yet; call fit first")
-        X, _, M, P = (np.concatenate(parts) for parts in zip(*self._data))
-        return X, M, P
+        X, _, M, P, held = (np.concatenate(parts) for parts in zip(*self._data))
+        return X[~held], M[~held], P[~held]
 
     def training_step_index(self) -> np.ndarray:
         """Return the step ``k`` of each pair of :meth:`training_data`, int [N]."""
         if not self._data:
             raise RuntimeError("PolicyLearner has no data yet; call fit first")
-        return np.concatenate([part[1] for part in self._data])
+        return np.concatenate([part[1][~part[4]] for part in self._data])
 
     def reset_data(self) -> None:
         """Forget the accumulated pairs (the policy and its frozen standardisation stay)."""

@@ -3,7 +3,8 @@
 Each runs one fit of a :class:`~emgps_casadi.policy.network.GaussianMLPPolicy` on the full
 batch ``data = (X, M, P)`` under a :class:`~emgps_casadi.policy.schedules.TrainingSchedule`
 and returns ``(history, clock, stopped)``: ``J`` before the fit and after each epoch, the
-``time.perf_counter()`` of each entry, and whether early stopping ended it.
+``time.perf_counter()`` of each entry, and whether early stopping ended it. Given a
+:class:`Validation`, the held-out loss stops the fit and it ends at its best epoch.
 """
 
 from __future__ import annotations
@@ -23,23 +24,69 @@ def _value(policy: GaussianMLPPolicy, data, weight_decay: float) -> float:
         return float(objective(policy, data, weight_decay))
 
 
-def _epochs(step, policy, data, sched: TrainingSchedule, weight_decay: float, name: str):
-    """Run ``step()`` once per epoch, recording ``J`` and the clock; stop early by the schedule."""
+class Validation:
+    """The held-out pairs ``(X, M, P)`` that stop a fit, and the best epoch seen on them."""
+
+    def __init__(self, data, sched: TrainingSchedule, patience: int):
+        self.data, self.sched, self.patience = data, sched, int(patience)
+        self.best, self.best_state, self.stale = np.inf, None, 0
+        self.history: list[float] = []
+
+    def loss(self, policy: GaussianMLPPolicy) -> float:
+        X, M, P = self.data
+        with torch.no_grad():
+            return float(0.5 * weighted_sq(policy.mean_tensor(X), M, P).mean())
+
+    def stop(self, policy: GaussianMLPPolicy) -> bool:
+        """Record this epoch's held-out loss; return whether the fit should end (the best epoch restored)."""
+        v = self.loss(policy)
+        self.history.append(v)
+        if v < self.best - self.sched.tolerance * abs(self.best):
+            self.best, self.stale = v, 0
+            self.best_state = {k: t.detach().clone() for k, t in policy.state_dict().items()}
+            return False
+        if v < self.best:  # a small gain still moves the best epoch
+            self.best = v
+            self.best_state = {k: t.detach().clone() for k, t in policy.state_dict().items()}
+        self.stale += 1
+        if self.stale < self.patience:
+            return False
+        self.restore(policy)
+        return True
+
+    def restore(self, policy: GaussianMLPPolicy) -> None:
+        if self.best_state is not None:
+            policy.load_state_dict(self.best_state)
+
+
+def _epochs(step, policy, data, sched: TrainingSchedule, weight_decay: float, name: str,
+            validation: Validation | None = None):
+    """Run ``step()`` once per epoch, recording ``J`` and the clock; stop early by the schedule
+    (with ``validation``: on the held-out loss, ending at the best epoch)."""
     history = [_value(policy, data, weight_decay)]
     clock = [time.perf_counter()]
+    if validation is not None:
+        validation.stop(policy)  # the start is the first candidate: a fit never ends worse than it began
     for _ in range(sched.epochs):
         step()
         history.append(_value(policy, data, weight_decay))
         clock.append(time.perf_counter())
         if not np.isfinite(history[-1]):
             raise FloatingPointError(f"{name} produced a non-finite objective; lower learning_rate")
-        if stop_early(history, sched):
+        if validation is not None:
+            if validation.stop(policy):
+                history[-1] = _value(policy, data, weight_decay)  # J at the epoch it returned to
+                return history, clock, True
+        elif stop_early(history, sched):
             return history, clock, True
+    if validation is not None:
+        validation.restore(policy)
+        history[-1] = _value(policy, data, weight_decay)
     return history, clock, False
 
 
 def train_adam(policy: GaussianMLPPolicy, data, sched: TrainingSchedule, weight_decay: float,
-               generator: torch.Generator):
+               generator: torch.Generator, validation: Validation | None = None):
     """Fit by Adam on minibatches of ``sched.batch_size`` (GPS's optimiser; the paper's schedule).
 
     Adam's coupled weight decay adds ``λζ`` to the gradient: the gradient of ``(λ/2)‖ζ‖²`` in
@@ -71,10 +118,11 @@ def train_adam(policy: GaussianMLPPolicy, data, sched: TrainingSchedule, weight_
             loss.backward()
             opt.step()
 
-    return _epochs(epoch, policy, data, sched, weight_decay, "Adam")
+    return _epochs(epoch, policy, data, sched, weight_decay, "Adam", validation)
 
 
-def train_lbfgs(policy: GaussianMLPPolicy, data, sched: TrainingSchedule, weight_decay: float):
+def train_lbfgs(policy: GaussianMLPPolicy, data, sched: TrainingSchedule, weight_decay: float,
+                validation: Validation | None = None):
     """Fit by full-batch L-BFGS with a strong-Wolfe line search, ``batches_per_epoch`` iterations an epoch."""
     opt = torch.optim.LBFGS(
         policy.parameters(),
@@ -95,4 +143,4 @@ def train_lbfgs(policy: GaussianMLPPolicy, data, sched: TrainingSchedule, weight
         loss.backward()
         return loss
 
-    return _epochs(lambda: opt.step(closure), policy, data, sched, weight_decay, "L-BFGS")
+    return _epochs(lambda: opt.step(closure), policy, data, sched, weight_decay, "L-BFGS", validation)

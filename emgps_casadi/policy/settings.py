@@ -48,6 +48,21 @@ class PolicySettings:
     in total; ``0`` never stops early."""
     patience: int | None = None
     """Epochs over which the improvement is measured for early stopping."""
+    validation_fraction: float = 0.2
+    """Share of the rollouts held out of the fit to stop it (whole rollouts: the steps of one are
+    correlated). ``validation_patience`` epochs that together lower their precision-weighted loss by less
+    than ``tolerance`` (relative) end the fit, and the network returns to its best epoch: a
+    fit stops where it starts to learn the training rollouts rather than the controllers. A
+    held-out rollout stays out of every later fit. ``0``, or fewer than
+    :data:`~emgps_casadi.policy.learner.MIN_VALIDATION_ROLLOUTS` rollouts: the training objective
+    alone stops the fit (GPS); a schedule that never stops early (``tolerance = 0``, the paper's)
+    holds none out. Measured on six of GPS:MD's S-steps on the point mass (1200 pairs
+    each): 2.7× faster in all, the loss on the next iteration's rollouts 4 % lower on geometric
+    average (from −19 % to +13 %); on ``benchmarks/bench_policy.py``'s 600 pairs 6 % higher."""
+    validation_patience: int = 1
+    """Epochs without a gain on the held-out rollouts before the fit ends (measured on GPS:MD's
+    S-step data: 1 and 3 give the same loss on the next iteration's rollouts to a few per cent, 1 in
+    two thirds of the time)."""
     covariance_rule: str = "paper"
     """``Σ^L`` rule: ``"paper"`` (eq. 22, averaged diagonal precisions) or ``"gps"``."""
     initial_variance: float = 0.1
@@ -78,6 +93,11 @@ class PolicySettings:
             raise UsageError(f"weight_decay must be non-negative, got {self.weight_decay}")
         if self.num_threads is not None and (int(self.num_threads) != self.num_threads or self.num_threads < 1):
             raise UsageError(f"num_threads must be a positive integer or None, got {self.num_threads!r}")
+        if not (isinstance(self.validation_fraction, (int, float)) and 0 <= self.validation_fraction <= 0.5):
+            raise UsageError(f"validation_fraction must be a number in [0, 0.5], got {self.validation_fraction!r}")
+        if isinstance(self.validation_patience, bool) or int(self.validation_patience) != self.validation_patience \
+                or self.validation_patience < 1:
+            raise UsageError(f"validation_patience must be a positive integer, got {self.validation_patience!r}")
         if not self.initial_variance > 0:
             raise UsageError(f"initial_variance must be positive, got {self.initial_variance}")
         check_rule(self.covariance_rule)
