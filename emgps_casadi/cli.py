@@ -178,7 +178,9 @@ def cmd_em(args) -> int:
     last = [r for r in records if r.iteration == args.iterations]
     print(f"true cost-to-go {first:.4g} -> {np.mean([r.true_cost for r in last]):.4g} after {args.iterations} EM "
           f"iterations ({settings.step_rule} step, {settings.mode} mode); success "
-          + ", ".join(f"condition {r.condition}: {r.success_rate:.0%}" for r in last))
+          + ", ".join(f"condition {r.condition}: {r.success_rate:.0%}"
+                      + ("" if r.success_probability is None else f" (exact {r.success_probability:.1%})")
+                      for r in last))
     for r in last:
         if r.reference:
             print(f"  condition {r.condition}: {system.reference_names['oracle']} {r.reference['oracle']:.4g}, "

@@ -65,6 +65,8 @@ class LoopRecord:
     """What the loop itself had to do this iteration (rollouts dropped, a step reverted), one line each."""
     step_fraction: float = 1.0
     """The fraction of the EM step taken from this iteration's controller (``revert_on_rise``)."""
+    success_probability: float | None = None
+    """The exact probability of passing the success test, where the system has an exact linear model."""
 
 
 CONFIG_KEYS = ("settings", "task", "dynamics", "conditions", "initial_controllers")
@@ -140,7 +142,8 @@ class EMStep:
             kept = load_controllers(out / "kept_controllers.npz")
             last = {r.condition: r for r in self.records if r.iteration == start - 1}
             for j, c in enumerate(self.conditions):
-                self.kept[j] = (kept[j], {k: getattr(last[c], k) for k in EVALUATION_KEYS})
+                self.kept[j] = (kept[j], {k: getattr(last[c], k) for k in EVALUATION_KEYS + ("success_probability",)
+                                          if getattr(last[c], k) is not None})
                 self.fraction[j] = last[c].step_fraction
 
     def save(self, out, completed):

@@ -10,10 +10,20 @@ EVALUATION_KEYS = ("true_cost", "true_cost_se", "final_distance", "success_rate"
 
 
 def evaluate_controller(env, controller, condition: int, n: int, seed) -> dict:
-    """Return the true cost-to-go (mean, s.e.), success rate and distance of ``controller`` on ``n`` fresh rollouts."""
+    """Return the true cost-to-go (mean, s.e.), success rate and distance of ``controller`` on ``n`` fresh rollouts.
+
+    Where the task's system gives one (an exact linear model and the paper's test), the exact
+    ``success_probability`` of a linear-Gaussian controller comes beside the count
+    (:meth:`~emgps_casadi.tasks.System.success_probability`).
+    """
+    system = system_of(env.unwrapped.task)
     traj = sample_rollouts(env, controller, [condition], n, seed=seed)
-    m = summarize(traj, system_of(env.unwrapped.task).success_test())
-    return {k: m[k] for k in EVALUATION_KEYS}
+    m = summarize(traj, system.success_test())
+    out = {k: m[k] for k in EVALUATION_KEYS}
+    exact = system.success_probability(controller, condition)
+    if exact is not None:
+        out["success_probability"] = exact
+    return out
 
 
 def reference_costs(task, conditions) -> dict[int, dict] | None:

@@ -120,6 +120,25 @@ class System(ABC):
         """Return ``(A, B, c)`` of ``x' = A x + B u + c`` if the system is exactly linear, else ``None``."""
         return None
 
+    def success_probability(self, controller: LinearGaussianController, condition: int) -> float | None:
+        """Return the exact probability that ``controller`` passes the success test from ``condition``
+        (:mod:`emgps_casadi.success_probability`), or ``None``.
+
+        By default for a system with an exact linear model and the paper's two-ellipse test
+        (:class:`~emgps_casadi.metrics.SuccessTest`): a variance-free number beside the Monte-Carlo count.
+        """
+        model, test = self.exact_linear_model(), self.success_test()
+        if model is None or not isinstance(controller, LinearGaussianController) \
+                or not all(hasattr(test, a) for a in ("position_radii", "action_radii")):
+            return None
+        from ..success_probability import ellipse_pair_probability, success_test_moments
+        from ..trajopt.reference import initial_state_moments, measurement_variances
+
+        m1, P1 = initial_state_moments(self.task, condition)
+        mean, cov = success_test_moments(*model, controller, m1, P1, measurement_variances(self.task, controller.nx))
+        return ellipse_pair_probability(mean, cov, test.position_center, test.position_radii, test.action_center,
+                                        test.action_radii)
+
     def initial_controller(self, kind: str, variance: float, condition: int | None = None) -> LinearGaussianController:
         """Return the starting controller ``kind`` (one of :data:`INITIAL_CONTROLLERS`) with ``Σ = variance·I``.
 
