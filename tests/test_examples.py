@@ -4,6 +4,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -75,3 +77,16 @@ def test_reacher_em_quick(tmp_path):
     row = results["summary"]["0"]
     assert row["oracle"] < row["lqr"] and row["oracle_success"] > row["lqr_success"]
     assert results["git_revision"] in (tmp_path / "reacher_em.md").read_text()
+
+
+def test_success_ridge_quick(tmp_path):
+    study = load("success_ridge")
+    assert study.main(["--quick", "--out", str(tmp_path), "--doc", str(tmp_path)]) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    rows = {r["scale"]: r for r in results["conditions"]["0"]}
+    # the tested gain scaled about the mean state moves the cost by little and the success a lot
+    assert abs(rows[5.0]["expected_cost"] / rows[1.0]["expected_cost"] - 1) < 1e-3
+    assert rows[0.0]["success_probability"] > 0.99 > rows[1.0]["success_probability"] > rows[5.0]["success_probability"]
+    for r in rows.values():  # the exact probability within 4 standard errors of 200 rollouts
+        assert abs(r["success_probability"] - r["monte_carlo"]) <= 4 * np.sqrt(0.25 / 200) + 1e-9
+    assert results["git_revision"] in (tmp_path / "success_ridge.md").read_text()
