@@ -13,6 +13,7 @@ import numpy as np
 
 from . import __version__
 from .errors import UsageError
+from .field_docs import field_default, field_docs, first_sentence
 from .files import write_json
 from .tasks import INITIAL_CONTROLLERS
 
@@ -134,6 +135,8 @@ def cmd_em(args) -> int:
     from .tasks import system_of
 
     task = load_task(args.task)
+    if args.iterations is None:
+        args.iterations = task.iterations
     # every flag is checked before any work, each message naming the flag
     _check_at_least("--iterations", args.iterations, 1)
     _check_at_least("--rollouts", args.rollouts, 1)
@@ -152,12 +155,12 @@ def cmd_em(args) -> int:
     chosen = {k: v for k, v in dict(
         mode=args.mode, covariance_update=args.covariance_update, temperature=args.temperature,
         noise_aware=args.noise_aware, latent=args.latent, inner_iterations=args.inner_iterations,
-        newton_steps=args.newton_steps,
+        newton_steps=args.newton_steps, rollouts_per_condition=args.rollouts,
+        evaluation_rollouts=args.eval_rollouts, seed=args.seed,
     ).items() if v is not None}
     try:
         # the task's system's defaults first (EMSettings.for_task), then what the flags chose
-        settings = preset(rollouts_per_condition=args.rollouts, evaluation_rollouts=args.eval_rollouts,
-                          seed=args.seed, **{**system.em_defaults, **chosen})
+        settings = preset(**{**system.em_defaults, **chosen})
     except UsageError as err:
         raise _flagged(err, EM_FLAGS) from None
     out = _output_folder(Path(args.out))
@@ -165,7 +168,7 @@ def cmd_em(args) -> int:
     conditions = None if args.condition is None else [args.condition]
     chosen_conditions = range(n_conditions) if conditions is None else conditions
     controller0 = [system.initial_controller(args.start, args.variance, c) for c in chosen_conditions]
-    dynamics = DynamicsSettings.for_task(task, method=args.dynamics)
+    dynamics = DynamicsSettings.for_task(task, **({} if args.dynamics is None else {"method": args.dynamics}))
     opt = EMTrajectoryOptimizer(system.cost(chosen_conditions[0]), settings, cost_channel=dynamics.cost_channel)
     try:
         _, records = opt.run(env, controller0, args.iterations, dynamics_settings=dynamics,
@@ -195,9 +198,10 @@ def _gps_settings(args, algorithm: str):
     chosen = {k: v for k, v in dict(
         identification=args.identification, rollouts_per_condition=args.rollouts,
         evaluation_rollouts=args.eval_rollouts, initialisation=args.init, initial_variance=args.variance,
+        seed=args.seed,
     ).items() if v is not None}
     try:
-        return GPSSettings(algorithm=algorithm, seed=args.seed, **chosen)
+        return GPSSettings(algorithm=algorithm, **chosen)
     except ValueError as err:
         if not _is_user_error(err):
             raise
@@ -257,8 +261,8 @@ def cmd_run(args) -> int:
                                        evaluation_rollouts=args.eval_rollouts).items() if v is not None}
         em = (EMSettings.paper if args.step_rule == "paper" else EMSettings)(**sizes)
         policy = dataclasses.replace(EMGPSSettings().policy, step_input=args.step_input)
-        settings = EMGPSSettings(em=em, policy=policy, seed=args.seed,
-                                 **({"evaluation_rollouts": args.eval_rollouts} if args.eval_rollouts else {}))
+        settings = EMGPSSettings(em=em, policy=policy, **{k: v for k, v in dict(
+            seed=args.seed, evaluation_rollouts=args.eval_rollouts).items() if v is not None})
         res = run_emgps(env, controllers0, settings, iterations=args.em_iterations or args.iterations,
                         conditions=conditions, out_dir=out, progress=not args.quiet)
         rows = emgps_rows(res.em_records, res.policy_records)
@@ -389,7 +393,7 @@ def cmd_bench(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="emgps", description="EM-based Guided Policy Search on the noisy point mass (emgps-casadi)."
+        prog="emgps", description="EM-based Guided Policy Search on noisily measured systems (emgps-casadi)."
     )
     parser.add_argument("--version", action="version", version=f"emgps-casadi {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -414,8 +418,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/rollout", help="output folder (default results/rollout)")
     p.set_defaults(func=cmd_rollout)
 
-    from .dynamics.settings import METHODS
-    from .em.settings import COVARIANCE_UPDATES, LATENTS, OBSERVATION_MODES, STEP_RULES
+    from .dynamics.settings import METHODS, DynamicsSettings
+    from .em.settings import COVARIANCE_UPDATES, LATENTS, OBSERVATION_MODES, STEP_RULES, EMSettings
 
     p = sub.add_parser(
         "em",
@@ -426,36 +430,46 @@ def build_parser() -> argparse.ArgumentParser:
         "DIR/controllers.npz, the rollouts and DIR/em_history.png; an interrupted run resumes.",
     )
     p.add_argument("task", help="task file, e.g. models/pointmass.toml")
-    p.add_argument("--step-rule", choices=STEP_RULES, default="newton",
-                   help="newton: Newton-accelerated EM on the mean parameters, Σ shrunk (default); "
-                        "paper: the full M-step and the information-matrix update, with the paper's "
-                        "temperature 1 and a noise-blind closed loop unless those flags say otherwise")
-    p.add_argument("--mode", choices=OBSERVATION_MODES, default=None, help="observation mode (default quadratic)")
+    newton, paper = EMSettings(), EMSettings.paper()
+
+    def em_help(name, text=None):
+        # the field's own docstring, or ``text``, and its default under each step rule
+        a, b = getattr(newton, name), getattr(paper, name)
+        default = f"{a}" if a == b or name == "step_rule" else f"{a} with --step-rule newton, {b} with paper"
+        return f"{text or first_sentence(field_docs(EMSettings).get(name, name))} (default: {default})"
+
+    p.add_argument("--step-rule", choices=STEP_RULES, default=None,
+                   help=em_help("step_rule", "newton: Newton-accelerated EM on the mean parameters, Σ shrunk; paper: "
+                                "the full M-step and the information-matrix update, with the paper's temperature and "
+                                "a noise-blind closed loop unless those flags say otherwise"))
+    p.add_argument("--mode", choices=OBSERVATION_MODES, default=None, help=em_help("mode", "observation mode (SPEC §6)"))
     p.add_argument("--covariance-update", choices=COVARIANCE_UPDATES, default=None,
-                   help="covariance update (default: shrink with --step-rule newton, information with paper)")
-    p.add_argument("--temperature", type=float, default=None,
-                   help="λ-1 of the quadratic mode (default 0.01 with newton, 1 with paper)")
+                   help=em_help("covariance_update", "covariance update"))
+    p.add_argument("--temperature", type=float, default=None, help=em_help("temperature"))
     p.add_argument("--noise-aware", action=argparse.BooleanOptionalAction, default=None,
-                   help="plan with the measurement noise F ϖ Fᵀ of feedback on measured states (default: on with newton)")
-    p.add_argument("--latent", choices=LATENTS, default=None, help="auxiliary function of the M-step (default state)")
-    p.add_argument("--inner-iterations", type=int, default=None, help="EM iterations on each fitted model (default 1)")
-    p.add_argument("--newton-steps", type=int, default=None, help="Newton steps per EM iteration (default 5)")
-    p.add_argument("--dynamics", choices=METHODS, default="latent-ipopt", help="identification method (default latent-ipopt)")
+                   help=em_help("noise_aware", "plan with the measurement noise F ϖ Fᵀ of feedback on measured states"))
+    p.add_argument("--latent", choices=LATENTS, default=None, help=em_help("latent", "auxiliary function of the M-step"))
+    p.add_argument("--inner-iterations", type=int, default=None, help=em_help("inner_iterations"))
+    p.add_argument("--newton-steps", type=int, default=None, help=em_help("newton_steps"))
+    p.add_argument("--dynamics", choices=METHODS, default=None,
+                   help=f"identification method (SPEC §2.5; default: {field_default(DynamicsSettings, 'method')})")
     p.add_argument("--start", choices=("drift", "lqr"), default="drift",
                    help="initial controller: drift (no feedback, reaches the target at the end) or exact-model lqr")
     p.add_argument("--variance", type=float, default=None,
-                   help="initial controller covariance (default: the task's system's, 0.5 for the point mass)")
-    p.add_argument("--iterations", type=int, default=9, help="EM iterations (default 9, as the paper)")
-    p.add_argument("--rollouts", type=int, default=10, help="rollouts per condition and iteration (default 10)")
-    p.add_argument("--eval-rollouts", type=int, default=100, help="fresh rollouts per evaluation (default 100)")
+                   help="initial controller covariance (default: the task's system's, System.initial_variance)")
+    p.add_argument("--iterations", type=int, default=None, help="EM iterations (default: the task file's)")
+    p.add_argument("--rollouts", type=int, default=None,
+                   help=em_help("rollouts_per_condition", "rollouts per condition and iteration"))
+    p.add_argument("--eval-rollouts", type=int, default=None,
+                   help=em_help("evaluation_rollouts", "fresh rollouts per evaluation"))
     p.add_argument("--condition", type=int, default=None, help="only this condition (default: all)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=int, default=None, help=em_help("seed", "random seed"))
     p.add_argument("--out", default="results/em", help="output folder (default results/em)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_em)
 
     from .gps.emgps import EMGPS_ALGORITHMS
-    from .gps.settings import ALGORITHMS, IDENTIFICATIONS, INITIALISATIONS
+    from .gps.settings import ALGORITHM_DEFAULTS, ALGORITHMS, IDENTIFICATIONS, INITIALISATIONS, GPSSettings
 
     p = sub.add_parser(
         "run",
@@ -473,18 +487,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from", dest="from_dir", default=None,
                    help="EM-GPS only: start from the finished baseline run in this folder")
     p.add_argument("--em-iterations", type=int, default=None, help="EM-GPS only: EM iterations (default --iterations)")
-    p.add_argument("--step-rule", choices=("newton", "paper"), default="newton",
-                   help="EM-GPS only: EM's step rule (default newton; paper: the paper's iteration)")
+    p.add_argument("--step-rule", choices=STEP_RULES, default=None,
+                   help=f"EM-GPS only: EM's step rule (default: {EMSettings().step_rule}; paper: the paper's iteration)")
     p.add_argument("--step-input", action="store_true", help="EM-GPS only: the global policy also sees k/K")
     p.add_argument("--iterations", type=int, default=None, help="iterations (default: the task file's)")
+
+    def by_algorithm(name):
+        # GPSSettings leaves these None: the task's system's GPS default, else the algorithm's
+        values = ", ".join(f"{a} {d[name]}" for a, d in ALGORITHM_DEFAULTS.items())
+        return f"(default: the task's system's where it has one, else the algorithm's: {values})"
+
     p.add_argument("--identification", choices=IDENTIFICATIONS, default=None,
-                   help="dynamics fit: gps (regression on the measured states, default) or noise-aware")
-    p.add_argument("--rollouts", type=int, default=None, help="rollouts per condition and iteration (default: 20, gps-pi 30)")
-    p.add_argument("--eval-rollouts", type=int, default=None, help="fresh rollouts per evaluation (default 50)")
-    p.add_argument("--init", choices=INITIALISATIONS, default=None, help="initial local controller (default: zero for gps-ilqg and gps-md, drift for gps-pi)")
-    p.add_argument("--variance", type=float, default=None, help="initial controller covariance (default: 5 for gps-ilqg and gps-md, 1 for gps-pi)")
+                   help="dynamics fit: gps (regression on the measured states) or noise-aware "
+                        f"(default: {GPSSettings().identification})")
+    p.add_argument("--rollouts", type=int, default=None,
+                   help="rollouts per condition and iteration " + by_algorithm("rollouts_per_condition"))
+    p.add_argument("--eval-rollouts", type=int, default=None,
+                   help=f"fresh rollouts per evaluation (default: {GPSSettings().evaluation_rollouts})")
+    p.add_argument("--init", choices=INITIALISATIONS, default=None,
+                   help="initial local controller " + by_algorithm("initialisation"))
+    p.add_argument("--variance", type=float, default=None,
+                   help="initial controller covariance " + by_algorithm("initial_variance"))
     p.add_argument("--condition", type=int, default=None, help="only this condition (default: all)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=int, default=None, help=f"random seed (default: {GPSSettings().seed})")
     p.add_argument("--out", default="results/gps", help="output folder (default results/gps)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_run)
@@ -497,10 +522,13 @@ def build_parser() -> argparse.ArgumentParser:
         "noise-blind LQR on the same test set; writes the aggregates to JSON.",
     )
     p.add_argument("run_dir", help="a folder written by emgps run")
-    p.add_argument("--n-dists", type=int, default=10, help="test initial-state distributions (default 10)")
-    p.add_argument("--n-rollouts", type=int, default=10, help="rollouts per distribution (default 10)")
-    p.add_argument("--test-seed", type=int, default=1000, help="seed of the test set and its rollouts (default 1000)")
-    p.add_argument("--test-spread", type=float, default=0.5, help="std of the test starts around the training ones")
+    from .study.config import StudyConfig
+
+    for flag, name in (("--n-dists", "n_dists"), ("--n-rollouts", "n_rollouts"), ("--test-seed", "test_seed"),
+                       ("--test-spread", "test_spread")):
+        # the study's own test protocol (StudyConfig), so both evaluate on the same test set by default
+        p.add_argument(flag, type=type(field_default(StudyConfig, name)), default=field_default(StudyConfig, name),
+                       help=f"{first_sentence(field_docs(StudyConfig)[name])} (default: {field_default(StudyConfig, name)})")
     p.add_argument("--noise", type=float, default=None, help="measurement-noise variance (default: the run's task)")
     p.add_argument("--out", default=None, help="output JSON (default RUN_DIR/evaluation.json)")
     p.set_defaults(func=cmd_evaluate)

@@ -334,3 +334,38 @@ def test_a_killed_em_run_resumes_to_the_uninterrupted_result(tmp_path):
     for ca_, cb in zip(load_controllers(full / "controllers.npz"), load_controllers(killed / "controllers.npz")):
         np.testing.assert_allclose(cb.F, ca_.F, rtol=1e-7, atol=1e-9)
         np.testing.assert_allclose(cb.e, ca_.e, rtol=1e-7, atol=1e-9)
+
+
+def test_every_flag_of_a_setting_leaves_its_default_to_the_settings_class():
+    """A default lives in one place: the flags of settings fields default to None and their help prints the class's."""
+    from emgps_casadi.cli import EM_FLAGS, GPS_FLAGS, build_parser
+    from emgps_casadi.em import EMSettings
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command").choices
+    for command, flags in (("em", EM_FLAGS), ("run", GPS_FLAGS)):
+        for action in sub[command]._actions:
+            if action.option_strings and any(f in flags.values() for f in action.option_strings):
+                assert action.default is None, (command, action.option_strings, action.default)
+    helps = {a.option_strings[0]: a.help for a in sub["em"]._actions if a.option_strings}
+    assert f"(default: {EMSettings().evaluation_rollouts})" in helps["--eval-rollouts"]
+    assert f"{EMSettings.paper().temperature} with paper" in helps["--temperature"]
+
+
+def test_field_docs_read_the_string_under_each_field():
+    from dataclasses import dataclass
+
+    from emgps_casadi.field_docs import field_docs, field_help
+
+    @dataclass
+    class Example:
+        rate: float = 0.5
+        """Step size, e.g. 0.5 for ``sgd``. Later sentences are not help."""
+        plain: int = 3
+        none: str | None = None
+        """Left to :data:`SOMEWHERE`."""
+
+    assert field_docs(Example) == {"rate": "Step size, e.g. 0.5 for ``sgd``. Later sentences are not help.",
+                                   "none": "Left to :data:`SOMEWHERE`."}
+    assert field_help(Example, "rate") == "Step size, e.g. 0.5 for sgd (default: 0.5)"
+    assert field_help(Example, "none") == "Left to SOMEWHERE"
+    assert field_help(Example, "plain", default="the task's") == "plain (default: the task's)"

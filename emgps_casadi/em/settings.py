@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import UsageError
+from ..learning_loop.evaluation import EVALUATION_ROLLOUTS
 
 OBSERVATION_MODES = ("quadratic", "target", "data", "simulated")
 """What the E-step conditions on (SPEC §6); see :mod:`emgps_casadi.em.observations`."""
@@ -109,7 +110,7 @@ class EMSettings:
     rollouts_per_condition: int = 10
     """``S``: rollouts per condition and iteration in :meth:`run` (paper: 10)."""
 
-    evaluation_rollouts: int = 100
+    evaluation_rollouts: int = EVALUATION_ROLLOUTS
     """Fresh rollouts per condition used by :meth:`run` to measure the true cost-to-go (at least 2,
     for its standard error)."""
 

@@ -40,6 +40,7 @@ from ..policy import (GaussianMLPPolicy, PolicyLearner, PolicySettings, for_cond
                       with_condition_inputs)
 from ..rollouts import Trajectories
 from ..errors import UsageError
+from ..learning_loop.evaluation import EVALUATION_ROLLOUTS
 
 EMGPS_ALGORITHMS = {"emgps-pi": "gps-pi", "emgps-ilqg": "gps-ilqg", "emgps-md": "gps-md"}
 """Each EM-GPS variant and the baseline whose controllers it starts from."""
@@ -60,7 +61,7 @@ class EMGPSSettings:
     dynamics_method: str = "latent-ipopt"
     """EM's identification (SPEC §2.5: the true states latent)."""
     policy: PolicySettings = field(default_factory=_guided_policy)
-    evaluation_rollouts: int = 50
+    evaluation_rollouts: int = EVALUATION_ROLLOUTS
     """Fresh rollouts per condition that measure the global policy after every EM iteration."""
     seed: int = 0
 

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 from ..policy import PolicySettings
 from ..errors import UsageError
+from ..learning_loop.evaluation import EVALUATION_ROLLOUTS
 
 ALGORITHMS = ("gps-pi", "gps-ilqg", "gps-md")
 """GPS:PI (PI²-GPS, Chebotar et al. 2017), GPS:iLQG (PILQR-GPS, the same paper) and GPS:MD
@@ -59,7 +60,7 @@ class GPSSettings:
     rollouts_per_condition: int | None = None
     """Samples of the local controller (GPS:PI: of the global policy after iteration 0) per
     condition and iteration; ``None``: the algorithm's (:data:`ALGORITHM_DEFAULTS`)."""
-    evaluation_rollouts: int = 50
+    evaluation_rollouts: int = EVALUATION_ROLLOUTS
     """Fresh rollouts per condition that evaluate the local controllers and the global policy on
     the true system after every iteration (never used for learning)."""
     initialisation: str | None = None

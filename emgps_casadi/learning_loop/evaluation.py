@@ -8,6 +8,10 @@ from ..tasks import system_of
 
 EVALUATION_KEYS = ("true_cost", "true_cost_se", "final_distance", "success_rate")
 
+EVALUATION_ROLLOUTS = 50
+"""Fresh rollouts per condition of every loop's evaluation by default (EM's, the baselines',
+EM-GPS's policy): a standard error of about 14 % of the cost's spread."""
+
 
 def evaluate_controller(env, controller, condition: int, n: int, seed) -> dict:
     """Return the true cost-to-go (mean, s.e.), success rate and distance of ``controller`` on ``n`` fresh rollouts.

@@ -27,9 +27,9 @@ class StudyConfig:
     evaluation_rollouts: int = 50
     """Fresh rollouts per condition of the per-iteration learning curves."""
     n_dists: int = 10
-    """Test initial-state distributions (paper: 10 ...)"""
+    """Test initial-state distributions (the paper's 10 starts)."""
     n_rollouts: int = 10
-    """... with 10 rollouts each: 100 test experiments."""
+    """Rollouts per test distribution (the paper's 10 each: 100 test experiments)."""
     test_seed: int = 1000
     """Seed of the test set and of its rollouts: the same for every variant and training seed."""
     test_spread: float = 0.5
