@@ -73,6 +73,12 @@ def _check_positive(flag: str, value) -> None:
         raise UsageError(f"{flag}: must be a positive number, got {value}")
 
 
+def _check_condition(task, condition) -> None:
+    n = len(task.conditions)
+    if condition is not None and not 0 <= condition < n:
+        raise UsageError(f"--condition: the task has {n} conditions (0 to {n - 1}), got {condition}")
+
+
 def _output_folder(out: Path) -> Path:
     """Return ``out`` (``--out``), created and checked writable before any work is done."""
     if out.exists() and not out.is_dir():
@@ -89,15 +95,19 @@ def _output_folder(out: Path) -> Path:
 def cmd_rollout(args) -> int:
     from .config import load_task
     from .evaluation.plots import plot_trajectories
-    from .rollouts import sample_rollouts
+    from .rollouts import Trajectories, sample_rollouts
     from .tasks import system_of
 
     task = load_task(args.task)
     system = system_of(task)
     env = system.make_env()
-    controller = system.initial_controller(args.controller, args.variance)
+    _check_condition(task, args.condition)
     conditions = range(len(task.conditions)) if args.condition is None else [args.condition]
-    traj = sample_rollouts(env, controller, conditions, args.n, seed=args.seed)
+    # each condition's own controller (aimed at its target where the targets differ)
+    seeds = np.random.SeedSequence(args.seed).generate_state(len(conditions))
+    traj = Trajectories.concatenate([
+        sample_rollouts(env, system.initial_controller(args.controller, args.variance, c), [c], args.n, seed=int(s))
+        for c, s in zip(conditions, seeds)])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     traj.save(out / "rollouts.npz")
@@ -148,9 +158,7 @@ def cmd_em(args) -> int:
     _check_positive("--temperature", args.temperature)
     _check_at_least("--seed", args.seed, 0)
     n_conditions = len(task.conditions)
-    if args.condition is not None and not 0 <= args.condition < n_conditions:
-        raise UsageError(f"--condition: the task has {n_conditions} conditions (0 to {n_conditions - 1}), "
-                         f"got {args.condition}")
+    _check_condition(task, args.condition)
     preset = EMSettings.paper if args.step_rule == "paper" else EMSettings
     chosen = {k: v for k, v in dict(
         mode=args.mode, covariance_update=args.covariance_update, temperature=args.temperature,

@@ -33,6 +33,14 @@ def test_rollout_zero_controller_falls(tmp_path):
     assert summary["median_final_distance"] > 10
 
 
+def test_rollout_aims_each_condition_at_its_own_target(tmp_path):
+    """The Reacher's two training targets are 0.28 m apart: one controller for both would miss each by half."""
+    out = tmp_path / "reacher"
+    assert main(["rollout", str(ROOT / "models/reacher.toml"), "--controller", "drift", "--n", "3", "--variance",
+                 "1e-4", "--out", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["median_final_distance"] < 0.03
+
+
 def test_bad_task_is_a_clean_error(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text("[noise]\nvariance = -1\n")
