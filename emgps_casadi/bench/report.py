@@ -16,6 +16,11 @@ TARGETS = {
 }
 """The performance targets the table shows beside the figures they apply to."""
 
+SUMMARY = ("em.newton_hessian", "em.iteration_newton", "em.iteration_paper", "mstep.ipopt", "mstep.scipy_fd",
+           "estep.symbolic_sx", "estep.numpy", "estep.pykalman", "build.mstep", "build.filter_hessian",
+           "build.smoother_warm", "pipeline.fit", "pipeline.policy", "pipeline.reproduce_quick")
+"""The figures of the summary table (the README's), in its order."""
+
 
 def _value(fig: dict) -> str:
     if fig["key"] == "pipeline.env_steps":
@@ -26,9 +31,16 @@ def _value(fig: dict) -> str:
 def markdown(results: dict) -> str:
     """Return the figures as markdown tables (one per section, then the scaling grid)."""
     m = results["machine"]
-    lines = [f"Measured {'(quick mode) ' if results['quick'] else ''}on {m['cpus']} CPUs, {m['machine']}, "
-             f"Python {m['python']}, " + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v)
+    stamp = (f" at revision `{results['git_revision']}` on {results['date']}" if results.get("git_revision") else "")
+    lines = [f"Measured by `emgps bench`{stamp} {'(quick mode) ' if results['quick'] else ''}on {m['cpus']} CPUs, "
+             f"{m['machine']}, Python {m['python']}, " + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v)
              + f"; {results['seconds']:.0f} s in all.", ""]
+    by_key = {f["key"]: f for figs in results["sections"].values() for f in figs}
+    summary = [by_key[k] for k in SUMMARY if k in by_key]
+    if summary:
+        lines += ["**summary**", "", "| figure | median | target | notes |", "|---|---:|---|---|"]
+        lines += [f"| {f['label']} | {_value(f)} | {TARGETS.get(f['key'], '')} | {f['detail']} |" for f in summary]
+        lines.append("")
     for name, figs in results["sections"].items():
         lines += [f"**{name}**", "", "| figure | median | repeats | target | notes |", "|---|---:|---:|---|---|"]
         for f in figs:

@@ -17,6 +17,7 @@ Sections (each a list of :class:`~.timing.Figure`):
 
 from __future__ import annotations
 
+import datetime
 import os
 import platform
 import subprocess
@@ -40,6 +41,7 @@ from ..inference.graphs import SymbolicInference
 from ..policy import PolicyLearner, PolicySettings, targets_from_controllers
 from ..rollouts import Trajectories, sample_rollouts
 from ..trajopt.reference import _OracleNLP
+from ..files import git_revision
 from .problems import em_problem
 from .timing import Figure, measure, once
 
@@ -293,4 +295,5 @@ def run_bench(quick: bool = False, study: bool = True, progress=None) -> dict:
     say("scaling …")
     scaling = scaling_rows(QUICK_K if quick else SCALING_K, QUICK_N if quick else SCALING_N, repeat)
     return {"quick": quick, "machine": machine(), "sections": sections, "scaling": scaling,
-            "seconds": time.perf_counter() - t0}
+            "seconds": time.perf_counter() - t0, "git_revision": git_revision(),
+            "date": datetime.date.today().isoformat()}
