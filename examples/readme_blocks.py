@@ -22,6 +22,7 @@ BLOCKS = {
     "study": "docs/study/report.md",
     "reacher-em": "docs/reacher_em.md",
     "reacher-study": "docs/reacher_study/report.md",
+    "performance": "docs/performance/bench.md",
 }
 """Each block's name and the document its table is copied from (relative to the repository)."""
 
