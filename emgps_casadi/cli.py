@@ -550,7 +550,8 @@ def build_parser() -> argparse.ArgumentParser:
         "LQR, and write DIR/summary.json, DIR/report.md and the figures. Finished cells are kept on a re-run.",
     )
     p.add_argument("--quick", action="store_true",
-                   help="a small demo study (1 seed, the six paper variants, short runs, small test set)")
+                   help="a small demo study (StudyConfig.quick: 1 seed, GPS:MD and EM-GPS:MD from it, a small test "
+                        "set; a task's system may have its own)")
     p.add_argument("--task", default=None, help="task file (default models/pointmass.toml; e.g. models/reacher.toml)")
     p.add_argument("--seeds", type=int, default=None, help="number of training seeds (default 3; quick: 1)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: the cores, at most 4)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from .variants import PAPER_VARIANTS, VARIANTS, variant
+from .variants import VARIANTS, variant
 from ..errors import UsageError
 
 
@@ -55,16 +55,14 @@ class StudyConfig:
 
     @classmethod
     def quick(cls, **changes) -> "StudyConfig":
-        """A small study for demos (about 70 s on 2 cores): one seed, the six paper rows, short
-        runs and a small test set. Its numbers show the pipeline working, not the study's result.
-
-        Five baseline iterations leave the baselines far from the target (GPS:MD with the GPS-style
-        fit often passes through a divergent iteration there), and EM-GPS from such a start makes
-        large EM steps whose gains vary from step to step, which a policy of ``x̃`` alone cannot
-        follow: expect diverged rollouts in the quick report. The full study is the measurement.
+        """A small study for demos (about 1.2 min on 2 cores, ``make demo``): one seed, GPS:MD for 10
+        iterations and EM-GPS:MD from it for 5, on a test set of 4 × 10 experiments beside the
+        optimum and the noise-blind LQR. On the point mass its table shows the study's result in
+        miniature (GPS:MD's policy still far from the target, EM-GPS:MD's at the optimum's cost with
+        nonzero success); one seed and 40 experiments make its figures anecdotes, not measurements.
         """
-        base = dict(seeds=(0,), variants=PAPER_VARIANTS, baseline_iterations=5, em_iterations=2,
-                    baseline_rollouts=10, em_rollouts=8, evaluation_rollouts=10, n_dists=4, n_rollouts=5)
+        base = dict(seeds=(0,), variants=("GPS:MD", "EM-GPS:MD"), baseline_iterations=10, em_iterations=5,
+                    baseline_rollouts=None, em_rollouts=10, evaluation_rollouts=10, n_dists=4, n_rollouts=10)
         return cls(**{**base, **changes})
 
     @classmethod
