@@ -77,6 +77,14 @@ def test_levenberg_marquardt_on_a_quadratic_is_one_newton_step():
     res = levenberg_marquardt(np.zeros(6), np.arange(6), lambda x: (f(x), H @ (x - x_star), H), f, 1e-10, 3)
     np.testing.assert_allclose(res.theta, x_star, atol=1e-8)
     assert res.steps[0]["accepted"] and res.steps[0]["rho"] == pytest.approx(1.0, abs=1e-6)
+    # what the step records: the condition of the Jacobi-scaled Hessian, the same as the unscaled
+    # problem's (A Aᵀ + 0.1 I, Jacobi-scaled), and the scaled gradient's norm at the start
+    P = A @ A.T + 0.1 * np.eye(6)
+    d = np.sqrt(np.diag(P))
+    lam = np.linalg.eigvalsh(P / np.outer(d, d))
+    assert res.steps[0]["condition"] == pytest.approx(lam.max() / lam.min(), rel=1e-8)
+    g0 = H @ (np.zeros(6) - x_star)
+    assert res.steps[0]["grad_norm"] == pytest.approx(np.linalg.norm(g0 / np.sqrt(np.abs(np.diag(H)))), rel=1e-10)
 
 
 def _check_against_oracle(task, oracle, ctl, cost_tol, success_min, n=600):

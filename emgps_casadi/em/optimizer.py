@@ -338,6 +338,9 @@ class EMTrajectoryOptimizer:
         info = {"decision": decision, "loglik_newton": res.loglik, "loglik_em": L_em, "mu": res.mu,
                 "hessians": res.hessians,
                 "accepted_steps": sum(1 for st in res.steps if st["accepted"]), "tries": len(res.steps),
+                # per Hessian: the scaled gradient's norm and the scaled Hessian's condition (the flat directions)
+                "grad_norm": list(dict.fromkeys(st["grad_norm"] for st in res.steps)),
+                "condition": list(dict.fromkeys(st["condition"] for st in res.steps)),
                 "seconds": time.perf_counter() - t0}
         return theta, info, em
 

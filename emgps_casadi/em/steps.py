@@ -50,7 +50,8 @@ class NewtonResult(NamedTuple):
     mu: float
     """The damping to start the next iteration with."""
     steps: list
-    """Per attempted step: ``{"mu", "loglik", "rho", "accepted"}``."""
+    """Per attempted step: ``{"mu", "loglik", "rho", "accepted", "grad_norm", "condition"}`` (the last two:
+    the Jacobi-scaled gradient's norm and ``max|λ| / min|λ|`` of the scaled Hessian at the step's start)."""
     hessians: int
     """Exact Hessians evaluated."""
 
@@ -90,6 +91,9 @@ def levenberg_marquardt(
         lam, V = np.linalg.eigh(Hi / D[:, None] / D[None, :])
         absl, top = np.abs(lam), max(np.abs(lam).max(), 1e-300)
         gs = V.T @ (gi / D)
+        # how hard this step is (issue of the flat directions, SPEC §7b): the scaled gradient's norm
+        # and the condition number of |D⁻¹ ∇²L D⁻¹|, which the damping μ·max|λ| caps
+        where = {"grad_norm": float(np.linalg.norm(gi / D)), "condition": float(top / max(absl.min(), 1e-300))}
         accepted = False
         for _ in range(max_tries):
             d = (V @ (gs / (absl + mu * top))) / D
@@ -99,7 +103,8 @@ def levenberg_marquardt(
             Lc = loglik(cand)
             rho = (Lc - L) / pred if pred > 0 else -np.inf
             ok = bool(np.isfinite(Lc) and Lc > L)
-            log.append({"mu": mu, "loglik": float(Lc), "rho": float(rho) if np.isfinite(rho) else None, "accepted": ok})
+            log.append({"mu": mu, "loglik": float(Lc), "rho": float(rho) if np.isfinite(rho) else None, "accepted": ok,
+                        **where})
             if ok:
                 accepted = True
                 # the trust-region rule of Moré (1978), on the ratio of actual to predicted rise
