@@ -67,8 +67,8 @@ class FitRecord(NamedTuple):
     data_loss: float
     seconds: float
     stopped_early: bool
-    validation_loss: float = float("nan")
-    """The held-out rollouts' precision-weighted loss at the epoch the fit ended on (NaN: none held out)."""
+    validation_loss: float | None = None
+    """The held-out rollouts' precision-weighted loss at the epoch the fit ended on (``None``: none held out)."""
     n_validation: int = 0
     """Pairs held out of this fit."""
 
@@ -279,7 +279,7 @@ class PolicyLearner:
         self.n_samples_ = int((~va).sum())
         self.data_loss_ = precision_weighted_loss(self.policy_, Xa[~va], Ma[~va], Pa[~va], step_index=ka[~va])
         self.objective_ = float(history[-1])
-        self.validation_loss_ = validation.loss(self.policy_) if validation is not None else float("nan")
+        self.validation_loss_ = validation.loss(self.policy_) if validation is not None else None
         self.history_.append(
             FitRecord(
                 len(X), self.n_samples_, self.n_epochs_, self.objective_, self.data_loss_, self.fit_seconds_, stopped,
