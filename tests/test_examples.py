@@ -90,3 +90,14 @@ def test_success_ridge_quick(tmp_path):
     for r in rows.values():  # the exact probability within 4 standard errors of 200 rollouts
         assert abs(r["success_probability"] - r["monte_carlo"]) <= 4 * np.sqrt(0.25 / 200) + 1e-9
     assert results["git_revision"] in (tmp_path / "success_ridge.md").read_text()
+
+
+def test_reacher_ring_quick(tmp_path):
+    study = load("reacher_ring")
+    assert study.main(["--quick", "--out", str(tmp_path), "--doc", str(tmp_path)]) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    rows = results["per_target"]["0"]
+    for name in ("GPS:MD", "EM-GPS:MD"):  # every held-out target judged, and the counts add up
+        assert [t["n"] for t in rows[name]["targets"]] == [3, 3, 3]
+        assert sum(t["success"] for t in rows[name]["targets"]) == rows[name]["success"]
+    assert results["git_revision"] in (tmp_path / "reacher_ring.md").read_text()
