@@ -23,6 +23,7 @@ BLOCKS = {
     "reacher-em": "docs/reacher_em.md",
     "reacher-study": "docs/reacher_study/report.md",
     "performance": "docs/performance/bench.md",
+    "reacher-ring": "docs/reacher_ring.md",
 }
 """Each block's name and the document its table is copied from (relative to the repository)."""
 
