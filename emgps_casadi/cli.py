@@ -13,7 +13,7 @@ import numpy as np
 
 from . import __version__
 from .errors import UsageError
-from .field_docs import field_default, field_docs, first_sentence
+from .field_docs import field_default, field_docs, field_help, first_sentence
 from .files import write_json
 from .tasks import INITIAL_CONTROLLERS
 
@@ -536,7 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
                        ("--test-spread", "test_spread")):
         # the study's own test protocol (StudyConfig), so both evaluate on the same test set by default
         p.add_argument(flag, type=type(field_default(StudyConfig, name)), default=field_default(StudyConfig, name),
-                       help=f"{first_sentence(field_docs(StudyConfig)[name])} (default: {field_default(StudyConfig, name)})")
+                       help=field_help(StudyConfig, name))
     p.add_argument("--noise", type=float, default=None, help="measurement-noise variance (default: the run's task)")
     p.add_argument("--out", default=None, help="output JSON (default RUN_DIR/evaluation.json)")
     p.set_defaults(func=cmd_evaluate)

@@ -52,23 +52,24 @@ def success_test_moments(A, B, c, controller: LinearGaussianController, m1, P1, 
         raise UsageError(f"A, B, c must be [{nx}, {nx}], [{nx}, {nu}], [{nx}] for this controller, got "
                          f"{A.shape[1:]}, {B.shape[1:]}, {c.shape[1:]}")
     R = np.diag(np.broadcast_to(np.asarray(measurement_var, float), (nx,)))
-    m, S = np.asarray(m1, float).copy(), np.asarray(P1, float).copy()
-    for k in range(K - 1):
+
+    def step(k, m, S):
+        # the action's moments at step k, and the next state's, with their cross-covariance
         F = controller.F[k]
-        mu_u = F @ m + controller.e[k]
-        S_xu = S @ F.T
+        mu_u, S_xu = F @ m + controller.e[k], S @ F.T
         S_uu = F @ (S + R) @ F.T + controller.cov[k]
-        if k == K - 2:
-            # (x_{k+1}, u_k): x_{k+1} = A x_k + B u_k + c
-            mean_x = A[k] @ m + B[k] @ mu_u + c[k]
-            C_xu = A[k] @ S_xu + B[k] @ S_uu
-            C_xx = A[k] @ S @ A[k].T + A[k] @ S_xu @ B[k].T + B[k] @ S_xu.T @ A[k].T + B[k] @ S_uu @ B[k].T
-            mean = np.concatenate([mean_x[:2], mu_u[:2]])
-            cov = np.block([[C_xx[:2, :2], C_xu[:2, :2]], [C_xu[:2, :2].T, S_uu[:2, :2]]])
-            return mean, 0.5 * (cov + cov.T)
-        m = A[k] @ m + B[k] @ mu_u + c[k]
-        S = A[k] @ S @ A[k].T + A[k] @ S_xu @ B[k].T + B[k] @ S_xu.T @ A[k].T + B[k] @ S_uu @ B[k].T
-    raise AssertionError("unreachable")
+        m_next = A[k] @ m + B[k] @ mu_u + c[k]
+        S_next = A[k] @ S @ A[k].T + A[k] @ S_xu @ B[k].T + B[k] @ S_xu.T @ A[k].T + B[k] @ S_uu @ B[k].T
+        return mu_u, S_uu, m_next, S_next, A[k] @ S_xu + B[k] @ S_uu
+
+    m, S = np.asarray(m1, float), np.asarray(P1, float)
+    for k in range(K - 2):
+        m, S = step(k, m, S)[2:4]
+    # (x_{K-1}, u_{K-2}) 0-based: x_{K-1} = A x_{K-2} + B u_{K-2} + c
+    mu_u, S_uu, mean_x, C_xx, C_xu = step(K - 2, m, S)
+    mean = np.concatenate([mean_x[:2], mu_u[:2]])
+    cov = np.block([[C_xx[:2, :2], C_xu[:2, :2]], [C_xu[:2, :2].T, S_uu[:2, :2]]])
+    return mean, 0.5 * (cov + cov.T)
 
 
 def _ray_intervals(center: np.ndarray, L: np.ndarray, directions: np.ndarray):

@@ -32,9 +32,8 @@ TASK = ROOT / "models" / "reacher_ring.toml"
 VARIANTS = ("GPS:MD", "EM-GPS:MD")
 
 
-def per_target(out: Path, name: str, seed: int) -> list[dict]:
-    """Per held-out target: the policy's successes, experiments, cost median and mean final distance."""
-    ev = json.loads((cell_folder(out, name, seed) / "evaluation.json").read_text())["policy"]
+def per_target(ev: dict) -> list[dict]:
+    """Per held-out target of a cell's policy evaluation: successes, experiments, cost median, mean final distance."""
     dist, ok = np.asarray(ev["distribution"]), np.asarray(ev["success"], bool)
     cost, fd = np.asarray(ev["cost_to_go"]), np.asarray(ev["final_distance"])
     return [{"success": int(ok[dist == j].sum()), "n": int((dist == j).sum()),
@@ -100,10 +99,9 @@ def main(argv=None) -> int:
     for seed in config.seeds:
         rows[str(seed)] = {}
         for name in VARIANTS:
-            t = per_target(out, name, seed)
-            ev = json.loads((cell_folder(out, name, seed) / "evaluation.json").read_text())["policy"]["summary"]
-            rows[str(seed)][name] = {"targets": t, "success": ev["success"], "n": ev["n_experiments"],
-                                     "cost_median": ev["cost_median"]}
+            ev = json.loads((cell_folder(out, name, seed) / "evaluation.json").read_text())["policy"]
+            rows[str(seed)][name] = {"targets": per_target(ev), "success": ev["summary"]["success"],
+                                     "n": ev["summary"]["n_experiments"], "cost_median": ev["summary"]["cost_median"]}
     data = {"summary": summary, "per_target": rows, "git_revision": git_revision(),
             "date": datetime.date.today().isoformat(), "seconds": time.perf_counter() - t0}
     write_json(out / "results.json", data)

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from emgps_casadi.config import load_task
+from emgps_casadi.costs import mean_trajectory
 from emgps_casadi.files import git_revision, write_json
 from emgps_casadi.rollouts import sample_rollouts
 from emgps_casadi.tasks import exact_linear_model, system_of
@@ -44,10 +45,9 @@ def ridge(task, condition: int, scales, rollouts: int, seed: int) -> list[dict]:
     env, test = system.make_env(), system.success_test()
     k = task.horizon - 2  # the 0-based step of the tested action
     # the mean state there: the gain is scaled about it, so the mean action stays the optimum's
-    A, B, c = exact_linear_model(task)
-    m = task.initial_moments(condition)[0]
-    for j in range(k):
-        m = A @ m + B @ (optimum.F[j] @ m + optimum.e[j]) + c
+    K = task.horizon
+    A, B, c = (np.broadcast_to(a, (K,) + np.shape(a)) for a in exact_linear_model(task))
+    m = mean_trajectory(A, B, c, optimum.F, optimum.e, task.initial_moments(condition)[0])[0][k]
     rows = []
     for s in scales:
         F, e = optimum.F.copy(), optimum.e.copy()

@@ -124,8 +124,9 @@ def run_loop(step: LoopStep, iterations: int, out_dir=None, progress: bool = Fal
     UsageError
         An ``out_dir`` that cannot be resumed (:mod:`.run_folder`).
     FloatingPointError, RuntimeError
-        A diverged controller, a solver failure: the original error, its message prefixed (or, for a
-        one-line message, suffixed) with the iteration and what ``out_dir`` keeps; chained to it.
+        A diverged controller (its one-line message followed by the iteration), a solver failure (its
+        message preceded by the iteration and condition); either says what ``out_dir`` keeps and is
+        chained to the original error.
     """
     iterations = check_iterations(iterations)
     out = None if out_dir is None else Path(out_dir)

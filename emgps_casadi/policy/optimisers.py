@@ -41,13 +41,13 @@ class Validation:
         """Record this epoch's held-out loss; return whether the fit should end (the best epoch restored)."""
         v = self.loss(policy)
         self.history.append(v)
-        if v < self.best - self.sched.tolerance * abs(self.best):
-            self.best, self.stale = v, 0
-            self.best_state = {k: t.detach().clone() for k, t in policy.state_dict().items()}
-            return False
-        if v < self.best:  # a small gain still moves the best epoch
+        gained = v < self.best - self.sched.tolerance * abs(self.best)
+        if v < self.best:  # even a gain below the tolerance moves the best epoch
             self.best = v
             self.best_state = {k: t.detach().clone() for k, t in policy.state_dict().items()}
+        if gained:
+            self.stale = 0
+            return False
         self.stale += 1
         if self.stale < self.patience:
             return False
