@@ -37,9 +37,16 @@ def test_em_optimum_quick(tmp_path):
     # one Newton-accelerated iteration from the LQR already beats the paper's iteration there
     assert exact["lqr/newton"][-1]["expected_cost"] < exact["lqr/paper"][-1]["expected_cost"]
     for start in ("lqr", "drift"):
-        (run,) = results["true_system"][start]
-        assert [r["iteration"] for r in run] == [0, 1]
-    assert "## EM on the true system" in (tmp_path / "em_optimum.md").read_text()
+        (run,) = results["true_system"]["both"][start]
+        assert [r["iteration"] for r in run["records"]] == [0, 1]
+        assert run["final"]["0"]["late_gain_error"] >= 0
+    # the summary row of each start comes from the runs' own records
+    rows = {r["start"]: r for r in results["summary"]}
+    last = results["true_system"]["both"]["lqr"][0]["records"][-1]
+    assert rows["lqr"]["mean_success"] == last["success_rate"]
+    assert rows["lqr"]["max_excess"] == last["true_cost"] / last["reference"]["oracle"] - 1
+    text = (tmp_path / "em_optimum.md").read_text()
+    assert "## EM on the true system" in text and "## Summary" in text
     assert (tmp_path / "em_optimum.png").stat().st_size > 10_000
 
 

@@ -88,6 +88,8 @@ class FitReport(NamedTuple):
             "events": list(self.events),
             "identification_loglik": float(ident.loglik) if np.isfinite(ident.loglik) else None,
             "identification_seconds": float(ident.wall_time),
+            # the pooled model's process-noise variances, to set beside the system's truth
+            "process_noise": [float(v) for v in np.diag(ident.Q)],
             "cost_channel": self.cost_channel,
             "cost_scale": float(self.cost_scale),
             "n_rollouts": int(self.n_rollouts),

@@ -25,7 +25,7 @@ from .information import information_update
 from .mstep import mstep_solver
 from .observations import ObservationProblem, make_observations, resample
 from .settings import EMSettings
-from .steps import levenberg_marquardt
+from .steps import levenberg_marquardt, mean_centred_coordinates
 from ..errors import UsageError
 
 log = logging.getLogger(__name__)
@@ -322,9 +322,14 @@ class EMTrajectoryOptimizer:
                 raise RuntimeError(f"Newton step (Hessian of L_θ(Y)) failed at K={pm.K}: {err}") from err
             return L + solver.log_prior(theta), g, H
 
+        coordinates = (None,)
+        if s.newton_coordinates != "raw":
+            centred = mean_centred_coordinates(pm.Ad, pm.Bd, pm.cd, m1, pm.nx, pm.nu)
+            coordinates = (centred,) if s.newton_coordinates == "mean-centred" else (centred, None)
         t0 = time.perf_counter()
-        res = levenberg_marquardt(theta_i, index, grad_hess, L, state.get("mu", s.newton_damping), s.newton_steps)
-        if res.steps and not res.steps[-1]["accepted"]:
+        res = levenberg_marquardt(theta_i, index, grad_hess, L, state.get("mu", s.newton_damping), s.newton_steps,
+                                  coordinates=coordinates, grad_tol=s.newton_gradient_tol)
+        if res.stopped == "no-rise":
             # converged (no rise left): the next iteration starts from the initial damping again
             res = res._replace(mu=s.newton_damping)
         state["mu"] = res.mu
@@ -338,6 +343,9 @@ class EMTrajectoryOptimizer:
         info = {"decision": decision, "loglik_newton": res.loglik, "loglik_em": L_em, "mu": res.mu,
                 "hessians": res.hessians,
                 "accepted_steps": sum(1 for st in res.steps if st["accepted"]), "tries": len(res.steps),
+                "stopped": res.stopped, "final_grad_norm": res.grad_norm,
+                # per accepted step, the coordinates it was taken in (0: the first of ``coordinates``)
+                "coordinates": [st["coordinates"] for st in res.steps if st["accepted"]],
                 # per Hessian: the scaled gradient's norm and the scaled Hessian's condition (the flat directions)
                 "grad_norm": list(dict.fromkeys(st["grad_norm"] for st in res.steps)),
                 "condition": list(dict.fromkeys(st["condition"] for st in res.steps)),

@@ -24,6 +24,12 @@ Levenberg–Marquardt on ``L_θ(Y)`` over ``(F, e)`` in EM's metric, see :mod:`~
 then the covariance update) or ``"paper"`` (the full M-step over ``(F, e, Σ)`` and then the
 covariance update, as the paper writes it)."""
 
+NEWTON_COORDINATES = ("both", "mean-centred", "raw")
+"""The coordinates of the Newton step (SPEC §7b; :func:`~emgps_casadi.em.steps.mean_centred_coordinates`):
+``"mean-centred"`` (``u_k = F_k (x̃_k − m̂_k) + ē_k``, so a gain does not move the mean action),
+``"raw"`` (the stored ``(F, e)``), or ``"both"`` (each try takes the step in both and keeps the
+one that raises ``L`` more)."""
+
 LATENTS = ("state", "state-action")
 """Which auxiliary function the M-step maximises: ``"state"`` (SPEC §5, actions marginalised
 into the closed loop) or ``"state-action"`` (actions latent too, soc-em-math-notes §3; it has a
@@ -82,6 +88,13 @@ class EMSettings:
     """``"newton"``: Levenberg–Marquardt steps on ``L_θ(Y)`` per EM iteration (each one exact
     Hessian). From the noise-blind LQR about 13 steps reach the optimum, from the drift start
     about 60 (``docs/em_optimum.md``)."""
+
+    newton_coordinates: str = "mean-centred"
+    """``"newton"``: see :data:`NEWTON_COORDINATES`."""
+
+    newton_gradient_tol: float = 0.0
+    """``"newton"``: stop the iteration once the Jacobi-scaled gradient's norm is at most this (0: only
+    ``newton_steps`` or a vanishing rise stop it)."""
 
     newton_damping: float = 1e-3
     """``"newton"``: the initial damping ``μ`` of the Newton step (relative to the largest curvature); it is
@@ -157,7 +170,8 @@ class EMSettings:
         return self.replace(**changes)
 
     def __post_init__(self):
-        for name, options in (("step_rule", STEP_RULES), ("mode", OBSERVATION_MODES), ("covariance_update", COVARIANCE_UPDATES), ("latent", LATENTS)):
+        for name, options in (("step_rule", STEP_RULES), ("mode", OBSERVATION_MODES), ("covariance_update", COVARIANCE_UPDATES), ("latent", LATENTS),
+                              ("newton_coordinates", NEWTON_COORDINATES)):
             if getattr(self, name) not in options:
                 raise UsageError(f"{name}: unknown value {getattr(self, name)!r} (choose from {', '.join(options)})")
         if (self.covariance_update == "shrink") != (self.step_rule == "newton"):
@@ -175,6 +189,9 @@ class EMSettings:
         for name in ("noise_aware", "revert_on_rise"):
             if not isinstance(getattr(self, name), bool):
                 raise UsageError(f"{name}: expected True or False, got {getattr(self, name)!r}")
+        if not (isinstance(self.newton_gradient_tol, (int, float)) and np.isfinite(self.newton_gradient_tol)
+                and self.newton_gradient_tol >= 0):
+            raise UsageError(f"newton_gradient_tol: must be a non-negative number, got {self.newton_gradient_tol!r}")
         if not (isinstance(self.sigma_shrink, (int, float)) and 0 < self.sigma_shrink <= 1):
             raise UsageError(f"sigma_shrink: must be in (0, 1], got {self.sigma_shrink!r}")
         if not (isinstance(self.iw_prior_dof, (int, float)) and np.isfinite(self.iw_prior_dof) and self.iw_prior_dof >= 0):
