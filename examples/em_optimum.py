@@ -281,6 +281,9 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-exact", action="store_true", help="only the true-system part")
     ap.add_argument("--exploration-variance", type=float, default=None,
                     help="exploration floor of the rollouts the dynamics are fitted on (default: DynamicsSettings')")
+    ap.add_argument("--process-noise-prior", type=float, default=None,
+                    help="strength of the inverse-Wishart prior on the fitted process noise "
+                         "(DynamicsSettings.process_noise_prior_strength; default: DynamicsSettings')")
     ap.add_argument("--doc", default=None, help="also write DIR/em_optimum.md and DIR/em_optimum.png, stamped")
     ap.add_argument("--quick", action="store_true", help="1 seed, 1 condition, 1 iteration, 20 evaluation rollouts")
     args = ap.parse_args(argv)
@@ -301,10 +304,13 @@ def main(argv=None) -> int:
     dynamics = DynamicsSettings.for_task(task)
     if args.exploration_variance is not None:
         dynamics = dynamics.replace(exploration_variance=args.exploration_variance)
+    if args.process_noise_prior is not None:
+        dynamics = dynamics.replace(process_noise_prior_strength=args.process_noise_prior)
     conditions = conditions or list(range(len(task.conditions)))
     runs = real_loop_part(args.task, iterations, seeds, out, conditions, n_eval, dynamics, coordinates, args.jobs)
     ref_success = reference_success(task, conditions, n_success)
     data = {"exact_model": exact, "true_system": runs, "iterations": iterations, "reference_success": ref_success,
+            "dynamics": dynamics.to_dict(),
             "summary": summary(runs, iterations), "git_revision": git_revision(),
             "date": datetime.date.today().isoformat(), "seconds": time.perf_counter() - t0}
     write_json(out / "results.json", data)
@@ -332,7 +338,10 @@ def document(data: dict) -> str:
             "model (no refit) and on the true system (refit every iteration, judged on 100 fresh rollouts and by "
             "the exact success probability of the local controller on the true linear model). Late gains: "
             "`F₂₅ … F₂₈` (1-based; `F₂₈` acts on the tested action), error `max_k ‖F_k − F*_k‖ / ‖F*_k‖` against "
-            "the exact-model optimum `F*`. Coordinates: `EMSettings.newton_coordinates`.", ""]
+            "the exact-model optimum `F*`. Coordinates: `EMSettings.newton_coordinates`. Prior on the fitted "
+            "process noise: strength "
+            f"{data.get('dynamics', {}).get('process_noise_prior_strength', 0.0):g} "
+            "(`DynamicsSettings.process_noise_prior_strength`; 0: the maximum-likelihood fit).", ""]
     return "\n".join(head) + "\n" + tables(data["exact_model"], data["true_system"], its, data["reference_success"])
 
 

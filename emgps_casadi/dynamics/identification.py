@@ -35,9 +35,13 @@ from .likelihood import (
     identification_loglik_function,
     pack_identification_data,
     pack_theta,
+    process_noise_log_prior,
+    process_noise_log_prior_function,
+    process_noise_prior_coefficients,
     theta_lower_bounds,
     unpack_theta,
 )
+from ..errors import UsageError
 from ..numerics import floor_eigenvalues
 
 log = logging.getLogger(__name__)
@@ -295,14 +299,21 @@ def em_fit(observations, actions, R, init: IdentifiedModel, max_iterations=3000,
 
 @lru_cache(maxsize=8)
 def _solver(nx: int, nu: int, K: int, N: int, measurement_noise: tuple, max_iterations: int, tolerance: float):
-    """Return IPOPT on ``-loglik / (N (K+1))`` with an exact Hessian, built once per shape."""
+    """Return IPOPT on ``-(loglik + log prior(Q)) / (N (K+1))`` with an exact Hessian, built once per shape.
+
+    The parameters are ``(vec Y, vec U, a, b)``, the last two the prior's coefficients
+    (:func:`~.likelihood.process_noise_prior_coefficients`; ``0, 0`` for none), so one solver serves
+    every prior strength.
+    """
     f = identification_loglik_function(nx, nu, K, N, np.diag(measurement_noise))
+    prior = process_noise_log_prior_function(nx, nu)
     theta = ca.MX.sym("theta", identification_layout(nx, nu).size)
     Y = ca.MX.sym("Y", nx, (K + 1) * N)
     U = ca.MX.sym("U", nu, K * N)
-    p = ca.vertcat(ca.vec(Y), ca.vec(U))
+    a, b = ca.MX.sym("a"), ca.MX.sym("b")
+    p = ca.vertcat(ca.vec(Y), ca.vec(U), a, b)
     # Per-measurement scaling, so IPOPT's tolerance means the same for every data size.
-    obj = -f(theta, Y, U) / (N * (K + 1))
+    obj = -(f(theta, Y, U) + prior(theta, a, b)) / (N * (K + 1))
     opts = {
         "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
         "ipopt.max_iter": int(max_iterations), "ipopt.tol": float(tolerance),
@@ -315,7 +326,7 @@ def _solver(nx: int, nu: int, K: int, N: int, measurement_noise: tuple, max_iter
 
 
 def ipopt_fit(observations, actions, R, init: IdentifiedModel, max_iterations=500, tolerance=1e-8,
-              min_variance=1e-6, regularization=1e-6) -> IdentifiedModel:
+              min_variance=1e-6, regularization=1e-6, process_noise_prior=(0.0, 0.0)) -> IdentifiedModel:
     """Return the latent-state maximum-likelihood model found by IPOPT (SPEC §2.5).
 
     Maximises the Kalman likelihood of :func:`~emgps_casadi.dynamics.likelihood.identification_loglik_function`
@@ -338,6 +349,11 @@ def ipopt_fit(observations, actions, R, init: IdentifiedModel, max_iterations=50
         IPOPT's ``tol`` on the per-measurement objective.
     regularization : float
         Unused (the likelihood needs none); accepted for a uniform signature.
+    process_noise_prior : (a, b)
+        Coefficients of an inverse-Wishart log prior ``−½ a log det Q − ½ b tr Q⁻¹`` on the pooled
+        process noise (:func:`~.likelihood.process_noise_prior_coefficients`); ``(0, 0)``: none,
+        the maximum-likelihood fit. With a prior the fit is the MAP, and the test that the solve
+        did not lose ground compares likelihood plus prior.
     """
     t0 = time.perf_counter()
     observations = np.asarray(observations, dtype=float)
@@ -347,7 +363,8 @@ def ipopt_fit(observations, actions, R, init: IdentifiedModel, max_iterations=50
     noise = tuple(float(v) for v in np.diag(R))
     solver = _solver(nx, nu, K, N, noise, int(max_iterations), float(tolerance))
     Y, U = pack_identification_data(observations, actions)
-    p = np.concatenate([Y.reshape(-1, order="F"), U.reshape(-1, order="F")])
+    qa, qb = (float(v) for v in process_noise_prior)
+    p = np.concatenate([Y.reshape(-1, order="F"), U.reshape(-1, order="F"), [qa, qb]])
     lbx = theta_lower_bounds(nx, nu, min_variance)
     x0 = pack_theta(init.A, init.B, init.c, init.Q, init.x1_mean, init.x1_cov, min_variance)
     x0 = np.maximum(x0, lbx + 1e-3 * np.sqrt(min_variance))  # strictly inside the bounds
@@ -370,7 +387,8 @@ def ipopt_fit(observations, actions, R, init: IdentifiedModel, max_iterations=50
             _event(events, f"latent-ipopt: IPOPT met only its acceptable tolerance ({status})")
     theta = np.full(x0.shape, np.nan) if sol is None else np.asarray(sol["x"], dtype=float).reshape(-1)
     ll0 = model_loglik(init, R, observations, actions)  # init may come from other data
-    ll = -np.inf
+    prior0 = process_noise_log_prior(floor_eigenvalues(init.Q, min_variance), qa, qb)
+    ll, prior1 = -np.inf, 0.0
     fell_back = False
     if np.all(np.isfinite(theta)):
         A, B, c, Q, m1, P1 = unpack_theta(theta, nx, nu)
@@ -380,10 +398,12 @@ def ipopt_fit(observations, actions, R, init: IdentifiedModel, max_iterations=50
             history=np.zeros(0), converged=converged, wall_time=0.0,
         )
         ll = model_loglik(model, R, observations, actions)
-    if not ll >= ll0:
+        prior1 = process_noise_log_prior(model.Q, qa, qb)
+    if not ll + prior1 >= ll0 + prior0:
         # A failed solve must not lose ground: return the start, under its own name.
+        what = "log-likelihood" if qa == qb == 0 else "log-likelihood + log prior"
         _event(events, f"latent-ipopt: the solve ({status}) ended below its starting point "
-                       f"(log-likelihood {ll:.6g} < {ll0:.6g}); kept the start, a {init.method} fit",
+                       f"({what} {ll + prior1:.6g} < {ll0 + prior0:.6g}); kept the start, a {init.method} fit",
                logging.WARNING)
         model = init._replace(n_iter=n_iter, converged=False)
         ll, fell_back = ll0, True
@@ -442,4 +462,6 @@ def identify(observations, actions, settings, init: IdentifiedModel | None = Non
         init = naive_fit(observations, actions, R, with_loglik=False, **kw)
     if s.method == "latent-em":
         return em_fit(observations, actions, R, init, s.max_iterations, s.tolerance, **kw)
-    return ipopt_fit(observations, actions, R, init, s.ipopt_max_iterations, s.ipopt_tolerance, **kw)
+    prior = process_noise_prior_coefficients(s.process_noise_prior_strength, s.process_noise_prior_scale, nx)
+    return ipopt_fit(observations, actions, R, init, s.ipopt_max_iterations, s.ipopt_tolerance,
+                     process_noise_prior=prior, **kw)

@@ -223,3 +223,43 @@ def theta_lower_bounds(nx: int, nu: int, min_variance: float) -> np.ndarray:
     lbx = np.full(lay.size, -np.inf)
     lbx[lay.diag_LQ] = lbx[lay.diag_LP] = np.sqrt(min_variance)
     return lbx
+
+
+@lru_cache(maxsize=8)
+def process_noise_log_prior_function(nx: int, nu: int) -> ca.Function:
+    """Return ``(θ, a, b) -> −½ a log det Q − ½ b tr Q⁻¹``: an inverse-Wishart log prior on the pooled ``Q``.
+
+    ``Q = L_Q L_Qᵀ`` is read from ``θ``; ``log det Q = 2 Σ log diag L_Q`` and ``tr Q⁻¹ = ‖L_Q⁻¹‖²_F``.
+    ``a = b = 0`` is no prior. See :func:`process_noise_prior_coefficients`.
+    """
+    lay = identification_layout(nx, nu)
+    th = ca.SX.sym("theta", lay.size)
+    a, b = ca.SX.sym("a"), ca.SX.sym("b")
+    L = ca.SX.zeros(nx, nx)
+    for i, (r, c) in enumerate(zip(*lay.tril)):
+        L[int(r), int(c)] = th[lay.LQ.start + i]
+    Linv_T = _upper_inverse(L.T)  # (L_Qᵀ)⁻¹ = (L_Q⁻¹)ᵀ, the same Frobenius norm
+    value = -0.5 * a * 2 * ca.sum1(ca.log(ca.diag(L))) - 0.5 * b * ca.sumsqr(Linv_T)
+    return ca.Function("process_noise_log_prior", [th, a, b], [value], ["theta", "a", "b"], ["log_prior"])
+
+
+def process_noise_prior_coefficients(strength: float, scale: float, nx: int) -> tuple[float, float]:
+    """Return ``(a, b)`` of an inverse-Wishart prior ``IW(Q | ν ψ I, ν)`` on the process noise.
+
+    ``log IW(Q | Ψ, ν) = −½ (ν + nx + 1) log det Q − ½ tr(Ψ Q⁻¹) + const``; with ``Ψ = ν ψ I`` its
+    mode is ``ν ψ / (ν + nx + 1) I``. ``strength`` ``ν`` counts pseudo-transitions: with ``n`` pooled
+    transitions of residual scatter ``S`` and the states observed exactly, the MAP is
+    ``(S + ν ψ I) / (n + ν + nx + 1)``. ``strength = 0`` is no prior: ``(0, 0)``.
+    """
+    if strength == 0:
+        return 0.0, 0.0
+    return float(strength + nx + 1), float(strength * scale)
+
+
+def process_noise_log_prior(Q, a: float, b: float) -> float:
+    """NumPy twin of :func:`process_noise_log_prior_function` at a covariance ``Q``."""
+    if a == 0 and b == 0:
+        return 0.0
+    Q = np.asarray(Q, dtype=float)
+    _, logdet = np.linalg.slogdet(Q)
+    return float(-0.5 * a * logdet - 0.5 * b * np.trace(np.linalg.inv(Q)))

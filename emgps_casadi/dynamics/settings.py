@@ -125,6 +125,15 @@ class DynamicsSettings:
     the point mass at ``ϖ = 0.3``, 50 rollouts); the cap only bounds the cost of a failing
     solve (about 0.07 s per iteration there). Reaching it is recorded in the fit report."""
 
+    process_noise_prior_strength: float = 0.0
+    """``"latent-ipopt"``: the strength ``ν`` (in pseudo-transitions) of an inverse-Wishart prior
+    ``IW(Q | ν ψ I, ν)`` on the pooled process noise, which shrinks the fitted ``Q`` towards
+    ``process_noise_prior_scale`` (SPEC §2.5 fill; the point mass has no process noise, and a fitted
+    ``Q`` inflates the planned late gains). ``0``: none, the maximum-likelihood fit."""
+
+    process_noise_prior_scale: float = 1e-6
+    """``ψ``: the per-dimension variance the process-noise prior shrinks ``Q`` towards."""
+
     random_state: int | None = 0
     """Seed of the GMM's initialisation."""
 
@@ -147,12 +156,14 @@ class DynamicsSettings:
         object.__setattr__(
             self, "measurement_noise", float(w[0]) if w.size == 1 else tuple(float(v) for v in w)
         )
-        positive = ("exploration_variance", "cost_scale", "tolerance", "ipopt_tolerance", "min_variance")
+        positive = ("exploration_variance", "cost_scale", "tolerance", "ipopt_tolerance", "min_variance",
+                    "process_noise_prior_scale")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise UsageError(f"{name}: must be a positive number, got {v!r}")
-        nonneg = ("prior_strength", "regularization", "gmm_min_weight", "gmm_mean_precision_prior", "gmm_tol")
+        nonneg = ("prior_strength", "regularization", "gmm_min_weight", "gmm_mean_precision_prior", "gmm_tol",
+                  "process_noise_prior_strength")
         for name in nonneg:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
@@ -167,6 +178,9 @@ class DynamicsSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
                 raise UsageError(f"{name}: must be an integer >= {low}, got {v!r}")
+        if self.process_noise_prior_strength and self.method != "latent-ipopt":
+            raise UsageError(f"process_noise_prior_strength: only the latent-ipopt identification has the prior, "
+                             f"not method={self.method!r}")
         if not isinstance(self.use_gmm, bool):
             raise UsageError(f"use_gmm: expected True or False, got {self.use_gmm!r}")
 
