@@ -1,4 +1,7 @@
-"""The exception a user can fix, shared by every stage (the bottom of the import order)."""
+"""The exception a user can fix, shared by every stage (the bottom of the import order), and the
+checks of a plain argument that raise it, naming the argument."""
+
+import math
 
 
 class UsageError(ValueError):
@@ -16,3 +19,15 @@ class NumericalError(ArithmeticError):
     non-finite improvement. The message starts with where it happened (``PI²: cov[3] is not
     positive definite``); the ``emgps`` command keeps its traceback, as for a bug, since no flag
     the user typed can fix it."""
+
+
+def check_at_least(name: str, value, low) -> None:
+    """Refuse the argument ``name`` below ``low`` (``None`` passes: a default is used)."""
+    if value is not None and value < low:
+        raise UsageError(f"{name}: must be at least {low}, got {value}")
+
+
+def check_positive(name: str, value) -> None:
+    """Refuse the argument ``name`` unless it is a finite positive number (``None`` passes: a default is used)."""
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise UsageError(f"{name}: must be a positive number, got {value}")

@@ -1,7 +1,8 @@
 """Atomic file writing: a crash or a concurrent reader never sees a half-written file.
 
 Everything is written to a temporary name beside the target and renamed onto it
-(``os.replace`` is atomic on POSIX and Windows within one file system).
+(``os.replace`` is atomic on POSIX and Windows within one file system). An output folder is
+created and checked writable before a run starts (:func:`output_folder`).
 """
 
 from __future__ import annotations
@@ -43,6 +44,20 @@ def save_npz(path, **arrays) -> None:
     """Write ``arrays`` to the ``.npz`` file ``path`` atomically (``np.savez``)."""
     with atomic_path(path) as tmp, open(tmp, "wb") as f:  # a file object: savez appends no ".npz"
         np.savez(f, **arrays)
+
+
+def output_folder(path, name: str = "out") -> Path:
+    """Return the folder ``path``, created and checked writable before any work is done (refused under ``name``)."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{name}: {out} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UsageError(f"{name}: cannot create the folder {out} ({err.strerror or err})") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise UsageError(f"{name}: the folder {out} is not writable")
+    return out
 
 
 def check_same_run(saved: dict, config: dict, what: str = "run") -> None:

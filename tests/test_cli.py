@@ -377,3 +377,40 @@ def test_field_docs_read_the_string_under_each_field():
     assert field_help(Example, "rate") == "Step size, e.g. 0.5 for sgd (default: 0.5)"
     assert field_help(Example, "none") == "Left to SOMEWHERE"
     assert field_help(Example, "plain", default="the task's") == "plain (default: the task's)"
+
+
+def test_the_command_list_imports_no_stage_of_the_pipeline():
+    """``emgps --help`` declares no command's flags, so it imports neither casadi, torch nor scikit-learn."""
+    code = ("import sys\nfrom emgps_casadi.cli import main\n"
+            "try:\n    main(['--help'])\nexcept SystemExit as done:\n    assert done.code == 0\n"
+            "heavy = [m for m in ('torch', 'casadi', 'sklearn') if m in sys.modules]\nassert not heavy, heavy\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "usage: emgps" in done.stdout and "evaluate" in done.stdout
+
+
+def test_a_task_file_key_is_not_named_as_a_flag(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("iterations = 0\n")  # the task file's key, not --iterations
+    assert main(em_args(bad, tmp_path / "em")) == 2
+    assert "error: iterations: expected a positive integer, got 0" in one_line_error(capsys)
+
+
+def test_the_entry_points_name_their_own_arguments(tmp_path):
+    """The library's entry points take plain arguments and refuse them by name, before any work."""
+    from emgps_casadi import UsageError
+    from emgps_casadi.em.run_task import run_em_task
+    from emgps_casadi.gps.run_task import run_gps_task
+
+    task = short_task(tmp_path)
+    with pytest.raises(UsageError, match=r"^rollouts_per_condition: must be at least 1, got 0"):
+        run_em_task(task, tmp_path / "em", settings={"rollouts_per_condition": 0})
+    with pytest.raises(UsageError, match=r"^condition: the task has 2 conditions \(0 to 1\), got 2"):
+        run_em_task(task, tmp_path / "em", condition=2)
+    with pytest.raises(UsageError, match=r"^newton_steps: must be an integer >= 1"):
+        run_em_task(task, tmp_path / "em", settings={"newton_steps": 0})
+    with pytest.raises(UsageError, match=r"^from_dir: only the EM-GPS variants"):
+        run_gps_task(task, tmp_path / "gps", "gps-md", from_dir=tmp_path)
+    with pytest.raises(UsageError, match=r"^initial_variance: must be a positive number"):
+        run_gps_task(task, tmp_path / "gps", "emgps-md", settings={"initial_variance": 0.0})
+    assert not (tmp_path / "em").exists() and not (tmp_path / "gps").exists()

@@ -4,7 +4,8 @@ EM's loop and the GPS baselines write ``history.json`` (their configuration, the
 iterations, the records) after every iteration and resume after the last completed one. The
 rules are the same for both, so they live here once:
 
-- the conditions are a non-empty list of distinct indices of the task's;
+- the conditions are a non-empty list of distinct indices of the task's (a command's one
+  ``condition`` an index of the task's);
 - a damaged ``history.json`` (not JSON, not an object, a missing key, a record with a missing or
   unknown key) is one line naming the file and the key;
 - a folder with another configuration is refused naming the first setting that differs, and one
@@ -34,6 +35,13 @@ def check_conditions(conditions: Sequence[int] | None, n_task: int) -> list[int]
     if not valid or len(set(map(int, conditions))) != len(conditions):
         raise UsageError(f"conditions: {conditions} is not a non-empty list of distinct indices below the task's {n_task}")
     return [int(c) for c in conditions]
+
+
+def chosen_conditions(condition: int | None, n_task: int) -> list[int] | None:
+    """Return ``[condition]`` (``None``, all of the task's, for ``None``), refusing an index the task lacks."""
+    if condition is not None and not 0 <= condition < n_task:
+        raise UsageError(f"condition: the task has {n_task} conditions (0 to {n_task - 1}), got {condition}")
+    return None if condition is None else [condition]
 
 
 def read_history(path: Path, required: Iterable[str], record_fields: set[str] | None = None,
