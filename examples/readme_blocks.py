@@ -24,6 +24,7 @@ BLOCKS = {
     "reacher-study": "docs/reacher_study/report.md",
     "performance": "docs/performance/bench.md",
     "reacher-ring": "docs/reacher_ring.md",
+    "em-optimum": "docs/em_optimum.md",
 }
 """Each block's name and the document its table is copied from (relative to the repository)."""
 
