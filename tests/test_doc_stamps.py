@@ -1,0 +1,156 @@
+"""Docs that cannot go stale silently: each generated document against the code that made its numbers.
+
+Every document under ``docs/`` that carries measured figures names the revision it was written at
+(its stamp). A document is *stale* when a module that decides its figures — its script and the
+library code the script runs — differs in code at ``HEAD`` from the stamp's revision. "Differs in
+code" compares the modules' syntax trees with docstrings removed, so a comment or a docstring
+does not make a document stale, and any change of what runs does.
+
+A stale document is allowed only when :data:`KNOWN_STALE` says so, with why it was not re-run;
+the test fails on staleness that is not declared, and on a declaration that is no longer true
+(once the document is regenerated, its entry must go). The README points at this list.
+"""
+
+from __future__ import annotations
+
+import ast
+import re
+import subprocess
+from functools import lru_cache
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+CORE = ("emgps_casadi/em/optimizer.py", "emgps_casadi/em/steps.py", "emgps_casadi/em/mstep.py",
+        "emgps_casadi/em/observations.py", "emgps_casadi/em/settings.py", "emgps_casadi/em/loop.py",
+        "emgps_casadi/dynamics", "emgps_casadi/inference", "emgps_casadi/learning_loop/skeleton.py",
+        "emgps_casadi/learning_loop/evaluation.py", "emgps_casadi/rollouts.py", "emgps_casadi/controllers.py",
+        "emgps_casadi/costs.py", "emgps_casadi/casadi_cost.py", "emgps_casadi/success_probability.py")
+"""The modules every EM run's figures depend on."""
+
+POINT_MASS = ("emgps_casadi/envs/pointmass.py", "emgps_casadi/tasks/pointmass.py", "emgps_casadi/trajopt/reference.py",
+              "emgps_casadi/metrics.py")
+REACHER = ("emgps_casadi/envs/reacher", "emgps_casadi/tasks/reacher.py", "emgps_casadi/trajopt/ilqg.py",
+           "emgps_casadi/trajopt/noise_aware_lq.py", "emgps_casadi/trajopt/reacher_yardsticks.py")
+GPS = ("emgps_casadi/gps", "emgps_casadi/policy", "emgps_casadi/trajopt/kl_lqr.py", "emgps_casadi/trajopt/pi2.py",
+       "emgps_casadi/trajopt/pilqr.py")
+STUDY = ("emgps_casadi/study", "emgps_casadi/evaluation/protocol.py")
+
+DOCS = {
+    "docs/em_optimum.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
+    # examples/em_optimum.py --coordinates both --skip-exact --process-noise-prior 3000 (its em_optimum.md)
+    "docs/em_process_noise_prior.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
+    "docs/em_observation_modes.md": ("examples/em_observation_modes.py",) + CORE + POINT_MASS,
+    "docs/success_ridge.md": ("examples/success_ridge.py",) + POINT_MASS + ("emgps_casadi/success_probability.py",),
+    "docs/gps_fidelity.md": ("examples/gps_fidelity.py", "tests/gps_reference.py", "emgps_casadi/trajopt/kl_lqr.py"),
+    "docs/gps_baselines.md": ("examples/gps_baselines.py",) + CORE + POINT_MASS + GPS,
+    "docs/reacher_yardsticks.md": ("examples/reacher_yardsticks.py",) + REACHER,
+    "docs/reacher_em.md": ("examples/reacher_em.py",) + CORE + REACHER,
+    "docs/reacher_ring.md": ("examples/reacher_ring.py",) + CORE + REACHER + GPS,
+    "docs/study/report.md": CORE + POINT_MASS + GPS + STUDY,
+    "docs/reacher_study/report.md": CORE + REACHER + GPS + STUDY,
+    "docs/performance/bench.md": ("emgps_casadi/bench",) + CORE + POINT_MASS + GPS,
+}
+"""Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
+
+KNOWN_STALE = {
+    "docs/em_observation_modes.md": "written by hand from an early run; its script's tables were never stamped",
+    "docs/gps_baselines.md": "2 seeds × 3 baselines × 3 fits, about an hour on 2 cores; the C-steps, the policy "
+                             "fit and the dynamics fit changed since",
+    "docs/reacher_em.md": "3 seeds of EM on the Reacher; the Newton step's coordinates and the dynamics fit "
+                          "changed since",
+    "docs/reacher_study/report.md": "the 3-seed Reacher study, about 40 min on 2 cores; the policy fit, the Newton "
+                                    "step and the dynamics fit changed since",
+    "docs/reacher_yardsticks.md": "about 25 min on 2 cores; the Reacher's cost expansions moved into shared code since",
+    "docs/performance/bench.md": "timings of an earlier revision; re-measured only on a quiet machine",
+    "docs/reacher_ring.md": "being re-run at the current revision",
+    "docs/study/report.md": "being re-run at the current revision",
+}
+"""Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
+
+
+def git(*args) -> str:
+    return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+
+
+def has_history() -> bool:
+    try:
+        return git("rev-parse", "--is-shallow-repository").strip() == "false"
+    except (OSError, subprocess.CalledProcessError):
+        return False
+
+
+pytestmark = pytest.mark.skipif(not has_history(), reason="needs the repository's full git history")
+
+
+def stamp(doc: str) -> str | None:
+    """The revision a document says it was written at (``revision `abc…``` or ``git revision abc…``)."""
+    m = re.search(r"revision `?([0-9a-f]{7,40})", (ROOT / doc).read_text())
+    return m.group(1) if m else None
+
+
+def code_of(source: str) -> str:
+    """The module's syntax tree without docstrings: what runs, not what is said."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(body, list) and body and isinstance(body[0], ast.Expr) \
+                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree, annotate_fields=False)
+
+
+@lru_cache(maxsize=None)
+def changed_code(revision: str, paths: tuple) -> tuple[str, ...]:
+    """The ``.py`` files under ``paths`` whose code differs between ``revision`` and the working tree."""
+    names = git("diff", "--name-only", revision, "--", *paths).split()
+    out = []
+    for name in names:
+        if not name.endswith(".py"):
+            continue
+        now = ROOT / name
+        try:
+            then = git("show", f"{revision}:{name}")
+        except subprocess.CalledProcessError:
+            then = None  # the file is new since the stamp
+        if then is None or not now.exists() or code_of(then) != code_of(now.read_text()):
+            out.append(name)
+    return tuple(out)
+
+
+def staleness(doc: str) -> str | None:
+    """Why ``doc`` is stale, or ``None`` when its stamp is at least as new as the code that decides it."""
+    rev = stamp(doc)
+    if rev is None:
+        return "it names no revision"
+    try:
+        git("cat-file", "-e", f"{rev}^{{commit}}")
+    except subprocess.CalledProcessError:
+        return f"its revision {rev} is not in the history"
+    changed = changed_code(rev, DOCS[doc])
+    return f"code changed since {rev[:7]}: {', '.join(changed)}" if changed else None
+
+
+@pytest.mark.parametrize("doc", sorted(DOCS))
+def test_a_document_is_fresh_or_declared_stale(doc):
+    assert (ROOT / doc).exists(), doc
+    why = staleness(doc)
+    if doc in KNOWN_STALE:
+        assert why is not None, f"{doc} is fresh now: remove it from KNOWN_STALE"
+    else:
+        assert why is None, f"{doc} is stale ({why}): re-run its script, or declare it in KNOWN_STALE with why not"
+
+
+def test_every_document_with_figures_is_checked():
+    """A document under docs/ that names a revision is a generated one: it must be in DOCS."""
+    stamped = {str(p.relative_to(ROOT)) for p in (ROOT / "docs").rglob("*.md") if stamp(str(p.relative_to(ROOT)))}
+    assert stamped <= set(DOCS), sorted(stamped - set(DOCS))
+    assert set(KNOWN_STALE) <= set(DOCS)
+
+
+def test_code_of_ignores_what_is_said_and_sees_what_runs():
+    base = 'def f(x):\n    """Twice x."""\n    return 2 * x  # double\n'
+    assert code_of(base) == code_of('def f(x):\n    """Two times x, said differently."""\n    return 2 * x\n')
+    assert code_of(base) != code_of('def f(x):\n    """Twice x."""\n    return 3 * x\n')
