@@ -65,7 +65,6 @@ KNOWN_STALE = {
                                     "step and the dynamics fit changed since",
     "docs/reacher_yardsticks.md": "about 25 min on 2 cores; the Reacher's cost expansions moved into shared code since",
     "docs/performance/bench.md": "timings of an earlier revision; re-measured only on a quiet machine",
-    "docs/reacher_ring.md": "being re-run at the current revision",
     "docs/study/report.md": "being re-run at the current revision",
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
