@@ -25,13 +25,15 @@ from __future__ import annotations
 import numpy as np
 
 from .controllers import LinearGaussianController
-from .errors import UsageError
+from .errors import NumericalError, UsageError
 
 ANGLES = 256
 """Ray angles of each 2-d integral (the integrands have square-root kinks at tangent rays: the
 error falls as ``ANGLES^-1.5``; measured against closed forms below 1e-5)."""
 RADIAL_NODES = 16
 """Gauss–Legendre nodes along each ray of the outer integral."""
+DEGENERATE_FLOOR = 1e-10
+"""Smallest conditional action variance, relative to the action's scale (see :func:`ellipse_pair_probability`)."""
 RHO_MAX = 8.5
 """Where the outer integral's rays are cut (whitened radius)."""
 
@@ -113,13 +115,19 @@ def ellipse_pair_probability(mean, cov, position_center, position_radii, action_
     try:
         Lp = np.linalg.cholesky(Cpp)
     except np.linalg.LinAlgError:
-        raise UsageError("the tested position's covariance is not positive definite") from None
+        raise NumericalError("success probability: the tested position's covariance is not positive definite") \
+            from None
     gain = np.linalg.solve(Cpp, Cpu).T  # E[u | p] = m_u + gain (p − m_p)
     cond = Cuu - gain @ Cpu
     cond = 0.5 * (cond + cond.T)
-    if np.linalg.eigvalsh(cond).min() <= 1e-14 * max(1.0, np.abs(Cuu).max()):
-        raise UsageError("the tested action is (nearly) a deterministic function of the position; "
-                         "the integral needs a positive conditional covariance")
+    # A tested action that is (nearly) a function of the position (a controller whose action spread
+    # dwarfs its exploration, e.g. one that diverges) has a conditional covariance at rounding level:
+    # floor it at DEGENERATE_FLOOR of the action's scale, so the inner probability tends to the
+    # indicator of its conditional mean in the ellipse (the limit, integrated less finely).
+    lam, V = np.linalg.eigh(cond)
+    floor = DEGENERATE_FLOOR * max(1.0, np.abs(Cuu).max())
+    if lam.min() < floor:
+        cond = (V * np.maximum(lam, floor)) @ V.T
     # outer integral over p in whitened coordinates η (p = m_p + Lp η), ray by ray
     phi = 2 * np.pi * np.arange(angles) / angles
     d = np.stack([np.cos(phi), np.sin(phi)], axis=1)

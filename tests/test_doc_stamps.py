@@ -27,7 +27,8 @@ CORE = ("emgps_casadi/em/optimizer.py", "emgps_casadi/em/steps.py", "emgps_casad
         "emgps_casadi/em/observations.py", "emgps_casadi/em/settings.py", "emgps_casadi/em/loop.py",
         "emgps_casadi/dynamics", "emgps_casadi/inference", "emgps_casadi/learning_loop/skeleton.py",
         "emgps_casadi/learning_loop/evaluation.py", "emgps_casadi/rollouts.py", "emgps_casadi/controllers.py",
-        "emgps_casadi/costs.py", "emgps_casadi/casadi_cost.py", "emgps_casadi/success_probability.py")
+        "emgps_casadi/costs.py", "emgps_casadi/casadi_cost.py", "emgps_casadi/success_probability.py",
+        "emgps_casadi/tasks/protocol.py")
 """The modules every EM run's figures depend on."""
 
 POINT_MASS = ("emgps_casadi/envs/pointmass.py", "emgps_casadi/tasks/pointmass.py", "emgps_casadi/trajopt/reference.py",
@@ -55,17 +56,23 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
+FLOORED = ("re-run just before the exact success probability stopped raising on a tested action that is a "
+           "function of the position (now a floored conditional covariance); only a run that raised can change")
+
 KNOWN_STALE = {
+    "docs/em_optimum.md": FLOORED,
+    "docs/em_process_noise_prior.md": FLOORED,
+    "docs/success_ridge.md": FLOORED,
+    "docs/study/report.md": FLOORED + " (it cost this study's EM-GPS:iLQG its seed 1)",
+    "docs/reacher_em.md": FLOORED + " (the Reacher has no exact model, so none of its figures can change)",
+    "docs/reacher_ring.md": FLOORED + " (the Reacher has no exact model, so none of its figures can change)",
     "docs/em_observation_modes.md": "written by hand from an early run; its script's tables were never stamped",
     "docs/gps_baselines.md": "2 seeds × 3 baselines × 3 fits, about an hour on 2 cores; the C-steps, the policy "
                              "fit and the dynamics fit changed since",
-    "docs/reacher_em.md": "3 seeds of EM on the Reacher; the Newton step's coordinates and the dynamics fit "
-                          "changed since",
     "docs/reacher_study/report.md": "the 3-seed Reacher study, about 40 min on 2 cores; the policy fit, the Newton "
                                     "step and the dynamics fit changed since",
     "docs/reacher_yardsticks.md": "about 25 min on 2 cores; the Reacher's cost expansions moved into shared code since",
     "docs/performance/bench.md": "timings of an earlier revision; re-measured only on a quiet machine",
-    "docs/study/report.md": "being re-run at the current revision",
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 

@@ -88,9 +88,15 @@ def test_the_moments_match_the_closed_loop_and_bad_inputs_are_named(oracle):
         success_test_moments(A[:2], B, c, ctl, m1, P1, 0.3)
     with pytest.raises(UsageError, match="mean \\[4\\] and cov \\[4, 4\\] must be finite"):
         ellipse_pair_probability(np.full(4, np.nan), cov, POS, POS_R, ACT, ACT_R)
+    # the tested action a function of the position (a diverging controller's case): the limit, against
+    # a Monte-Carlo count of the same degenerate Gaussian, where it used to raise
     det = cov.copy()
-    det[2:, 2:] = det[2:, :2] @ np.linalg.solve(det[:2, :2], det[:2, 2:])  # u a function of p
-    with pytest.raises(UsageError, match="deterministic function of the position"):
-        ellipse_pair_probability(mean, det, POS, POS_R, ACT, ACT_R)
+    det[2:, 2:] = det[2:, :2] @ np.linalg.solve(det[:2, :2], det[:2, 2:])
+    rng = np.random.default_rng(5)
+    pos = rng.multivariate_normal(mean[:2], det[:2, :2], size=200_000)
+    act = mean[2:] + (pos - mean[:2]) @ np.linalg.solve(det[:2, :2], det[:2, 2:])
+    inside = lambda z, c, r: np.sum(((z - np.asarray(c)) / np.asarray(r)) ** 2, axis=1) <= 1  # noqa: E731
+    count = np.mean(inside(pos, POS, POS_R) & inside(act, ACT, ACT_R))
+    assert ellipse_pair_probability(mean, det, POS, POS_R, ACT, ACT_R) == pytest.approx(count, abs=0.01)
     # a system without an exact linear model has none
     assert system_of(Task().replace(physics__walls=True)).success_probability(ctl, 0) is None
