@@ -60,9 +60,7 @@ FLOORED = ("re-run just before the exact success probability stopped raising on 
            "function of the position (now a floored conditional covariance); only a run that raised can change")
 
 KNOWN_STALE = {
-    "docs/em_optimum.md": FLOORED,
     "docs/em_process_noise_prior.md": FLOORED,
-    "docs/success_ridge.md": FLOORED,
     "docs/study/report.md": FLOORED + " (it cost this study's EM-GPS:iLQG its seed 1)",
     "docs/reacher_em.md": FLOORED + " (the Reacher has no exact model, so none of its figures can change)",
     "docs/reacher_ring.md": FLOORED + " (the Reacher has no exact model, so none of its figures can change)",
