@@ -22,18 +22,20 @@ step's gain, seen only through ``Qu``, moves as freely as the first):
 Where ``−∇²L`` is positive definite and ``μ → 0`` this is Newton's step, which converges
 quadratically.
 
+A candidate is accepted when ``L`` rises; ``μ`` shrinks after a good step and
+grows after a poor one (the trust-region rule on actual vs predicted rise). The optimizer takes
+the plain EM step instead if Newton ends below it, so ``L`` never falls.
+
 Coordinates (the flat directions). Newton's step itself does not depend on linear coordinates,
 but the damped, Jacobi-scaled one does. In ``(F, e)`` a gain also moves the mean action by
-``F_k m̂_k``; near the target ``|m̂_k| ≈ 20`` against a spread of about 0.5, so pure feedback is
+``F_k m̂_k``; on the point mass near its target ``|m̂_k| ≈ 20`` against a spread of about 0.5, so pure feedback is
 nearly collinear with the offset, the scaled Hessian's condition is ``1e7``, and the damping holds
 the late gains back (from the noise-blind LQR the late y-gain went −19.7 → −13.5 → −2.2 → −1.6 →
 −0.61 over four exact-model iterations). In the mean-centred coordinates of
 :func:`mean_centred_coordinates` the condition is ``3e2`` and one iteration reaches the optimum's
 gains; from the weak drift start, though, far from the optimum, they are slower than ``(F, e)``
 (+4 % against +0.02 % after 15 iterations). ``coordinates`` may hold both: each keeps its own
-damping and each try keeps the larger rise. Measured in ``docs/em_optimum.md``. A candidate is accepted when ``L`` rises; ``μ`` shrinks after a good step and
-grows after a poor one (the trust-region rule on actual vs predicted rise). The optimizer takes
-the plain EM step instead if Newton ends below it, so ``L`` never falls.
+damping and each try keeps the larger rise. Measured in ``docs/em_optimum.md``.
 
 Measured on the exact point mass (``docs/em_optimum.md``): in EM's own metric ``−∇²𝓛`` the same
 iteration converges in one EM iteration from the noise-blind LQR, but from the drift start the
