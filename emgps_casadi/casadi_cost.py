@@ -17,7 +17,7 @@ import numpy as np
 
 from .config import HESSIANS
 from .costs import QuadraticExpansion
-from .errors import UsageError
+from .errors import UsageError, finite_array
 
 
 class _Expanders(NamedTuple):
@@ -97,8 +97,8 @@ class CasadiCost:
                                  "(a residual needs least_squares=True)")
         n_p = max((f.size1_in(n) for f, n in ((running, 2), (final, 1)) if f is not None and f.n_in() == n + 1),
                   default=0)
-        self.params = np.zeros(n_p) if params is None else np.asarray(params, dtype=float).reshape(-1)
-        if self.params.size != n_p or not np.all(np.isfinite(self.params)):
+        self.params = np.zeros(n_p) if params is None else finite_array("params", params).reshape(-1)
+        if self.params.size != n_p:
             raise UsageError(f"params: the cost functions take {n_p} finite parameters, got {params!r}")
         self.running, self.final = running, final
         self.least_squares, self.hessian = bool(least_squares), hessian
@@ -140,13 +140,11 @@ class CasadiCost:
 
     def expand(self, states, actions):
         """Return the expansion around ``X̄ [K+1, nx], Ū [K, nu]``: a :class:`QuadraticExpansion` and the final ``(C, c, const)``."""
-        X, U = np.asarray(states, dtype=float), np.asarray(actions, dtype=float)
+        X, U = finite_array("states", states), finite_array("actions", actions, ndim=2)
         K, n = U.shape[0], self.nx + self.nu
         if X.shape != (K + 1, self.nx) or U.shape != (K, self.nu):
             raise UsageError(f"expand: states [K+1, {self.nx}] and actions [K, {self.nu}] expected, got {X.shape} "
                              f"and {U.shape}")
-        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
-            raise UsageError("expand: the mean trajectory contains NaN or infinite values")
         Cs, cs, ks = self._expanders.running(np.hstack([X[:-1], U]).T, self.params)
         C = np.asarray(Cs).reshape(n, K, n).transpose(1, 0, 2)
         running = QuadraticExpansion(C, np.asarray(cs).T.copy(), np.asarray(ks).reshape(-1), n)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from .costs import QuadraticCost, check_psd
-from .errors import UsageError
+from .errors import UsageError, finite_array
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -244,9 +244,7 @@ def to_dict(task: Task) -> dict:
 def _number(key: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{key}: expected a number, got {type(value).__name__} {value!r}")
-    if not np.isfinite(value):
-        raise ConfigError(f"{key}: must be finite, got {value!r}")
-    return float(value)
+    return float(finite_array(key, value, shape=(), error=ConfigError))
 
 
 def _vector(key: str, value: Any, n: int | None = None) -> tuple[float, ...]:

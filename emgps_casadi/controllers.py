@@ -28,7 +28,7 @@ import numpy as np
 
 from .files import save_npz
 from .numerics import floor_eigenvalues
-from .errors import NumericalError, UsageError
+from .errors import NumericalError, UsageError, check_positive, finite_array
 
 
 class ControllerThetaLayout(NamedTuple):
@@ -88,15 +88,6 @@ def theta_step_sx(theta_k, nx: int, nu: int):
     return F, theta_k[lay.e], U
 
 
-def _as_float_array(name: str, value, ndim: int) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
-    if arr.ndim != ndim:
-        raise UsageError(f"{name} must have {ndim} dimensions, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise UsageError(f"{name} contains NaN or infinite values")
-    return arr
-
-
 @dataclass(frozen=True)
 class LinearGaussianController:
     """A time-varying linear-Gaussian controller ``N(F_k x + e_k, cholᵀ_k chol_k)``.
@@ -117,9 +108,9 @@ class LinearGaussianController:
     chol: np.ndarray
 
     def __post_init__(self):
-        F = _as_float_array("F", self.F, 3)
-        e = _as_float_array("e", self.e, 2)
-        chol = _as_float_array("chol", self.chol, 3)
+        F = finite_array("F", self.F, ndim=3)
+        e = finite_array("e", self.e, ndim=2)
+        chol = finite_array("chol", self.chol, ndim=3)
         K, nu, nx = F.shape
         if e.shape != (K, nu):
             raise UsageError(f"e must have shape (K, nu) = {(K, nu)} to match F {F.shape}, got {e.shape}")
@@ -208,7 +199,7 @@ class LinearGaussianController:
         then a :class:`~emgps_casadi.errors.NumericalError` that says so; without it the
         covariances are the caller's input and a bad one is a :class:`UsageError`.
         """
-        cov = _as_float_array("cov", cov, 3)
+        cov = finite_array("cov", cov, ndim=3)
         chol = np.empty_like(cov)
         fail = UsageError if computed_by is None else NumericalError
         where = "" if computed_by is None else f"{computed_by}: "
@@ -245,8 +236,7 @@ def with_exploration(controller: LinearGaussianController, variance: float) -> L
     collecting rollouts for the fit: the eigenvalues of ``Σ_k`` below ``variance`` are lifted to
     it; ``F`` and ``e`` are unchanged.
     """
-    if not (np.isfinite(variance) and variance > 0):
-        raise UsageError(f"variance must be a positive number, got {variance!r}")
+    check_positive("variance", variance, allow_none=False)
     return LinearGaussianController.from_covariance(controller.F, controller.e,
                                                     floor_eigenvalues(controller.cov, float(variance)))
 

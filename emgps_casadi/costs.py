@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .errors import UsageError
+from .errors import UsageError, check_positive, finite_array
 
 COST_CHANNELS = ("linear", "exp")
 """Transforms ``y = h(Y)`` of the cost channel: ``-β·Y`` or ``exp(-β·Y)`` (SPEC §1)."""
@@ -36,11 +36,9 @@ def check_cost_channel(channel: str) -> str:
 
 def check_psd(name: str, M: np.ndarray, strict: bool) -> np.ndarray:
     """Return ``M`` as a float array after checking it is square, symmetric and PSD (PD if strict)."""
-    M = np.asarray(M, dtype=float)
-    if M.ndim != 2 or M.shape[0] != M.shape[1]:
+    M = finite_array(name, M, ndim=2)
+    if M.shape[0] != M.shape[1]:
         raise UsageError(f"{name} must be a square matrix, got shape {M.shape}")
-    if not np.all(np.isfinite(M)):
-        raise UsageError(f"{name} contains NaN or infinite values")
     if not np.allclose(M, M.T, rtol=1e-10, atol=1e-12):
         raise UsageError(f"{name} must be symmetric")
     eig = np.linalg.eigvalsh(M)
@@ -76,6 +74,82 @@ class QuadraticExpansion(NamedTuple):
         """Return ``E[ℓ_k]`` [K] for ``y_k ~ (mean [K, n], cov [K, n, n])``: ``½ tr C(Σ + μμᵀ) + cᵀμ + const``."""
         second = cov + np.einsum("ki,kj->kij", mean, mean)
         return 0.5 * np.einsum("kij,kji->k", self.C, second) + np.einsum("ki,ki->k", self.c, mean) + self.const
+
+
+class TestedAction(NamedTuple):
+    """The action a success test looks at: ``u = actions[:, step]`` passes when ``(u − c)ᵀ W (u − c) ≤ 1``.
+
+    What EM's optional tested-action penalty (:attr:`~emgps_casadi.em.EMSettings.tested_action_weight`)
+    adds to the cost, in the ellipse's own units.
+    """
+
+    __test__ = False  # not a pytest class
+    step: int
+    """0-based index into ``actions`` (``K − 2`` for the paper's ``u_{K−1}``)."""
+    center: np.ndarray
+    """[nu] the ellipse's centre ``c``."""
+    metric: np.ndarray
+    """[nu, nu] ``W``, symmetric positive definite (``diag(radii⁻²)`` for an axis-aligned ellipse)."""
+
+
+class TestedActionPenalty:
+    """A cost plus ``w · (u_s − c)ᵀ W (u_s − c)`` on the action a success test looks at (SPEC §10 [departure]).
+
+    The paper's test passes a rollout only if the tested action lies in an ellipse; at the
+    noise-aware optimum its spread comes mostly from one gain that costs almost nothing to change
+    (``docs/success_ridge.md``). This asks for the test: the penalty is the action's distance from
+    the ellipse's centre in the ellipse's own units, so ``w`` is the cost of reaching its edge. It
+    is a cost like any other: its expansion is the wrapped cost's plus the exact quadratic term.
+    """
+
+    __test__ = False  # not a pytest class
+
+    def __init__(self, cost, tested: TestedAction, weight: float):
+        check_positive("tested_action_weight", weight, allow_none=False)
+        self.cost, self.tested, self.weight = cost, tested, float(weight)
+        self.center = finite_array("tested action center", tested.center, shape=(cost.nu,))
+        self.metric = finite_array("tested action metric", tested.metric, shape=(cost.nu, cost.nu))
+
+    @property
+    def nx(self) -> int:
+        return self.cost.nx
+
+    @property
+    def nu(self) -> int:
+        return self.cost.nu
+
+    def _penalty(self, actions: np.ndarray) -> np.ndarray:
+        du = np.asarray(actions, dtype=float)[..., self.tested.step, :] - self.center
+        return self.weight * np.einsum("...i,ij,...j->...", du, self.metric, du)
+
+    def stage_costs(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Return the wrapped cost's per-step costs with the penalty at the tested step."""
+        out = np.array(self.cost.stage_costs(states, actions), dtype=float)
+        out[..., self.tested.step] += self._penalty(actions)
+        return out
+
+    def expand(self, states: np.ndarray, actions: np.ndarray):
+        """Return the wrapped cost's expansion with the penalty's exact quadratic term added, and its final term."""
+        running, final = self.cost.expand(states, actions)
+        C, c, const = running.C.copy(), running.c.copy(), running.const.copy()
+        k, nx, W = self.tested.step, self.nx, self.weight * self.metric
+        # ℓ = ½ yᵀ C y + cᵀ y + const, so w (u − m)ᵀ W (u − m) adds 2wW, −2wW m and w mᵀ W m
+        C[k, nx:, nx:] += 2.0 * W
+        c[k, nx:] -= 2.0 * W @ self.center
+        const[k] += float(self.center @ W @ self.center)
+        rows = max(running.rows, int(np.linalg.matrix_rank(C[k])))
+        return QuadraticExpansion(C, c, const, rows), final
+
+
+def with_tested_action_penalty(cost, tested: TestedAction | None, weight: float):
+    """Return ``cost`` with :class:`TestedActionPenalty` of ``weight`` (``cost`` itself when ``weight`` is 0)."""
+    if weight == 0:
+        return cost
+    if tested is None:
+        raise UsageError("tested_action_weight: the task's success test names no tested action to penalise")
+    if isinstance(cost, QuadraticExpansion):
+        raise UsageError("tested_action_weight: penalise the cost, not an expansion of it")
+    return TestedActionPenalty(cost, tested, weight)
 
 
 def fold_final(running: QuadraticExpansion, final, A: np.ndarray, B: np.ndarray, c: np.ndarray,
@@ -184,17 +258,17 @@ class QuadraticCost:
         du = np.asarray(u, dtype=float) - self.u_target
         return np.einsum("...i,ij,...j->...", du, self.Qu, du)
 
-    def Y(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    def value(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Return the quadratic cost ``Y_k`` (broadcast over leading dimensions)."""
         return self.state_cost(x) + self.action_cost(u)
 
     def step_value(self, k: int, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Return ``Y_k(x, u)`` (the same at every step; the interface of :class:`QuadraticExpansion`)."""
-        return self.Y(x, u)
+        return self.value(x, u)
 
     def stage_costs(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Return the per-step costs ``[..., K]`` of states ``[..., K+1, nx]`` and actions ``[..., K, nu]`` (no final term)."""
-        return self.Y(np.asarray(states)[..., :-1, :], actions)
+        return self.value(np.asarray(states)[..., :-1, :], actions)
 
     def expand(self, states: np.ndarray, actions: np.ndarray):
         """Return the exact expansion (:class:`QuadraticExpansion`, the same at every step) and no final term."""

@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     ap.add_argument("--step-rule", default=EMSettings.step_rule, choices=STEP_RULES)
     ap.add_argument("--covariance-update", default=None, help="default: shrink (newton) or information (paper)")
     ap.add_argument("--inner-iterations", type=int, default=1)
-    ap.add_argument("--temperature", type=float, default=EMSettings.temperature, help="λ - 1 of the quadratic mode")
+    ap.add_argument("--cost-weight", type=float, default=EMSettings.cost_weight, help="λ - 1 of the quadratic mode")
     ap.add_argument("--latent", default=EMSettings.latent, choices=("state", "state-action"))
     ap.add_argument("--noise-aware", action=argparse.BooleanOptionalAction, default=EMSettings.noise_aware,
                     help="model the controller acting on measured states (default on)")
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
         settings = preset(
             mode=mode, rollouts_per_condition=args.rollouts, **extra,
             evaluation_rollouts=args.eval_rollouts, inner_iterations=args.inner_iterations, seed=args.seed,
-            temperature=args.temperature, latent=args.latent, noise_aware=args.noise_aware,
+            cost_weight=args.cost_weight, latent=args.latent, noise_aware=args.noise_aware,
         )
         opt = EMTrajectoryOptimizer(env.cost, settings)
         t0 = time.perf_counter()
@@ -103,7 +103,7 @@ def main(argv=None) -> int:
         f"## EM observation modes on the noisy point mass\n\n"
         f"Task `{task.name}`, ϖ = {task.noise.variance}, K = {task.horizon}, S = {args.rollouts} rollouts per "
         f"condition and iteration, {args.iterations} iterations, step rule `{args.step_rule}`, covariance update `{settings.covariance_update}`, "
-        f"{args.inner_iterations} EM iteration(s) per fitted model, temperature λ-1 = {args.temperature}, "
+        f"{args.inner_iterations} EM iteration(s) per fitted model, cost_weight λ-1 = {args.cost_weight}, "
         f"latent `{args.latent}`, noise-aware closed loop {'on' if args.noise_aware else 'off'}, true cost-to-go = mean over "
         f"{args.eval_rollouts} fresh rollouts (± standard error), seed {args.seed}.\n\n"
         f"Mean true cost-to-go over the conditions, first → last iteration:\n\n{summary}\n\n" + "\n".join(tables)

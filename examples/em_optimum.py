@@ -43,9 +43,9 @@ from emgps_casadi.em.settings import NEWTON_COORDINATES
 from emgps_casadi.envs import PointMass
 from emgps_casadi.evaluation.plots import plot_em_against_references
 from emgps_casadi.files import git_revision, write_json
-from emgps_casadi.metrics import success
+from emgps_casadi.evaluation.success_test import success
 from emgps_casadi.rollouts import sample_rollouts
-from emgps_casadi.trajopt.reference import exact_model_optimum, expected_cost, noise_blind_lqr
+from emgps_casadi.evaluation.yardsticks import exact_model_optimum, expected_cost, noise_blind_lqr
 
 ROOT = Path(__file__).resolve().parents[1]
 

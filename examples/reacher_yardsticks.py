@@ -1,7 +1,7 @@
 """Study: the Reacher's yardsticks from the simulator's derivatives (SPEC §12).
 
 On a few conditions (arm at ``q0``, one target behind the start) and measurement noises ϖ,
-runs noise-aware iLQG and noise-blind iLQR (:func:`~emgps_casadi.trajopt.reacher_yardsticks.reacher_yardsticks`,
+runs noise-aware iLQG and noise-blind iLQR (:func:`~emgps_casadi.evaluation.reacher_yardsticks.reacher_yardsticks`,
 each the better of PD starts towards both elbow solutions) and judges both by Monte Carlo on
 the environment, the controller acting on ``x̃``: mean cost ± s.e. beside the predicted
 (closed-form) expected cost, Reacher-v5's own return, the success rate (fingertip within
@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from emgps_casadi.envs.reacher import ReacherCondition, ReacherCost
-from emgps_casadi.trajopt.reacher_yardsticks import (
+from emgps_casadi.evaluation.reacher_yardsticks import (
     ReacherPlant,
     evaluate,
     inverse_kinematics,

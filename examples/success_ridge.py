@@ -6,7 +6,7 @@ the exact-model optimum about the mean state (so the mean action stays the optim
 expected cost very little and the success probability a lot:
 a success rate alone says little about how near the optimum a controller is. For each scale the
 script computes, on the exact model and without sampling, the expected cost
-(:func:`~emgps_casadi.trajopt.reference.expected_cost`) and the success probability
+(:func:`~emgps_casadi.evaluation.yardsticks.expected_cost`) and the success probability
 (:meth:`~emgps_casadi.tasks.System.success_probability`), and checks the probability against a
 Monte-Carlo count on the pymunk environment.
 
@@ -31,7 +31,7 @@ from emgps_casadi.costs import mean_trajectory
 from emgps_casadi.files import git_revision, write_json
 from emgps_casadi.rollouts import sample_rollouts
 from emgps_casadi.tasks import exact_linear_model, system_of
-from emgps_casadi.trajopt.reference import expected_cost, exact_model_optimum
+from emgps_casadi.evaluation.yardsticks import expected_cost, exact_model_optimum
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = ROOT / "models" / "pointmass.toml"

@@ -5,7 +5,7 @@ import os
 import pytest
 
 from emgps_casadi.config import Task
-from emgps_casadi.trajopt.reference import exact_model_optimum
+from emgps_casadi.evaluation.yardsticks import exact_model_optimum
 
 try:
     from hypothesis import settings as hypothesis_settings

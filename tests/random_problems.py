@@ -27,10 +27,10 @@ def rand_lgssm(rng, K, nx, ny, nu=0, correlated=True):
     )
 
 
-def rand_model(rng, K, nx, nu, ny, noise=0.3, measurement_noise=None):
+def rand_model(rng, K, nx, nu, ny, noise=0.3, measurement_variance=None):
     """Random fitted-dynamics container (TVLGModel) with correlated joint noise.
 
-    ``measurement_noise`` defaults to random per-state variances, so that every test also
+    ``measurement_variance`` defaults to random per-state variances, so that every test also
     exercises a controller acting on measured states.
     """
     return TVLGModel(
@@ -43,7 +43,7 @@ def rand_model(rng, K, nx, nu, ny, noise=0.3, measurement_noise=None):
         Sigma_P=np.stack([rand_pd(rng, nx + ny, noise, 0.05) for _ in range(K)]),
         x1_mean=rng.standard_normal(nx),
         x1_cov=rand_pd(rng, nx, 0.5, 0.1),
-        measurement_noise=0.2 * rng.random(nx) if measurement_noise is None else measurement_noise,
+        measurement_variance=0.2 * rng.random(nx) if measurement_variance is None else measurement_variance,
     )
 
 

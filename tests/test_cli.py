@@ -119,7 +119,7 @@ def one_line_error(capsys, command="em"):
     ("--rollouts", "0", "--rollouts: must be at least 1, got 0"),
     ("--eval-rollouts", "1", "--eval-rollouts: must be at least 2, got 1"),
     ("--variance", "-1", "--variance: must be a positive number, got -1"),
-    ("--temperature", "0", "--temperature: must be a positive number, got 0"),
+    ("--cost-weight", "0", "--cost-weight: must be a positive number, got 0"),
     ("--newton-steps", "0", "--newton-steps: must be an integer >= 1, got 0"),
     ("--condition", "2", "--condition: the task has 2 conditions (0 to 1), got 2"),
 ])
@@ -174,7 +174,7 @@ def copy_run(em_run, tmp_path):
 
 @pytest.mark.parametrize("change, named", [
     (["--condition", "1"], "a different conditions (--condition);"),
-    (["--temperature", "0.1"], "a different settings.temperature (--temperature);"),
+    (["--cost-weight", "0.1"], "a different settings.cost_weight (--cost-weight);"),
     (["--variance", "0.4"], "a different initial_controllers (--start, --variance);"),
     (["--start", "lqr"], "a different initial_controllers (--start, --variance);"),
     (["--dynamics", "naive"], "a different dynamics.method (--dynamics);"),
@@ -273,7 +273,7 @@ def test_internal_errors_keep_their_traceback(tmp_path, monkeypatch):
         main(em_args(task, tmp_path / "a"))
 
     def broadcast(task, variance):  # a shape bug inside the package's own arithmetic
-        return task.make_cost().Y(np.zeros((2, 3, 4)), np.zeros((5, 2)))
+        return task.make_cost().value(np.zeros((2, 3, 4)), np.zeros((5, 2)))
 
     monkeypatch.setattr(envs, "drift_controller", broadcast)
     with pytest.raises(ValueError, match="broadcast"):
@@ -356,7 +356,7 @@ def test_every_flag_of_a_setting_leaves_its_default_to_the_settings_class():
                 assert action.default is None, (command, action.option_strings, action.default)
     helps = {a.option_strings[0]: a.help for a in sub["em"]._actions if a.option_strings}
     assert f"(default: {EMSettings().evaluation_rollouts})" in helps["--eval-rollouts"]
-    assert f"{EMSettings.paper().temperature} with paper" in helps["--temperature"]
+    assert f"{EMSettings.paper().cost_weight} with paper" in helps["--cost-weight"]
 
 
 def test_field_docs_read_the_string_under_each_field():

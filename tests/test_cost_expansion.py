@@ -134,14 +134,14 @@ def quadratic_as_casadi(cost: QuadraticCost) -> CasadiCost:
 
 def test_the_quadratic_cost_as_a_casadi_cost_gives_em_the_same_controller():
     rng = np.random.default_rng(5)
-    model = rand_model(rng, K, NX, NU, 1, noise=0.05, measurement_noise=0.1)
+    model = rand_model(rng, K, NX, NU, 1, noise=0.05, measurement_variance=0.1)
     quad = QuadraticCost(np.diag([1.0, 0.5, 0.0]), 0.1 * np.eye(NU), np.ones(NX), np.zeros(NU))
     cas = quadratic_as_casadi(quad)
     X, U = rng.normal(size=(3, K + 1, NX)), rng.normal(size=(3, K, NU))
     np.testing.assert_allclose(cas.stage_costs(X, U), quad.stage_costs(X, U), rtol=1e-12)
     ctl = LinearGaussianController.constant(K, NX, NU, variance=0.3).with_params(
         F=0.2 * rng.normal(size=(K, NU, NX)), e=rng.normal(size=(K, NU)))
-    opt = EMTrajectoryOptimizer(quad, EMSettings(temperature=0.5))
+    opt = EMTrajectoryOptimizer(quad, EMSettings(cost_weight=0.5))
     a, _ = opt.fit(model, ctl, iterations=3)
     b, hist = opt.fit(model, ctl, iterations=3, cost=cas)
     np.testing.assert_allclose(b.F, a.F, atol=1e-6)
@@ -153,7 +153,7 @@ def test_the_quadratic_cost_as_a_casadi_cost_gives_em_the_same_controller():
 def test_predicted_cost_with_a_final_term_matches_monte_carlo():
     """A quadratic least-squares cost with a final term: the folded expansion's expectation is exact."""
     rng = np.random.default_rng(6)
-    model = rand_model(rng, K, NX, NU, 1, noise=0.05, measurement_noise=0.2)
+    model = rand_model(rng, K, NX, NU, 1, noise=0.05, measurement_variance=0.2)
     x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
     r = ca.vertcat(x[0] - 1.0, 0.5 * x[1] + x[2], 0.3 * u)
     rK = ca.vertcat(2.0 * x[0] - x[2], x[1] + 0.5)

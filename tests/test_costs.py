@@ -16,16 +16,16 @@ def test_values():
     cost = make_cost()
     x, u = np.array([0.0, 5.0, 1.0, 1.0]), np.array([10.0, 20.0])
     Y = 25 + 225 + 5e-5 * (100 + 400)
-    assert cost.Y(x, u) == pytest.approx(Y)
+    assert cost.value(x, u) == pytest.approx(Y)
     X = np.stack([x, x]), np.stack([u, u])
-    np.testing.assert_allclose(cost.Y(*X), [Y, Y])
+    np.testing.assert_allclose(cost.value(*X), [Y, Y])
 
 
 def test_derivatives_against_finite_differences():
     cost = make_cost()
     rng = np.random.default_rng(0)
     x, u = np.array([4.0, 18.0, 0.3, -0.2]) + 0.1 * rng.normal(size=4), rng.normal(size=2)
-    f, d = cost.Y, cost.derivatives(x, u)
+    f, d = cost.value, cost.derivatives(x, u)
     z = np.concatenate([x, u])
     h = 1e-5
 

@@ -26,15 +26,15 @@ ROOT = Path(__file__).resolve().parents[1]
 CORE = ("emgps_casadi/em/optimizer.py", "emgps_casadi/em/steps.py", "emgps_casadi/em/mstep.py",
         "emgps_casadi/em/observations.py", "emgps_casadi/em/settings.py", "emgps_casadi/em/loop.py",
         "emgps_casadi/dynamics", "emgps_casadi/inference", "emgps_casadi/learning_loop/skeleton.py",
-        "emgps_casadi/learning_loop/evaluation.py", "emgps_casadi/rollouts.py", "emgps_casadi/controllers.py",
-        "emgps_casadi/costs.py", "emgps_casadi/casadi_cost.py", "emgps_casadi/success_probability.py",
+        "emgps_casadi/evaluation/fresh_rollouts.py", "emgps_casadi/rollouts.py", "emgps_casadi/controllers.py",
+        "emgps_casadi/costs.py", "emgps_casadi/casadi_cost.py", "emgps_casadi/evaluation/success_probability.py",
         "emgps_casadi/tasks/protocol.py")
 """The modules every EM run's figures depend on."""
 
-POINT_MASS = ("emgps_casadi/envs/pointmass.py", "emgps_casadi/tasks/pointmass.py", "emgps_casadi/trajopt/reference.py",
-              "emgps_casadi/metrics.py")
+POINT_MASS = ("emgps_casadi/envs/pointmass.py", "emgps_casadi/tasks/pointmass.py", "emgps_casadi/evaluation/yardsticks.py",
+              "emgps_casadi/evaluation/success_test.py")
 REACHER = ("emgps_casadi/envs/reacher", "emgps_casadi/tasks/reacher.py", "emgps_casadi/trajopt/ilqg.py",
-           "emgps_casadi/trajopt/noise_aware_lq.py", "emgps_casadi/trajopt/reacher_yardsticks.py")
+           "emgps_casadi/trajopt/noise_aware_lq.py", "emgps_casadi/evaluation/reacher_yardsticks.py")
 GPS = ("emgps_casadi/gps", "emgps_casadi/policy", "emgps_casadi/trajopt/kl_lqr.py", "emgps_casadi/trajopt/pi2.py",
        "emgps_casadi/trajopt/pilqr.py")
 STUDY = ("emgps_casadi/study", "emgps_casadi/evaluation/protocol.py")
@@ -44,7 +44,8 @@ DOCS = {
     # examples/em_optimum.py --coordinates both --skip-exact --process-noise-prior 3000 (its em_optimum.md)
     "docs/em_process_noise_prior.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
     "docs/em_observation_modes.md": ("examples/em_observation_modes.py",) + CORE + POINT_MASS,
-    "docs/success_ridge.md": ("examples/success_ridge.py",) + POINT_MASS + ("emgps_casadi/success_probability.py",),
+    "docs/tested_action.md": ("examples/tested_action.py",) + CORE + POINT_MASS,
+    "docs/success_ridge.md": ("examples/success_ridge.py",) + POINT_MASS + ("emgps_casadi/evaluation/success_probability.py",),
     "docs/gps_fidelity.md": ("examples/gps_fidelity.py", "tests/gps_reference.py", "emgps_casadi/trajopt/kl_lqr.py"),
     "docs/gps_baselines.md": ("examples/gps_baselines.py",) + CORE + POINT_MASS + GPS,
     "docs/reacher_yardsticks.md": ("examples/reacher_yardsticks.py",) + REACHER,

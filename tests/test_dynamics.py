@@ -68,7 +68,7 @@ def ltv_truth():
     return A, B, c, Ay, By, cy, Sig
 
 
-def simulate_ltv(M, measurement_noise, seed, truth=None, gain=-0.5, exploration=1.0) -> Trajectories:
+def simulate_ltv(M, measurement_variance, seed, truth=None, gain=-0.5, exploration=1.0) -> Trajectories:
     """Return ``M`` rollouts of the test system under feedback on the *measured* state."""
     A, B, c, Ay, By, cy, Sig = ltv_truth() if truth is None else truth
     K = A.shape[0]
@@ -78,13 +78,13 @@ def simulate_ltv(M, measurement_noise, seed, truth=None, gain=-0.5, exploration=
     u = np.zeros((M, K, NU))
     y = np.zeros((M, K))
     x[:, 0] = rng.normal([1.0, 0.0], 1.0, size=(M, NX))
-    obs[:, 0] = x[:, 0] + np.sqrt(measurement_noise) * rng.standard_normal((M, NX))
+    obs[:, 0] = x[:, 0] + np.sqrt(measurement_variance) * rng.standard_normal((M, NX))
     for k in range(K):
         u[:, k] = gain * obs[:, k, :1] + 0.2 + np.sqrt(exploration) * rng.standard_normal((M, NU))
         n = rng.multivariate_normal(np.zeros(NX + 1), Sig[k], size=M)
         x[:, k + 1] = x[:, k] @ A[k].T + u[:, k] @ B[k].T + c[k] + n[:, :NX]
         y[:, k] = (x[:, k] @ Ay[k].T + u[:, k] @ By[k].T + cy[k] + n[:, NX:])[:, 0]
-        obs[:, k + 1] = x[:, k + 1] + np.sqrt(measurement_noise) * rng.standard_normal((M, NX))
+        obs[:, k + 1] = x[:, k + 1] + np.sqrt(measurement_variance) * rng.standard_normal((M, NX))
     Y = -y / BETA  # so that the "linear" cost channel -β·Y is exactly the linear output y
     return Trajectories(
         states=x, observations=obs, actions=u, costs=Y, observed_costs=np.exp(-BETA * Y), condition=np.zeros(M, int)
@@ -168,7 +168,7 @@ def test_conditioning_is_least_squares_and_inverts_joint():
 def test_gmm_prior_weights_and_moments():
     tr = simulate_ltv(30, 0.05, seed=2)
     tuples = dynamics_tuples(tr.observations, tr.actions, cost_channel_values(tr.costs))
-    prior = GMMPrior(min_samples_per_cluster=20, random_state=0).fit(tuples)
+    prior = GMMPrior(min_samples_per_cluster=20, seed=0).fit(tuples)
     pm = prior.per_step(tuples)
     D = tuples.shape[2]
     assert pm.mean.shape == (KS, D) and pm.cov.shape == (KS, D, D)
@@ -186,7 +186,7 @@ def test_gmm_prior_weights_and_moments():
 
 
 def test_gmm_prior_buffer_and_warm_start():
-    prior = GMMPrior(buffer_length=2, min_samples_per_cluster=20, random_state=0)
+    prior = GMMPrior(buffer_length=2, min_samples_per_cluster=20, seed=0)
     sizes = []
     for seed in range(3):
         tr = simulate_ltv(20, 0.05, seed=seed)
@@ -306,7 +306,7 @@ def test_bcls_is_consistent_and_naive_is_not():
 
 def test_time_varying_fit_converges_like_one_over_sqrt_m():
     truth = ltv_truth()
-    settings = DynamicsSettings(measurement_noise=0.05, tv_iterations=10, prior_strength=5.0)
+    settings = DynamicsSettings(measurement_variance=0.05, tv_iterations=10, prior_strength=5.0)
     sizes = (50, 200, 800)
     errs = {M: [model_errors(fit_dynamics(simulate_ltv(M, 0.05, seed=s), None, settings), truth)
                 for s in range(2)] for M in sizes}
@@ -317,7 +317,7 @@ def test_time_varying_fit_converges_like_one_over_sqrt_m():
         assert e[0] > e[1] > e[2], (name, e)
         # 16x the data: 1/√M predicts a factor 4; allow 2.5..8 (prior bias shrinks like 1/M).
         assert 2.5 < e[0] / e[2] < 8.0, (name, e)
-    naive = DynamicsSettings(measurement_noise=0.05, method="naive")
+    naive = DynamicsSettings(measurement_variance=0.05, method="naive")
     e_naive = model_errors(fit_dynamics(simulate_ltv(800, 0.05, seed=0), None, naive), truth)
     assert e_naive["A"] > 2 * mean[800]["A"]  # the naive fit stays biased however large M is
 
@@ -332,7 +332,7 @@ def test_small_m_prior_backed_fit_beats_the_best_per_step_ridge():
     """
     truth = ltv_truth()
     M = 3  # below the tuple dimension 2·nx + nu + 1 = 6
-    settings = DynamicsSettings(measurement_noise=0.05)
+    settings = DynamicsSettings(measurement_variance=0.05)
     penalties = np.logspace(-3, 2, 21)
     e_fit, e_ridge = [], []
     for seed in range(5):
@@ -357,9 +357,9 @@ def test_small_m_prior_backed_fit_beats_the_best_per_step_ridge():
 # -- the point mass at the task's noise (SPEC §1, §2.5) -----------------------------------------
 
 
-def point_mass_data(measurement_noise, M, exploration, seed, gain=4.0):
+def point_mass_data(measurement_variance, M, exploration, seed, gain=4.0):
     """Rollouts under proportional feedback on the noisy position, ``u = -gain (p̃ - p*) + η``."""
-    env = PointMass(noise=measurement_noise)
+    env = PointMass(noise=measurement_variance)
     ctl = proportional_controller(env.task, gain=gain, variance=exploration)
     return env, sample_rollouts(env, ctl, [0], M, seed=seed)
 
@@ -372,14 +372,14 @@ def coefficients(model: TVLGModel, A0, B0):
 
 
 @pytest.mark.parametrize(
-    "measurement_noise,M,exploration",
+    "measurement_variance,M,exploration",
     [(0.3, 50, 0.5), (0.3, 20, 2.0), (0.03, 10, 0.5)],
     ids=["w0.3-M50", "w0.3-M20-s2", "w0.03-M10"],
 )
-def test_point_mass_noise_aware_vs_naive(measurement_noise, M, exploration):
+def test_point_mass_noise_aware_vs_naive(measurement_variance, M, exploration):
     rows = []
     for seed in range(3):
-        env, tr = point_mass_data(measurement_noise, M, exploration, seed)
+        env, tr = point_mass_data(measurement_variance, M, exploration, seed)
         A0, B0, _ = exact_linear_dynamics(env.task)
         aware, report = fit_dynamics(tr, None, DynamicsSettings.for_task(env.task), return_report=True)
         naive = fit_dynamics(tr, None, DynamicsSettings.for_task(env.task, method="naive"))
@@ -389,7 +389,7 @@ def test_point_mass_noise_aware_vs_naive(measurement_noise, M, exploration):
         assert report.converged and 0 < report.n_iter < 100 and report.events == (), report
         rows.append(coefficients(aware, A0, B0) + coefficients(naive, A0, B0))
     rows = np.array(rows)
-    print(f"\nϖ={measurement_noise} M={M} s={exploration}: per dataset (A00, A11, max rel. err of B) noise-aware | naive")
+    print(f"\nϖ={measurement_variance} M={M} s={exploration}: per dataset (A00, A11, max rel. err of B) noise-aware | naive")
     for r in rows:
         print(f"  {r[0]:.3f} {r[1]:.3f} {r[2]:.2f} | {r[3]:.3f} {r[4]:.3f} {r[5]:.2f}")
     med = np.median(rows, axis=0)
@@ -440,17 +440,17 @@ def test_settings_validation_and_round_trip():
     with pytest.raises(ValueError, match="buffer_lenght"):
         DynamicsSettings(0.3).replace(buffer_lenght=3)
     with pytest.raises(ValueError, match="bogus"):
-        DynamicsSettings.from_dict({"measurement_noise": 0.3, "bogus": 1})
-    with pytest.raises(ValueError, match="measurement_noise"):
+        DynamicsSettings.from_dict({"measurement_variance": 0.3, "bogus": 1})
+    with pytest.raises(ValueError, match="measurement_variance"):
         DynamicsSettings(-1.0)
     with pytest.raises(ValueError, match="settings"):
         fit_dynamics(simulate_ltv(3, 0.05, seed=0))
     s = DynamicsSettings((0.1, 0.2), method="latent-em", prior_strength=3.0)
     assert DynamicsSettings.from_dict(json.loads(json.dumps(s.to_dict()))) == s
-    np.testing.assert_allclose(s.measurement_noise_cov(2), np.diag([0.1, 0.2]))
+    np.testing.assert_allclose(s.measurement_covariance(2), np.diag([0.1, 0.2]))
     env = PointMass(noise=0.03)
-    assert DynamicsSettings.for_task(env.task).measurement_noise == 0.03
-    assert DynamicsSettings.for_task(PointMass(noise_mode="initial").task).measurement_noise == 0.0
+    assert DynamicsSettings.for_task(env.task).measurement_variance == 0.03
+    assert DynamicsSettings.for_task(PointMass(noise_mode="initial").task).measurement_variance == 0.0
 
 
 def test_cost_channel_transforms():
@@ -505,7 +505,7 @@ def test_noise_free_request_runs_and_says_naive(method):
     model, report = fit_dynamics(tr, None, DynamicsSettings(0.0, method=method), return_report=True)
     reference = fit_dynamics(tr, None, DynamicsSettings(0.0, method="naive"))
     assert (report.method_requested, report.method_used) == (method, "naive")
-    assert any("measurement_noise = 0" in e and "naive" in e for e in report.events), report.events
+    assert any("measurement_variance = 0" in e and "naive" in e for e in report.events), report.events
     np.testing.assert_array_equal(model.Ad, reference.Ad)  # it is the naive fit
 
 
@@ -683,7 +683,7 @@ def test_the_gmm_prior_records_its_fallbacks():
 
     rng = np.random.default_rng(0)
     tuples = rng.standard_normal((20, 5, 3))
-    prior = GMMPrior(max_clusters=4, min_samples_per_cluster=10, min_weight=0.99, random_state=0).fit(tuples)
+    prior = GMMPrior(max_clusters=4, min_samples_per_cluster=10, min_weight=0.99, seed=0).fit(tuples)
     assert len(prior.weights_) == 1  # no component weighs 0.99: the heaviest alone is kept …
     assert any(e.startswith("no component reached min_weight = 0.99") for e in prior.events_)  # … and said
     real = prior._responsibilities
@@ -700,6 +700,6 @@ def test_the_gmm_prior_records_its_fallbacks():
     prior._responsibilities = real
     prior.per_step(tuples)
     assert not any(e.startswith("steps ") for e in prior.events_)
-    clean = GMMPrior(max_clusters=4, min_samples_per_cluster=10, random_state=0).fit(tuples)
+    clean = GMMPrior(max_clusters=4, min_samples_per_cluster=10, seed=0).fit(tuples)
     clean.per_step(tuples)
     assert clean.events_ == []

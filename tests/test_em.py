@@ -36,7 +36,7 @@ def small_cost(nx=NX, nu=NU):
 def exact_feedback(problem):
     """The same problem with a controller that sees the true state (where the closed forms hold)."""
     model, ctl, y = problem
-    return model.replace(measurement_noise=0.0), ctl, y
+    return model.replace(measurement_variance=0.0), ctl, y
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +110,7 @@ def test_state_action_ipopt_equals_closed_form(exact_feedback, mode):
 def test_state_action_kernel_with_measurement_noise(problem):
     """With ϖ > 0 the u-latent kernel equals its NumPy twin, and the closed form refuses."""
     model, ctl, y = problem
-    assert np.all(model.measurement_noise > 0)
+    assert np.all(model.measurement_variance > 0)
     sm = kalman_smoother(closed_loop(model, ctl), y, model.x1_mean, model.x1_cov)
     mom = expected_moments(sm, y)
     am = action_moments(model, ctl, mom)
@@ -119,9 +119,9 @@ def test_state_action_kernel_with_measurement_noise(problem):
     assert solver.objective(ctl.to_theta(), params) == pytest.approx(state_action_expected_loglik(model, ctl, am), rel=1e-12)
     theta, stats = solver.solve(ctl.to_theta(), params, chol_floor=1e-3)
     assert stats["success"] and stats["objective"] > solver.objective(ctl.to_theta(), params)
-    with pytest.raises(ValueError, match="measurement_noise = 0"):
+    with pytest.raises(ValueError, match="measurement_variance = 0"):
         state_action_mstep(model, ctl, mom)
-    with pytest.raises(ValueError, match="measurement_noise = 0"):
+    with pytest.raises(ValueError, match="measurement_variance = 0"):
         ecm_gains(model, ctl, mom)
 
 
@@ -187,7 +187,7 @@ def test_clip_unit_interval():
 
 def test_predicted_cost_to_go_matches_monte_carlo():
     rng = np.random.default_rng(4)
-    model = rand_model(rng, K, NX, NU, NY, noise=0.05, measurement_noise=0.2)
+    model = rand_model(rng, K, NX, NU, NY, noise=0.05, measurement_variance=0.2)
     ctl = random_controller(rng, variance=0.3)
     cost = small_cost()
     V = predicted_cost_to_go(model, ctl, cost)
@@ -197,7 +197,7 @@ def test_predicted_cost_to_go_matches_monte_carlo():
     for k in range(K):
         x_meas = x + np.sqrt(0.2) * rng.normal(size=x.shape)
         u = x_meas @ ctl.F[k].T + ctl.e[k] + rng.normal(size=(n, NU)) @ ctl.chol[k]
-        total += cost.Y(x, u)
+        total += cost.value(x, u)
         w = rng.multivariate_normal(np.zeros(NX), model.Sigma_P[k, :NX, :NX], size=n)
         x = x @ model.Ad[k].T + u @ model.Bd[k].T + model.cd[k] + w
     assert V == pytest.approx(total.mean(), rel=5e-3)
@@ -215,7 +215,7 @@ def test_quadratic_pseudo_observations_carry_the_cost():
     for _ in range(5):
         x, u = rng.normal(size=4) * 5, rng.normal(size=2) * 5
         r = z[0] - (pseudo.Ay[0] @ x + pseudo.By[0] @ u)
-        vals.append(-t * r @ r + t * cost.Y(x, u))
+        vals.append(-t * r @ r + t * cost.value(x, u))
     np.testing.assert_allclose(np.ptp(vals), 0.0, atol=1e-8)
     np.testing.assert_allclose(pseudo.Sigma_P[:, 4:, 4:], np.broadcast_to(np.eye(4) / (2 * t), (K, 4, 4)))
 
@@ -242,7 +242,7 @@ def test_data_mode_needs_data(problem):
     opt = EMTrajectoryOptimizer(small_cost(), EMSettings.paper(mode="data"))
     with pytest.raises(ValueError, match="needs the rollouts' cost channel"):
         opt.fit(model, ctl, iterations=1)
-    with pytest.raises(ValueError, match="NaN or infinite value in sequence 0 at step 1"):
+    with pytest.raises(ValueError, match=r"^y_data: must be finite, got NaN or infinite values \(first at index \(0, 1, 0\)\)"):
         opt.fit(model, ctl, y=np.array([[[0.0], [np.nan], [0.0], [0.0]]]), iterations=1)
 
 
@@ -268,7 +268,7 @@ def test_a_worse_mstep_result_is_replaced_and_recorded(problem, monkeypatch):
 
 def test_an_mstep_that_stops_early_but_raises_the_objective_is_kept_and_recorded(problem):
     model, ctl, y = problem
-    opt = EMTrajectoryOptimizer(small_cost(), EMSettings.paper(mode="data", covariance_update="mstep", ipopt_max_iter=1))
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings.paper(mode="data", covariance_update="mstep", ipopt_max_iterations=1))
     _, hist = opt.fit(model, ctl, y=y, iterations=1)
     rec = hist[0]
     assert rec.aux_mstep > rec.aux_before  # one IPOPT iteration already raised 𝓛 …
@@ -308,7 +308,7 @@ def test_a_failing_newton_step_falls_back_to_the_em_step(problem, monkeypatch):
         return res._replace(theta=np.asarray(theta0, float).copy(), loglik=-np.inf)
 
     monkeypatch.setattr(optimizer_module, "levenberg_marquardt", stuck)
-    opt = EMTrajectoryOptimizer(small_cost(), EMSettings(temperature=1.0))
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings(cost_weight=1.0))
     _, hist = opt.fit(model, ctl, iterations=1)
     it = hist[0]
     assert it.newton["decision"] == "em"
@@ -320,7 +320,7 @@ def test_a_failing_newton_step_falls_back_to_the_em_step(problem, monkeypatch):
 def test_noise_aware_paper_rule_is_monotone(problem):
     """The paper's iteration with the noise-aware closed loop (ϖ > 0 in every test model)."""
     model, ctl, y = problem
-    assert np.all(model.measurement_noise > 0)
+    assert np.all(model.measurement_variance > 0)
     opt = EMTrajectoryOptimizer(small_cost(), EMSettings.paper(mode="data", noise_aware=True, covariance_update="mstep"))
     _, hist = opt.fit(model, ctl, y=y, iterations=10)
     assert np.all(hist.column("loglik_new") >= hist.column("loglik") - 1e-9 * np.abs(hist.column("loglik")))
@@ -328,8 +328,8 @@ def test_noise_aware_paper_rule_is_monotone(problem):
 
 
 def test_settings_from_dict_and_rule_pairing():
-    s = EMSettings.from_dict({"temperature": 0.1, "newton_steps": 3})
-    assert s.temperature == 0.1 and s.newton_steps == 3 and s.step_rule == "newton"
+    s = EMSettings.from_dict({"cost_weight": 0.1, "newton_steps": 3})
+    assert s.cost_weight == 0.1 and s.newton_steps == 3 and s.step_rule == "newton"
     assert EMSettings.from_dict(EMSettings.paper().to_dict()) == EMSettings.paper()
     with pytest.raises(ValueError, match="does not go with step_rule"):
         EMSettings(covariance_update="information")

@@ -76,7 +76,7 @@ def test_loop_rejects_mismatched_settings(env):
 
     opt = EMTrajectoryOptimizer(env.cost, quick_settings())
     with pytest.raises(ValueError, match="cost_channel"):
-        opt.run(env, weak_controller(30), 1, dynamics_settings=DynamicsSettings(measurement_noise=0.3, cost_channel="exp"))
+        opt.run(env, weak_controller(30), 1, dynamics_settings=DynamicsSettings(measurement_variance=0.3, cost_channel="exp"))
     with pytest.raises(ValueError, match="2 conditions"):
         opt.run(env, [weak_controller(30)] * 3, 1)
 
@@ -90,8 +90,8 @@ def test_loop_refuses_to_resume_another_configuration_or_fewer_iterations(env, t
     before = (tmp_path / "history.json").read_text()
     with pytest.raises(UsageError, match="a different conditions;"):
         opt.run(short, [weak_controller(10)] * 2, iterations=2, out_dir=tmp_path)
-    with pytest.raises(UsageError, match="a different settings.temperature;"):
-        EMTrajectoryOptimizer(env.cost, quick_settings(temperature=0.5)).run(
+    with pytest.raises(UsageError, match="a different settings.cost_weight;"):
+        EMTrajectoryOptimizer(env.cost, quick_settings(cost_weight=0.5)).run(
             short, weak_controller(10), iterations=2, conditions=[0], out_dir=tmp_path)
     with pytest.raises(UsageError, match="a different initial_controllers;"):
         opt.run(short, weak_controller(10).with_params(e=np.zeros((10, 2))), iterations=2, conditions=[0],
@@ -124,7 +124,7 @@ def test_loop_names_an_impossible_argument(env, kwargs, match):
 @pytest.mark.parametrize("changes, match", [
     (dict(evaluation_rollouts=1), "evaluation_rollouts: must be an integer >= 2, got 1"),
     (dict(rollouts_per_condition=0), "rollouts_per_condition: must be an integer >= 1, got 0"),
-    (dict(temperature=0.0), "temperature: must be a positive number, got 0.0"),
+    (dict(cost_weight=0.0), "cost_weight: must be a positive number, got 0.0"),
     (dict(seed=-1), "seed: must be a non-negative integer or None, got -1"),
     (dict(iw_prior_dof="1"), "iw_prior_dof: must be a non-negative number"),
     (dict(nonsense=1), "nonsense: unknown EM setting"),
@@ -183,7 +183,7 @@ def test_an_ipopt_error_in_the_identification_keeps_the_start_and_says_so(monkey
 
 
 def test_an_ipopt_error_in_the_exact_model_optimum_says_where(monkeypatch):
-    from emgps_casadi.trajopt import reference
+    from emgps_casadi.evaluation import yardsticks as reference
 
     task = Task(horizon=10)
     nlp = reference._oracle_nlp(10, 4, 2)
@@ -206,7 +206,7 @@ def test_a_rollout_batch_with_non_finite_states_is_fitted_without_them_and_recor
     def overflowing(env_, policy, conditions, n, seed=None, **kw):
         traj = real(env_, policy, conditions, n, seed=seed, **kw)
         calls["n"] += 1
-        if calls["n"] == 1:  # the first fit batch (the evaluations sample through learning_loop.evaluation)
+        if calls["n"] == 1:  # the first fit batch (the evaluations sample through evaluation.fresh_rollouts)
             traj.states[1, 5:] = np.inf
             traj.costs[1, 5:] = np.nan
         return traj

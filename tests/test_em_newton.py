@@ -14,9 +14,9 @@ from emgps_casadi.em import EMSettings, EMTrajectoryOptimizer
 from emgps_casadi.em.steps import levenberg_marquardt
 from emgps_casadi.envs import PointMass, drift_controller
 from emgps_casadi.inference import symbolic_inference
-from emgps_casadi.metrics import success
+from emgps_casadi.evaluation.success_test import success
 from emgps_casadi.rollouts import sample_rollouts
-from emgps_casadi.trajopt.reference import expected_cost, noise_blind_lqr
+from emgps_casadi.evaluation.yardsticks import expected_cost, noise_blind_lqr
 from random_problems import rand_model
 from test_em import K, NU, NX, NY, random_controller, small_cost
 
@@ -47,7 +47,7 @@ def test_newton_rule_reaches_the_maximiser_ipopt_finds(noise_aware):
     rng = np.random.default_rng(11)
     model = rand_model(rng, K, NX, NU, NY)
     ctl = random_controller(rng)
-    opt = EMTrajectoryOptimizer(small_cost(), EMSettings(temperature=1.0, chol_floor=0.3, noise_aware=noise_aware))
+    opt = EMTrajectoryOptimizer(small_cost(), EMSettings(cost_weight=1.0, chol_floor=0.3, noise_aware=noise_aware))
     theta_ref, L_ref, sig = _ipopt_on_loglik(opt, model, ctl)
     new, hist = opt.fit(model, ctl, iterations=6)
     L0, L1 = hist.column("loglik"), hist.column("loglik_new")
@@ -103,7 +103,7 @@ def test_exact_model_from_the_noise_blind_lqr(task, oracle):
     lqr = noise_blind_lqr(task, 0).controller
     new, hist = EMTrajectoryOptimizer(task.make_cost()).fit(model, lqr, iterations=5)
     _check_against_oracle(task, oracle, new, 0.005, 0.65)
-    # the paper's iteration, at its temperature and with its noise-blind closed loop, stays at the LQR
+    # the paper's iteration, at its cost_weight and with its noise-blind closed loop, stays at the LQR
     # (two iterations: each raises 𝓛 by about 1e-6 with IPOPT stopping at Error_In_Step_Computation after
     # 120-170 iterations, 10 s each, so five show the same as two)
     paper, _ = EMTrajectoryOptimizer(task.make_cost(), EMSettings.paper()).fit(model, lqr, iterations=2)

@@ -82,7 +82,7 @@ def test_reward_is_negative_cost_on_true_state():
     _, info = env.reset(seed=0)
     u = np.array([3.0, 4.0])
     _, reward, _, _, _ = env.step(u)
-    assert reward == pytest.approx(-float(env.cost.Y(info["state"], u)))
+    assert reward == pytest.approx(-float(env.cost.value(info["state"], u)))
 
 
 def test_seeded_determinism():
@@ -129,7 +129,7 @@ def test_speed_cap():
 
 @pytest.mark.parametrize(
     "options, match",
-    [({"x0": [1.0, 2.0]}, "x0 must be 4"), ({"condition": 5}, "condition 5 out of range"), ({"x1": 0}, "unknown reset")],
+    [({"x0": [1.0, 2.0]}, r"^x0 .*: must have shape \(4,\), got \(2,\)"), ({"condition": 5}, "condition 5 out of range"), ({"x1": 0}, "unknown reset")],
 )
 def test_bad_reset_options(options, match):
     with pytest.raises(ValueError, match=match):

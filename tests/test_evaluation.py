@@ -7,8 +7,8 @@ from emgps_casadi.config import Task
 from emgps_casadi.em import predicted_cost_to_go
 from emgps_casadi.dynamics.exact import exact_model
 from emgps_casadi.envs import PointMass
-from emgps_casadi.metrics import SuccessTest, final_distance, success, summarize
-from emgps_casadi.trajopt.reference import (
+from emgps_casadi.evaluation.success_test import SuccessTest, final_distance, success, summarize
+from emgps_casadi.evaluation.yardsticks import (
     exact_model_optimum, expected_cost, initial_state_moments, noise_blind_lqr,
 )
 from emgps_casadi.rollouts import Trajectories, sample_rollouts
@@ -100,7 +100,7 @@ def test_initial_noise_mode_moves_the_noise_into_x1():
     t = t.replace(noise__mode="initial")
     m1, P1 = initial_state_moments(t, 0)
     np.testing.assert_allclose(np.diag(P1), [0.4, 0.4, 0.3, 0.3])
-    assert np.all(exact_model(t, 0).measurement_noise == 0.0)
+    assert np.all(exact_model(t, 0).measurement_variance == 0.0)
 
 
 def test_oracle_and_lqr_at_a_larger_measurement_noise():

@@ -99,6 +99,21 @@ def test_success_ridge_quick(tmp_path):
     assert results["git_revision"] in (tmp_path / "success_ridge.md").read_text()
 
 
+def test_tested_action_quick(tmp_path):
+    study = load("tested_action")
+    assert study.main(["--quick", "--out", str(tmp_path), "--doc", str(tmp_path)]) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    runs = {r["weight"]: r for r in results["conditions"]["0"]}
+    doc = (tmp_path / "tested_action.md").read_text()
+    assert results["git_revision"] in doc
+    for w, r in runs.items():  # each table row is the run's last iteration
+        last = r["iterations"][-1]
+        assert f"| {w:g} | {100 * (last['expected_cost'] / r['optimum_cost'] - 1):+.3f} % | " \
+               f"{100 * last['success_probability']:.1f} % |" in doc
+        assert abs(last["success_probability"] - r["monte_carlo"]) <= 4 * np.sqrt(0.25 / r["rollouts"]) + 1e-9
+    assert runs[30.0]["iterations"][-1]["success_probability"] > runs[0.0]["iterations"][-1]["success_probability"]
+
+
 def test_reacher_ring_quick(tmp_path):
     study = load("reacher_ring")
     assert study.main(["--quick", "--out", str(tmp_path), "--doc", str(tmp_path)]) == 0

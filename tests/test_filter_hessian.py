@@ -17,7 +17,7 @@ from random_problems import rand_controller, rand_model
 def problem(seed, K, nx, nu, ny, N):
     rng = np.random.default_rng(seed)
     model, ctrl = rand_model(rng, K, nx, nu, ny), rand_controller(rng, K, nx, nu)
-    model = model.replace(measurement_noise=rng.uniform(0.0, 0.3, nx))  # F ϖ Fᵀ in the loop
+    model = model.replace(measurement_variance=rng.uniform(0.0, 0.3, nx))  # F ϖ Fᵀ in the loop
     return model, ctrl, rng.standard_normal((N, K, ny))
 
 

@@ -189,14 +189,14 @@ def test_the_gymnasium_checker_accepts_it():
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"noise": -1.0}, "noise: must be a non-negative variance, got -1.0"),
+    ({"noise": -1.0}, "noise: must be a non-negative number, got -1.0"),
     ({"noise_mode": "sometimes"}, "noise_mode: unknown value 'sometimes'"),
     ({"horizon": 0}, "horizon: must be a positive integer, got 0"),
     ({"conditions": []}, "conditions: expected a non-empty list"),
     ({"conditions": [(0.0, 0.1, 0.0, 0.0), (0.0, 0.1)]}, r"conditions\[1\]: 2 state entries, conditions\[0\] has 4"),
     ({"conditions": [(0.0, 0.1, 0.0)]}, r"get_state: returned shape \(4,\), expected \(3,\)"),
     ({"conditions": [Condition(mean=(0, 0, 0, 0), cov=((1, 0), (0, 1)))]},
-     r"conditions\[0\]\.cov: expected a finite symmetric 4x4 matrix"),
+     r"conditions\[0\]\.cov: must have shape \(4, 4\)"),
     ({"conditions": [Condition(mean=(0, 0, 0, 0), cov=tuple(map(tuple, -np.eye(4))))]},
      r"conditions\[0\]\.cov: must be positive semidefinite"),
     ({"cost_of": None}, "cost_of: expected a function"),
@@ -216,14 +216,14 @@ def test_bad_resets_and_steps_are_named():
         env.reset(options={"condition": 1})
     with pytest.raises(UsageError, match="condition -1 out of range"):
         env.reset(options={"condition": -1})
-    with pytest.raises(UsageError, match=r"x0: expected 4 finite numbers, got shape \(3,\)"):
+    with pytest.raises(UsageError, match=r"x0: must have shape \(4,\), got \(3,\)"):
         env.reset(options={"x0": [0.0, 0.1, 0.0]})
     with pytest.raises(UsageError, match=r"condition 2 out of range"):
         env.condition_cost(2)
     env.reset(options={"condition": 0})
-    with pytest.raises(UsageError, match=r"action must have shape \(1,\), got \(2,\)"):
+    with pytest.raises(UsageError, match=r"action: must have shape \(1,\), got \(2,\)"):
         env.step(np.zeros(2))
-    with pytest.raises(UsageError, match="action must be finite"):
+    with pytest.raises(UsageError, match="action: must be finite"):
         env.step(np.array([np.nan]))
     with pytest.raises(UsageError, match=r"mujoco_set_state: expected nq \+ nv = 4 numbers \[qpos, qvel\], got shape"):
         mujoco_set_state(env.env, np.zeros(5))

@@ -25,7 +25,7 @@ def test_closed_loop_matches_augmented_noise_map():
     for k in range(K):
         BP = np.vstack([model.Bd[k], model.By[k]])
         # u = F(x + ε) + e + Uᵀη: the measurement noise ε reaches ζ through B^P F
-        M = np.hstack([BP @ ctrl.chol[k].T, BP @ ctrl.F[k] @ np.diag(np.sqrt(model.measurement_noise)), np.eye(nx + ny)])
+        M = np.hstack([BP @ ctrl.chol[k].T, BP @ ctrl.F[k] @ np.diag(np.sqrt(model.measurement_variance)), np.eye(nx + ny)])
         base = np.eye(nu + nx + nx + ny)
         base[nu + nx :, nu + nx :] = model.Sigma_P[k]
         Pi = M @ base @ M.T
@@ -129,8 +129,8 @@ def test_tvlgmodel_properties_and_open_loop():
 
 @pytest.mark.parametrize("name, mutate, message", [
     ("A", lambda a: a.update(A=a["A"][:, :, :1]), r"LGSSM\.A must have shape"),
-    ("b", lambda a: a.update(b=a["b"][:2]), r"LGSSM\.b must have shape \(3, 2\)"),
-    ("C", lambda a: a.update(C=np.where(True, np.nan, a["C"])), r"LGSSM\.C contains NaN"),
+    ("b", lambda a: a.update(b=a["b"][:2]), r"LGSSM\.b: must have shape \(3, 2\)"),
+    ("C", lambda a: a.update(C=np.where(True, np.nan, a["C"])), r"LGSSM\.C: must be finite, got NaN"),
     ("R", lambda a: a.update(R=-a["R"]), r"not positive semi-definite"),
     ("Q", lambda a: a["Q"].__setitem__((1, 0, 1), a["Q"][1, 0, 1] + 1.0),
      r"\[\[Q, S\], \[Sᵀ, R\]\]\[1\] is not symmetric"),
@@ -159,7 +159,7 @@ def test_tvlgmodel_validation():
     bad = dict(fields, Sigma_P=m.Sigma_P - 2.0 * np.eye(3))
     with pytest.raises(ValueError, match=r"TVLGModel\.Sigma_P\[0\] is not positive semi-definite"):
         TVLGModel(**bad)
-    with pytest.raises(ValueError, match=r"TVLGModel\.By must have shape \(3, 1, 1\)"):
+    with pytest.raises(ValueError, match=r"TVLGModel\.By: must have shape \(3, 1, 1\)"):
         TVLGModel(**dict(fields, By=m.By[:, :, :0]))
     with pytest.raises(ValueError, match=r"TVLGModel\.x1_cov"):
         TVLGModel(**dict(fields, x1_cov=-np.eye(2)))

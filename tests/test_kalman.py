@@ -320,7 +320,7 @@ def test_bad_input_raises():
     m1, P1 = np.zeros(2), np.eye(2)
     with pytest.raises(ValueError, match="y must have shape"):
         kalman_smoother(lg, y[:2], m1, P1)
-    with pytest.raises(ValueError, match="y contains NaN"):
+    with pytest.raises(ValueError, match="y: must be finite"):
         kalman_smoother(lg, np.where(np.arange(3)[:, None] == 1, np.nan, y), m1, P1)
     with pytest.raises(ValueError, match="positive semi-definite"):
         kalman_smoother(lg, y, m1, np.diag([1.0, -1.0]))
@@ -332,7 +332,7 @@ def test_bad_input_raises():
         kalman_smoother(lgu, y, m1, P1)
     with pytest.raises(ValueError, match="no input matrices"):
         kalman_smoother(lg, y, m1, P1, u=np.zeros((3, 1)))
-    with pytest.raises(ValueError, match="u contains NaN"):
+    with pytest.raises(ValueError, match="u: must be finite"):
         kalman_smoother(lgu, y, m1, P1, u=np.full((3, 1), np.nan))
     with pytest.raises(ValueError, match="u must have shape"):
         kalman_smoother(lgu, y, m1, P1, u=np.zeros((3, 2)))

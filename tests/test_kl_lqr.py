@@ -32,7 +32,7 @@ def test_quadratic_cost_terms_reproduce_the_cost():
     *_, cost = random_system(rng)
     C, cv = quadratic_cost_terms(cost)
     ys = rng.standard_normal((5, 5))
-    vals = [0.5 * y @ C @ y + cv @ y - cost.Y(y[:3], y[3:]) for y in ys]
+    vals = [0.5 * y @ C @ y + cv @ y - cost.value(y[:3], y[3:]) for y in ys]
     np.testing.assert_allclose(vals, vals[0], atol=1e-10)  # equal up to the constant
 
 

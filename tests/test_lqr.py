@@ -65,7 +65,7 @@ def test_the_oracle_hessian_equals_casadis_hessian_of_the_expected_cost():
     """The moment recursion's second-order adjoint (IPOPT's hess_lag for the oracle) against casadi's own Hessian."""
     import casadi as ca
 
-    from emgps_casadi.trajopt import reference
+    from emgps_casadi.evaluation import yardsticks as reference
 
     task = Task(horizon=6)
     nlp = reference._oracle_nlp(6, 4, 2)

@@ -77,7 +77,7 @@ def test_inference_names_survive_the_split(module):
     # pack_model (nx = nu = ny = 1): Ad, Bd, Ay, By, cd, cy, vec Σ^P, ϖ.
     SP = np.array([[[0.2, 0.03], [0.03, 0.1]]])
     model = TVLGModel(Ad=[[[1.1]]], Bd=[[[0.5]]], Ay=[[[-0.4]]], By=[[[0.25]]], cd=[[0.1]], cy=[[-0.2]], Sigma_P=SP,
-                      x1_mean=[0.3], x1_cov=[[0.4]], measurement_noise=0.05)
+                      x1_mean=[0.3], x1_cov=[[0.4]], measurement_variance=0.05)
     np.testing.assert_array_equal(mod.pack_model(model).ravel(), [1.1, 0.5, -0.4, 0.25, 0.1, -0.2, 0.2, 0.03, 0.03, 0.1, 0.05])
 
     # symbolic_lgssm_loglik, K = 1: y_1 ~ N(C m1 + d, C² P1 + R).

@@ -30,7 +30,7 @@ def simulate(A, B, c, ctl, x0, n, rng, cost):
     for k in range(K):
         U[:, k] = X[:, k] @ ctl.F[k].T + ctl.e[k] + rng.standard_normal((n, ctl.nu)) @ ctl.chol[k]
         X[:, k + 1] = X[:, k] @ A.T + U[:, k] @ B.T + c
-    return X, U, cost.Y(X[:, :-1], U)
+    return X, U, cost.value(X[:, :-1], U)
 
 
 def test_pi2_moves_towards_the_lqr_on_a_linear_quadratic_problem():

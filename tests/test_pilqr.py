@@ -24,7 +24,7 @@ def simulate(c, ctl, n, seed):
     for k in range(K):
         U[:, k] = X[:, k] @ ctl.F[k].T + ctl.e[k] + rng.standard_normal((n, NU)) @ ctl.chol[k]
         X[:, k + 1] = X[:, k] @ A[k].T + U[:, k] @ B[k].T + c[k]
-    return X, U, COST.Y(X[:, :-1], U)
+    return X, U, COST.value(X[:, :-1], U)
 
 
 def true_cost(c, ctl, n=20_000):
@@ -105,7 +105,7 @@ def test_the_replay_starts_from_the_models_mean_initial_state():
     for k in range(K):
         U[:, k] = X[:, k] @ ctl.F[k].T + ctl.e[k] + noise[:, k] @ ctl.chol[k]
         X[:, k + 1] = X[:, k] @ A[k].T + U[:, k] @ B[k].T + c_true[k]
-    Y = COST.Y(X[:, :-1], U)
+    Y = COST.value(X[:, :-1], U)
     expected = replay_by_hand(m1, A, B, c_model, ctl, noise, COST)
     np.testing.assert_allclose(replayed_costs(A, B, c_model, ctl, X, U, COST, m1), expected, rtol=1e-10, atol=1e-10)
     res = pilqr_update(A, B, c_model, np.zeros((K, NX, NX)), COST, ctl, X, U, Y, 0.2, m1, 0.09 * np.eye(NX))

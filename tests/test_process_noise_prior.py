@@ -60,7 +60,7 @@ def test_the_map_process_noise_is_the_closed_form_when_the_states_are_nearly_exa
     Q = np.array([[0.02, 0.005], [0.005, 0.01]])
     N, K, w, psi = 10, 30, 1e-9, 1e-4
     obs, act = _rollouts(rng, A, B, c, Q, N, K, w)
-    s = DynamicsSettings(measurement_noise=w, process_noise_prior_strength=strength, process_noise_prior_scale=psi,
+    s = DynamicsSettings(measurement_variance=w, process_noise_prior_strength=strength, process_noise_prior_scale=psi,
                          ipopt_tolerance=1e-12)
     fit = identify(obs, act, s)
     assert fit.method == "latent-ipopt" and fit.converged
@@ -81,6 +81,6 @@ def test_the_map_process_noise_is_the_closed_form_when_the_states_are_nearly_exa
 
 def test_the_prior_belongs_to_the_latent_ipopt_fit_only():
     with pytest.raises(UsageError, match="process_noise_prior_strength: only the latent-ipopt"):
-        DynamicsSettings(measurement_noise=0.3, method="latent-em", process_noise_prior_strength=10.0)
+        DynamicsSettings(measurement_variance=0.3, method="latent-em", process_noise_prior_strength=10.0)
     with pytest.raises(UsageError, match="process_noise_prior_strength"):
-        DynamicsSettings(measurement_noise=0.3, process_noise_prior_strength=-1.0)
+        DynamicsSettings(measurement_variance=0.3, process_noise_prior_strength=-1.0)

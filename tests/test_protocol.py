@@ -15,7 +15,7 @@ from emgps_casadi.evaluation import (
 from emgps_casadi.evaluation.plots import (
     plot_action_density, plot_cost_boxplots, plot_state_statistics, plot_success,
 )
-from emgps_casadi.metrics import SuccessTest, summarize
+from emgps_casadi.evaluation.success_test import SuccessTest, summarize
 from emgps_casadi.rollouts import Trajectories
 
 

@@ -88,7 +88,7 @@ def test_fingertip_refuses_bad_input():
 
 # -- conditions -------------------------------------------------------------------------------
 @pytest.mark.parametrize("target, words", [((0.2, 0.1), "0.2236"), ((0.01, 0.0), "elbow limit"),
-                                           ((np.nan, 0.0), "finite"), ((0.1,), "2 finite")])
+                                           ((np.nan, 0.0), "finite"), ((0.1,), r"shape \(2,\)")])
 def test_unreachable_or_bad_targets_are_refused(target, words):
     with pytest.raises(UsageError, match=words):
         check_target(target)

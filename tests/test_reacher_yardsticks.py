@@ -7,7 +7,7 @@ import pytest
 from emgps_casadi.controllers import LinearGaussianController
 from emgps_casadi.costs import QuadraticCost
 from emgps_casadi.envs.reacher import ReacherCondition, fingertip, reacher_geometry, reacher_success
-from emgps_casadi.trajopt.reacher_yardsticks import (
+from emgps_casadi.evaluation.reacher_yardsticks import (
     ReacherPlant,
     evaluate,
     inverse_kinematics,
@@ -168,7 +168,7 @@ def test_bad_input_is_refused_with_its_name():
         LQProblem(**{**args, "B": pr.B[:, :3]})
     with pytest.raises(UsageError, match="cost_C must have shape"):
         LQProblem(**{**args, "cost_C": pr.cost_C[:4]})
-    with pytest.raises(UsageError, match="c contains NaN"):
+    with pytest.raises(UsageError, match="^c: must be finite"):
         LQProblem(**{**args, "c": np.where(pr.c > 0, np.nan, pr.c)})
     with pytest.raises(UsageError, match="cost_C must be symmetric"):
         LQProblem(**{**args, "cost_C": pr.cost_C + np.triu(np.ones((6, 6)), 1)})
@@ -286,7 +286,7 @@ def test_noise_blind_ilqr_costs_more_and_fails_the_success_test(behind):
 
 def test_ilqg_refuses_bad_input(behind):
     _, system, _, _ = behind
-    with pytest.raises(UsageError, match="start must be"):
+    with pytest.raises(UsageError, match=r"start: must have shape \(50, 2\)"):
         ilqg(system, np.zeros((3, 2)), 1e-2)
     with pytest.raises(UsageError, match="noise"):
         ilqg(system, np.zeros((50, 2)), -1.0)

@@ -37,7 +37,7 @@ def test_shapes_and_condition_index():
             _, reward, _, _, info = replay.step(tr.actions[n, k])
             assert info["state"] == pytest.approx(tr.states[n, k + 1], rel=1e-12, abs=1e-12)
             assert -reward == pytest.approx(tr.costs[n, k], rel=1e-12, abs=1e-12) and info["cost"] == -reward
-    assert np.abs(env.cost.Y(tr.observations[:, :-1], tr.actions) - tr.costs).max() > 1e-3
+    assert np.abs(env.cost.value(tr.observations[:, :-1], tr.actions) - tr.costs).max() > 1e-3
 
 
 def test_seeding():

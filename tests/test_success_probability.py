@@ -1,4 +1,4 @@
-"""The exact success probability (emgps_casadi.success_probability) against quadrature and Monte Carlo."""
+"""The exact success probability (emgps_casadi.evaluation.success_probability) against quadrature and Monte Carlo."""
 
 import numpy as np
 import pytest
@@ -6,9 +6,9 @@ from scipy import integrate, stats
 
 from emgps_casadi import UsageError
 from emgps_casadi.config import Task
-from emgps_casadi.success_probability import ellipse_pair_probability, success_test_moments
+from emgps_casadi.evaluation.success_probability import ellipse_pair_probability, success_test_moments
 from emgps_casadi.tasks import exact_linear_model, system_of
-from emgps_casadi.trajopt.reference import exact_model_optimum, noise_blind_lqr
+from emgps_casadi.evaluation.yardsticks import exact_model_optimum, noise_blind_lqr
 
 POS, POS_R, ACT, ACT_R = (5.0, 20.0), (0.8, 2.0), (0.0, 0.0), (0.4, 1.5)
 
@@ -86,7 +86,7 @@ def test_the_moments_match_the_closed_loop_and_bad_inputs_are_named(oracle):
     assert np.all(np.linalg.eigvalsh(cov) > 0)
     with pytest.raises(UsageError, match=r"A, B, c must be \[4, 4\], \[4, 2\], \[4\]"):
         success_test_moments(A[:2], B, c, ctl, m1, P1, 0.3)
-    with pytest.raises(UsageError, match="mean \\[4\\] and cov \\[4, 4\\] must be finite"):
+    with pytest.raises(UsageError, match="^mean: must be finite"):
         ellipse_pair_probability(np.full(4, np.nan), cov, POS, POS_R, ACT, ACT_R)
     # the tested action a function of the position (a diverging controller's case): the limit, against
     # a Monte-Carlo count of the same degenerate Gaussian, where it used to raise

@@ -48,7 +48,7 @@ TINY = f'''
 seeds = [0]
 variants = ["GPS:PI", "EM-GPS:PI"]
 tasks = ["{TASK}"]
-noise = [0.3]
+measurement_variances = [0.3]
 horizons = [10]
 quick = true
 
@@ -68,7 +68,7 @@ n_rollouts = 2
     ("quick = true", "quick = true\ncolour = 1", "unknown key 'colour'"),
     ("em_iterations = 1", "em_iteratons = 1", "study: unknown setting 'em_iteratons'"),
     ("horizons = [10]", "horizons = [1]", "horizons ≥ 2"),
-    ("noise = [0.3]", "noise = []", "noise: must be a non-empty list"),
+    ("measurement_variances = [0.3]", "measurement_variances = []", "measurement_variances: must be a non-empty list"),
 ])
 def test_a_bad_sweep_file_is_one_line_naming_the_key(tmp_path, old, new, message):
     import re

@@ -138,7 +138,7 @@ def test_every_task_cost_expansion_matches_finite_differences(path):
 
 def test_the_reacher_success_test_on_hand_built_cases():
     from emgps_casadi.envs.reacher import reacher_geometry
-    from emgps_casadi.trajopt.reacher_yardsticks import inverse_kinematics
+    from emgps_casadi.evaluation.reacher_yardsticks import inverse_kinematics
 
     task = load_task(Path(MODELS[0]).parent / "reacher.toml")
     system = system_of(task)

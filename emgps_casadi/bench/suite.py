@@ -40,7 +40,7 @@ from ..inference.filter_hessian import FilterHessian, filter_hessian
 from ..inference.graphs import SymbolicInference
 from ..policy import PolicyLearner, PolicySettings, targets_from_controllers
 from ..rollouts import Trajectories, sample_rollouts
-from ..trajopt.reference import _OracleNLP
+from ..evaluation.yardsticks import _OracleNLP
 from ..files import git_revision
 from .problems import em_problem
 from .timing import Figure, measure, once
@@ -70,12 +70,12 @@ def build_figures(K: int = 30, N: int = 10) -> list[Figure]:
     nx, nu, ny = pm.nx, pm.nu, pm.ny
     s = EMSettings()
     out = []
-    t, _ = once(lambda: MStepSolver(K, nx, nu, ny, s.latent, s.iw_prior_dof, s.iw_prior_scale, s.ipopt_tol,
-                                    s.ipopt_max_iter))
+    t, _ = once(lambda: MStepSolver(K, nx, nu, ny, s.latent, s.iw_prior_dof, s.iw_prior_scale, s.ipopt_tolerance,
+                                    s.ipopt_max_iterations))
     out.append(Figure("build.mstep", f"M-step NLP (IPOPT, K={K})", t, 1, 1))
     t, _ = once(lambda: FilterHessian(K, nx, nu, ny))
     out.append(Figure("build.filter_hessian", "Newton Hessian: per-step derivatives", t, 1, 1, "any N"))
-    noise = tuple(float(v) for v in np.broadcast_to(prob.dynamics.measurement_noise, (nx,)))
+    noise = tuple(float(v) for v in np.broadcast_to(prob.dynamics.measurement_variance, (nx,)))
     t, _ = once(lambda: identification_solver.__wrapped__(nx, nu, K, N, noise, 500, 1e-8))
     out.append(Figure("build.identification", f"identification NLP (K={K}, N={N})", t, 1, 1, "per N"))
     t, _ = once(lambda: _OracleNLP(K, nx, nu))

@@ -29,7 +29,7 @@ def _is_user_error(err: BaseException) -> bool:
 def _flagged(err: BaseException, flags: dict) -> UsageError:
     """Return ``err`` as a UsageError that names the flag the user typed.
 
-    A leading ``setting:`` becomes the flag; a resumed run's ``a different settings.temperature``
+    A leading ``setting:`` becomes the flag; a resumed run's ``a different settings.cost_weight``
     gets the flag beside it.
     """
     message = str(err)

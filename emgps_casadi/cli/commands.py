@@ -1,6 +1,6 @@
 """The ``emgps`` commands: each takes its parsed flags, calls one library entry point and prints its lines.
 
-A flag that sets a settings field has the dest ``GROUP.FIELD`` (``em.temperature``; see
+A flag that sets a settings field has the dest ``GROUP.FIELD`` (``em.cost_weight``; see
 :mod:`.parser`); :func:`chosen` collects the fields the user set, leaving the others to the class.
 """
 
@@ -48,7 +48,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from ..evaluation.evaluate_run import evaluate_run
+    from ..study.evaluate_run import evaluate_run
 
     return printed(evaluate_run(args.run_dir, n_dists=args.n_dists, n_rollouts=args.n_rollouts,
                                 test_seed=args.test_seed, test_spread=args.test_spread, noise=args.noise,

@@ -2,7 +2,7 @@
 
 A flag that sets a settings field is declared once, from the tables below: its default is left to
 the settings class (``None`` here), its help is the field's docstring (or the table's text) and the
-class's default (:mod:`~emgps_casadi.field_docs`), and its dest is ``GROUP.FIELD`` (``em.temperature``,
+class's default (:mod:`~emgps_casadi.field_docs`), and its dest is ``GROUP.FIELD`` (``em.cost_weight``,
 collected by :func:`~.commands.chosen`). :func:`~emgps_casadi.cli.main` declares the commands' flags
 only when the command line names a command, so that ``emgps --help`` imports no stage of the pipeline.
 """
@@ -21,15 +21,16 @@ from .commands import cmd_bench, cmd_em, cmd_evaluate, cmd_reproduce, cmd_rollou
 EM_SETTINGS = (
     ("--step-rule", "step_rule", "STEP_RULES",
      "newton: Newton-accelerated EM on the mean parameters, Σ shrunk; paper: the full M-step and the "
-     "information-matrix update, with the paper's temperature and a noise-blind closed loop unless those flags say "
+     "information-matrix update, with the paper's cost weight and a noise-blind closed loop unless those flags say "
      "otherwise"),
     ("--mode", "mode", "OBSERVATION_MODES", "observation mode (SPEC §6)"),
     ("--covariance-update", "covariance_update", "COVARIANCE_UPDATES", "covariance update"),
-    ("--temperature", "temperature", float, None),
+    ("--cost-weight", "cost_weight", float, None),
     ("--noise-aware", "noise_aware", bool, "plan with the measurement noise F ϖ Fᵀ of feedback on measured states"),
     ("--latent", "latent", "LATENTS", "auxiliary function of the M-step"),
     ("--inner-iterations", "inner_iterations", int, None),
     ("--newton-steps", "newton_steps", int, None),
+    ("--tested-action-weight", "tested_action_weight", float, None),
     ("--rollouts", "rollouts_per_condition", int, "rollouts per condition and iteration"),
     ("--eval-rollouts", "evaluation_rollouts", int, "fresh rollouts per evaluation"),
     ("--seed", "seed", int, "random seed"),

@@ -19,6 +19,12 @@ of the E-step. Two layers (SPEC §2.5):
 The noise-aware methods are ``latent-ipopt``, ``latent-em`` and ``bcls`` (whose identified
 model is used for the smoothing in the same way). The naive method is GPS's fit: measured
 tuples, the GMM prior as is.
+
+Read top-down, one call of :func:`fit_dynamics` goes: :func:`.identification.identify` (the
+pooled model, SPEC §2.5, with its likelihood in :mod:`.likelihood`) → :func:`.latent.smooth_states`
+(the denoised tuples) → :class:`.prior.GMMPrior` (SPEC §2.1) → :func:`.posterior.niw_posterior`
+and :func:`.posterior.condition_gaussian` (SPEC §2.2) → the model. The helpers below
+:func:`fit_dynamics` come in the order it calls them.
 """
 
 from __future__ import annotations
@@ -99,163 +105,53 @@ class FitReport(NamedTuple):
         }
 
 
-# -- data --------------------------------------------------------------------------------------
-
-
-def cost_channel_values(costs, channel: str = "linear", scale: float = 0.01) -> np.ndarray:
-    """Return the cost channel ``y_k`` modelled by the dynamics fit (SPEC §1, §6).
+class DynamicsFitter:
+    """Fits the dynamics iteration after iteration, with a buffer, a GMM prior and warm starts.
 
     Parameters
     ----------
-    costs : array [..., K]
-        The quadratic costs ``Y_k`` (``Trajectories.costs``).
-    channel : {"linear", "exp"}
-        ``"linear"``: ``y = -β·Y`` (the log of the paper's observation, computed from ``Y`` so it
-        never underflows); ``"exp"``: ``y = exp(-β·Y)`` (paper eq. 4).
-    scale : float
-        β.
+    settings : DynamicsSettings
 
-    Returns
-    -------
-    array [..., K]
-    """
-    costs = np.asarray(costs, dtype=float)
-    if check_cost_channel(channel) == "linear":
-        return -scale * costs
-    return np.exp(-scale * costs)
-
-
-def dynamics_tuples(states, actions, y) -> np.ndarray:
-    """Return the tuples ``t_k = [x_k, u_k, x_{k+1}, y_k]`` of SPEC §2.
-
-    Parameters
+    Attributes
     ----------
-    states : array [N, K+1, nx]
-        Measured (or smoothed) states.
-    actions : array [N, K, nu]
-    y : array [N, K]
-        Cost channel.
+    buffer_ : deque of Trajectories
+        The last ``settings.buffer_length`` iterations' rollouts (the current one included).
+    prior_ : GMMPrior or None
+        The VB-GMM prior (``settings.use_gmm``), refitted each iteration on its own buffer.
+    model_ : TVLGModel
+        The latest fitted model.
+    report_ : dict
+        The latest fit's report as JSON data (:meth:`FitReport.to_dict`): method requested and
+        used, convergence, iterations and their cap, and every fallback (``"events"``); one per
+        iteration for a run's history.
+    fit_report_ : FitReport
+        The same report with the identified model; ``fit_report_.identified`` warm-starts the
+        next identification.
 
-    Returns
-    -------
-    array [N, K, 2·nx + nu + 1]
+    Examples
+    --------
+    >>> fitter = DynamicsFitter(DynamicsSettings.for_task(task))   # doctest: +SKIP
+    >>> model = fitter.fit(trajectories).model_                     # doctest: +SKIP
     """
-    return np.concatenate([states[:, :-1], actions, states[:, 1:], np.asarray(y)[..., None]], axis=2)
 
+    def __init__(self, settings: DynamicsSettings):
+        self.settings = settings
+        self.buffer_: deque = deque(maxlen=settings.buffer_length)
+        self.prior_ = GMMPrior.from_settings(settings) if settings.use_gmm else None
+        self.model_: TVLGModel | None = None
+        self.fit_report_: FitReport | None = None
+        self.report_: dict | None = None
 
-def _latent_tuple_cov(states: LatentStates, nx: int, nu: int) -> np.ndarray:
-    """Return ``Cov(t_k | data)`` [K, D, D]: only the latent ``x_k, x_{k+1}`` blocks are non-zero."""
-    K = states.cross_covs.shape[0]
-    D = 2 * nx + nu + 1
-    out = np.zeros((K, D, D))
-    a, b = slice(0, nx), slice(nx + nu, 2 * nx + nu)
-    out[:, a, a] = states.covs[:K]
-    out[:, b, b] = states.covs[1:]
-    out[:, b, a] = states.cross_covs
-    out[:, a, b] = np.swapaxes(states.cross_covs, 1, 2)
-    return out
-
-
-def check_trajectories(traj: Trajectories, name: str = "trajectories", need_costs: bool = True) -> None:
-    """Raise ``ValueError`` naming the rollout and time step of the first NaN or infinite value."""
-    arrays = {"observations": traj.observations, "actions": traj.actions}
-    if need_costs:
-        arrays["costs"] = traj.costs
-    for field, arr in arrays.items():
-        arr = np.asarray(arr, dtype=float)
-        bad = ~np.isfinite(arr)
-        if np.any(bad):
-            idx = tuple(np.argwhere(bad)[0])
-            raise UsageError(
-                f"{name}.{field} contains a non-finite value ({arr[idx]}) at rollout (sample) {idx[0]}, "
-                f"time step {idx[1]}"
-            )
-
-
-# -- the pooled prior --------------------------------------------------------------------------
-
-
-def _pooled_moments(tuples, extra_cov):
-    """Return the mean and covariance of the tuples pooled over rollouts and time steps."""
-    M, K, D = tuples.shape
-    flat = tuples.reshape(M * K, D)
-    mean = flat.mean(axis=0)
-    d = flat - mean
-    cov = d.T @ d / (M * K) + (0.0 if extra_cov is None else extra_cov.mean(axis=0))
-    return mean, symmetrise(cov)
-
-
-def _condition(mean, cov, nz: int, s: DynamicsSettings, events: list, stage: str):
-    """Return :func:`condition_gaussian`'s output; its fallbacks go into ``events`` under ``stage``."""
-    found: list[str] = []
-    out = condition_gaussian(mean, cov, nz, s.regularization, found)
-    events.extend(f"{stage} {e}" for e in found)
-    return out
-
-
-def _niw_prior(tuples, extra_cov, ident: IdentifiedModel, gmm_moments, s: DynamicsSettings, nx: int, nu: int,
-               events: list):
-    """Return the per-step NIW prior ``(ω0 [K, D], Λ0 [K, D, D])`` around the pooled model."""
-    K, D = tuples.shape[1], tuples.shape[2]
-    nz = nx + nu
-    if gmm_moments is not None:
-        mean_z, cov_zz = gmm_moments.mean[:, :nz], gmm_moments.cov[:, :nz, :nz]
-        # The GMM's own conditional supplies the cost row: it follows the cost's curvature
-        # along the trajectory, which one pooled linear regression cannot.
-        Ag, cg, Sg = _condition(gmm_moments.mean, gmm_moments.cov, nz, s, events, "GMM prior")
-        Ay, cy, Syy, Sxy = Ag[:, nx:], cg[:, nx:], Sg[:, nx:, nx:], Sg[:, :nx, nx:]
-    else:
-        pm, pc = _pooled_moments(tuples, extra_cov)
-        mean_z, cov_zz = np.broadcast_to(pm[:nz], (K, nz)), np.broadcast_to(pc[:nz, :nz], (K, nz, nz))
-        Ap, cp, Sp = _condition(pm, pc, nz, s, events, "pooled prior")
-        Ay, cy, Syy, Sxy = (np.broadcast_to(a, (K,) + a.shape) for a in (Ap[nx:], cp[nx:], Sp[nx:, nx:], Sp[:nx, nx:]))
-    Ax = np.broadcast_to(np.concatenate([ident.A, ident.B], axis=1), (K, nx, nz))
-    A0 = np.concatenate([Ax, Ay], axis=1)
-    c0 = np.concatenate([np.broadcast_to(ident.c, (K, nx)), cy], axis=1)
-    Sig = np.empty((K, D - nz, D - nz))
-    Sig[:, :nx, :nx] = ident.Q
-    Sig[:, :nx, nx:] = Sxy
-    Sig[:, nx:, :nx] = np.swapaxes(Sxy, 1, 2)
-    Sig[:, nx:, nx:] = Syy
-    Sig = floor_eigenvalues(Sig, s.min_variance)
-    cov_zz = symmetrise(cov_zz) + s.regularization * np.eye(nz)
-    return joint_from_conditional(mean_z, cov_zz, A0, c0, Sig)
-
-
-def _naive_prior(tuples, gmm_moments, s: DynamicsSettings, nz: int):
-    """Return GPS's prior: the GMM's per-step moments, or the tuples pooled over time."""
-    K, D = tuples.shape[1], tuples.shape[2]
-    if gmm_moments is not None:
-        return gmm_moments.mean, gmm_moments.cov
-    pm, pc = _pooled_moments(tuples, None)
-    pc = pc.copy()
-    pc[:nz, :nz] += s.regularization * np.eye(nz)
-    return np.broadcast_to(pm, (K, D)), np.broadcast_to(pc, (K, D, D))
-
-
-# -- the per-step posterior --------------------------------------------------------------------
-
-
-def _posterior_model(tuples, extra_cov, prior_mean, prior_cov, s: DynamicsSettings, nx: int, nu: int, events: list):
-    """Return ``(A [K, nx+1, nz], c [K, nx+1], Σ^P [K, nx+1, nx+1])`` of SPEC §2.2–2.3."""
-    M = tuples.shape[0]
-    nz = nx + nu
-    mean_hat, cov_hat = empirical_moments(tuples, extra_cov)
-    k0 = n0 = s.prior_strength
-    mean, cov = niw_posterior(mean_hat, cov_hat, M, prior_mean, prior_cov, k0, n0)
-    at = mean_hat if s.conditioning_mean == "empirical" else mean
-    A, c, Sigma = _condition(at, cov, nz, s, events, "per-step posterior")
-    return A, c, floor_eigenvalues(Sigma, s.min_variance)
-
-
-def _to_model(A, c, Sigma, x1_mean, x1_cov, nx: int, measurement_noise) -> TVLGModel:
-    return TVLGModel(
-        Ad=A[:, :nx, :nx], Bd=A[:, :nx, nx:], Ay=A[:, nx:, :nx], By=A[:, nx:, nx:], cd=c[:, :nx], cy=c[:, nx:],
-        Sigma_P=Sigma, x1_mean=x1_mean, x1_cov=x1_cov, measurement_noise=measurement_noise,
-    )
-
-
-# -- the fit -----------------------------------------------------------------------------------
+    def fit(self, trajectories: Trajectories) -> "DynamicsFitter":
+        """Add an iteration's rollouts and refit; returns ``self``."""
+        history = list(self.buffer_)[-(self.settings.buffer_length - 1) :] if self.settings.buffer_length > 1 else []
+        init = self.fit_report_.identified if self.fit_report_ is not None else None
+        model, report = fit_dynamics(
+            trajectories, self.prior_, self.settings, history=history, init=init, return_report=True
+        )
+        self.buffer_.append(trajectories)
+        self.model_, self.fit_report_, self.report_ = model, report, report.to_dict()
+        return self
 
 
 def fit_dynamics(
@@ -314,7 +210,7 @@ def fit_dynamics(
     t0 = time.perf_counter()
     if settings is None:
         raise UsageError(
-            "fit_dynamics needs settings: DynamicsSettings(measurement_noise=ϖ) (the known noise variance)"
+            "fit_dynamics needs settings: DynamicsSettings(measurement_variance=ϖ) (the known noise variance)"
         )
     if not isinstance(trajectories, Trajectories):
         raise TypeError(f"trajectories must be a Trajectories batch, got {type(trajectories).__name__}")
@@ -336,7 +232,7 @@ def fit_dynamics(
     y = cost_channel_values(trajectories.costs, s.cost_channel, s.cost_scale)
     noise_aware = s.method != "naive" and not s.noise_free
     nz = nx + nu
-    R = None if s.noise_free else s.measurement_noise_cov(nx)
+    R = None if s.noise_free else s.measurement_covariance(nx)
 
     def latent_tuples(A, B, c, Q, m1, P1):
         st = smooth_states(A, B, c, Q, m1, P1, R, obs, act)
@@ -377,8 +273,8 @@ def fit_dynamics(
         x1_mean, x1_cov = initial_sample_moments(states.means[:, 0], states.covs[0], s.min_variance)
     # A model of the true states (noise-aware methods) is driven by a controller that sees
     # x̃ = x + ε; the naive model's state *is* x̃, so its controller sees it exactly.
-    measurement_noise = np.diag(s.measurement_noise_cov(nx)) if s.method != "naive" else np.zeros(nx)
-    model = _to_model(A, c, Sigma, x1_mean, x1_cov, nx, measurement_noise)
+    measurement_variance = np.diag(s.measurement_covariance(nx)) if s.method != "naive" else np.zeros(nx)
+    model = _to_model(A, c, Sigma, x1_mean, x1_cov, nx, measurement_variance)
     if not return_report:
         return model
     report = FitReport(
@@ -390,50 +286,151 @@ def fit_dynamics(
     return model, report
 
 
-class DynamicsFitter:
-    """Fits the dynamics iteration after iteration, with a buffer, a GMM prior and warm starts.
+# -- the steps of the fit, in the order fit_dynamics takes them ------------------------------
+
+
+def check_trajectories(traj: Trajectories, name: str = "trajectories", need_costs: bool = True) -> None:
+    """Raise ``ValueError`` naming the rollout and time step of the first NaN or infinite value."""
+    arrays = {"observations": traj.observations, "actions": traj.actions}
+    if need_costs:
+        arrays["costs"] = traj.costs
+    for field, arr in arrays.items():
+        arr = np.asarray(arr, dtype=float)
+        bad = ~np.isfinite(arr)
+        if np.any(bad):
+            idx = tuple(np.argwhere(bad)[0])
+            raise UsageError(
+                f"{name}.{field} contains a non-finite value ({arr[idx]}) at rollout (sample) {idx[0]}, "
+                f"time step {idx[1]}"
+            )
+
+
+def cost_channel_values(costs, channel: str = "linear", scale: float = 0.01) -> np.ndarray:
+    """Return the cost channel ``y_k`` modelled by the dynamics fit (SPEC §1, §6).
 
     Parameters
     ----------
-    settings : DynamicsSettings
+    costs : array [..., K]
+        The quadratic costs ``Y_k`` (``Trajectories.costs``).
+    channel : {"linear", "exp"}
+        ``"linear"``: ``y = -β·Y`` (the log of the paper's observation, computed from ``Y`` so it
+        never underflows); ``"exp"``: ``y = exp(-β·Y)`` (paper eq. 4).
+    scale : float
+        β.
 
-    Attributes
-    ----------
-    buffer_ : deque of Trajectories
-        The last ``settings.buffer_length`` iterations' rollouts (the current one included).
-    prior_ : GMMPrior or None
-        The VB-GMM prior (``settings.use_gmm``), refitted each iteration on its own buffer.
-    model_ : TVLGModel
-        The latest fitted model.
-    report_ : dict
-        The latest fit's report as JSON data (:meth:`FitReport.to_dict`): method requested and
-        used, convergence, iterations and their cap, and every fallback (``"events"``); one per
-        iteration for a run's history.
-    fit_report_ : FitReport
-        The same report with the identified model; ``fit_report_.identified`` warm-starts the
-        next identification.
-
-    Examples
-    --------
-    >>> fitter = DynamicsFitter(DynamicsSettings.for_task(task))   # doctest: +SKIP
-    >>> model = fitter.fit(trajectories).model_                     # doctest: +SKIP
+    Returns
+    -------
+    array [..., K]
     """
+    costs = np.asarray(costs, dtype=float)
+    if check_cost_channel(channel) == "linear":
+        return -scale * costs
+    return np.exp(-scale * costs)
 
-    def __init__(self, settings: DynamicsSettings):
-        self.settings = settings
-        self.buffer_: deque = deque(maxlen=settings.buffer_length)
-        self.prior_ = GMMPrior.from_settings(settings) if settings.use_gmm else None
-        self.model_: TVLGModel | None = None
-        self.fit_report_: FitReport | None = None
-        self.report_: dict | None = None
 
-    def fit(self, trajectories: Trajectories) -> "DynamicsFitter":
-        """Add an iteration's rollouts and refit; returns ``self``."""
-        history = list(self.buffer_)[-(self.settings.buffer_length - 1) :] if self.settings.buffer_length > 1 else []
-        init = self.fit_report_.identified if self.fit_report_ is not None else None
-        model, report = fit_dynamics(
-            trajectories, self.prior_, self.settings, history=history, init=init, return_report=True
-        )
-        self.buffer_.append(trajectories)
-        self.model_, self.fit_report_, self.report_ = model, report, report.to_dict()
-        return self
+def dynamics_tuples(states, actions, y) -> np.ndarray:
+    """Return the tuples ``t_k = [x_k, u_k, x_{k+1}, y_k]`` of SPEC §2.
+
+    Parameters
+    ----------
+    states : array [N, K+1, nx]
+        Measured (or smoothed) states.
+    actions : array [N, K, nu]
+    y : array [N, K]
+        Cost channel.
+
+    Returns
+    -------
+    array [N, K, 2·nx + nu + 1]
+    """
+    return np.concatenate([states[:, :-1], actions, states[:, 1:], np.asarray(y)[..., None]], axis=2)
+
+
+def _latent_tuple_cov(states: LatentStates, nx: int, nu: int) -> np.ndarray:
+    """Return ``Cov(t_k | data)`` [K, D, D]: only the latent ``x_k, x_{k+1}`` blocks are non-zero."""
+    K = states.cross_covs.shape[0]
+    D = 2 * nx + nu + 1
+    out = np.zeros((K, D, D))
+    a, b = slice(0, nx), slice(nx + nu, 2 * nx + nu)
+    out[:, a, a] = states.covs[:K]
+    out[:, b, b] = states.covs[1:]
+    out[:, b, a] = states.cross_covs
+    out[:, a, b] = np.swapaxes(states.cross_covs, 1, 2)
+    return out
+
+
+def _niw_prior(tuples, extra_cov, ident: IdentifiedModel, gmm_moments, s: DynamicsSettings, nx: int, nu: int,
+               events: list):
+    """Return the per-step NIW prior ``(ω0 [K, D], Λ0 [K, D, D])`` around the pooled model."""
+    K, D = tuples.shape[1], tuples.shape[2]
+    nz = nx + nu
+    if gmm_moments is not None:
+        mean_z, cov_zz = gmm_moments.mean[:, :nz], gmm_moments.cov[:, :nz, :nz]
+        # The GMM's own conditional supplies the cost row: it follows the cost's curvature
+        # along the trajectory, which one pooled linear regression cannot.
+        Ag, cg, Sg = _condition(gmm_moments.mean, gmm_moments.cov, nz, s, events, "GMM prior")
+        Ay, cy, Syy, Sxy = Ag[:, nx:], cg[:, nx:], Sg[:, nx:, nx:], Sg[:, :nx, nx:]
+    else:
+        pm, pc = _pooled_moments(tuples, extra_cov)
+        mean_z, cov_zz = np.broadcast_to(pm[:nz], (K, nz)), np.broadcast_to(pc[:nz, :nz], (K, nz, nz))
+        Ap, cp, Sp = _condition(pm, pc, nz, s, events, "pooled prior")
+        Ay, cy, Syy, Sxy = (np.broadcast_to(a, (K,) + a.shape) for a in (Ap[nx:], cp[nx:], Sp[nx:, nx:], Sp[:nx, nx:]))
+    Ax = np.broadcast_to(np.concatenate([ident.A, ident.B], axis=1), (K, nx, nz))
+    A0 = np.concatenate([Ax, Ay], axis=1)
+    c0 = np.concatenate([np.broadcast_to(ident.c, (K, nx)), cy], axis=1)
+    Sig = np.empty((K, D - nz, D - nz))
+    Sig[:, :nx, :nx] = ident.Q
+    Sig[:, :nx, nx:] = Sxy
+    Sig[:, nx:, :nx] = np.swapaxes(Sxy, 1, 2)
+    Sig[:, nx:, nx:] = Syy
+    Sig = floor_eigenvalues(Sig, s.min_variance)
+    cov_zz = symmetrise(cov_zz) + s.regularization * np.eye(nz)
+    return joint_from_conditional(mean_z, cov_zz, A0, c0, Sig)
+
+
+def _naive_prior(tuples, gmm_moments, s: DynamicsSettings, nz: int):
+    """Return GPS's prior: the GMM's per-step moments, or the tuples pooled over time."""
+    K, D = tuples.shape[1], tuples.shape[2]
+    if gmm_moments is not None:
+        return gmm_moments.mean, gmm_moments.cov
+    pm, pc = _pooled_moments(tuples, None)
+    pc = pc.copy()
+    pc[:nz, :nz] += s.regularization * np.eye(nz)
+    return np.broadcast_to(pm, (K, D)), np.broadcast_to(pc, (K, D, D))
+
+
+def _pooled_moments(tuples, extra_cov):
+    """Return the mean and covariance of the tuples pooled over rollouts and time steps."""
+    M, K, D = tuples.shape
+    flat = tuples.reshape(M * K, D)
+    mean = flat.mean(axis=0)
+    d = flat - mean
+    cov = d.T @ d / (M * K) + (0.0 if extra_cov is None else extra_cov.mean(axis=0))
+    return mean, symmetrise(cov)
+
+
+def _condition(mean, cov, nz: int, s: DynamicsSettings, events: list, stage: str):
+    """Return :func:`condition_gaussian`'s output; its fallbacks go into ``events`` under ``stage``."""
+    found: list[str] = []
+    out = condition_gaussian(mean, cov, nz, s.regularization, found)
+    events.extend(f"{stage} {e}" for e in found)
+    return out
+
+
+def _posterior_model(tuples, extra_cov, prior_mean, prior_cov, s: DynamicsSettings, nx: int, nu: int, events: list):
+    """Return ``(A [K, nx+1, nz], c [K, nx+1], Σ^P [K, nx+1, nx+1])`` of SPEC §2.2–2.3."""
+    M = tuples.shape[0]
+    nz = nx + nu
+    mean_hat, cov_hat = empirical_moments(tuples, extra_cov)
+    k0 = n0 = s.prior_strength
+    mean, cov = niw_posterior(mean_hat, cov_hat, M, prior_mean, prior_cov, k0, n0)
+    at = mean_hat if s.conditioning_mean == "empirical" else mean
+    A, c, Sigma = _condition(at, cov, nz, s, events, "per-step posterior")
+    return A, c, floor_eigenvalues(Sigma, s.min_variance)
+
+
+def _to_model(A, c, Sigma, x1_mean, x1_cov, nx: int, measurement_variance) -> TVLGModel:
+    return TVLGModel(
+        Ad=A[:, :nx, :nx], Bd=A[:, :nx, nx:], Ay=A[:, nx:, :nx], By=A[:, nx:, nx:], cd=c[:, :nx], cy=c[:, nx:],
+        Sigma_P=Sigma, x1_mean=x1_mean, x1_cov=x1_cov, measurement_variance=measurement_variance,
+    )

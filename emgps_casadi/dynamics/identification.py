@@ -298,22 +298,22 @@ def em_fit(observations, actions, R, init: IdentifiedModel, max_iterations=3000,
 
 
 @lru_cache(maxsize=8)
-def _solver(nx: int, nu: int, K: int, N: int, measurement_noise: tuple, max_iterations: int, tolerance: float):
+def _solver(nx: int, nu: int, K: int, N: int, measurement_variance: tuple, max_iterations: int, tolerance: float):
     """Return IPOPT on ``-(loglik + log prior(Q)) / (N (K+1))`` with an exact Hessian, built once per shape.
 
-    The parameters are ``(vec Y, vec U, a, b)``, the last two the prior's coefficients
+    The parameters are ``(vec X̃, vec U, a, b)``, the last two the prior's coefficients
     (:func:`~.likelihood.process_noise_prior_coefficients`; ``0, 0`` for none), so one solver serves
     every prior strength.
     """
-    f = identification_loglik_function(nx, nu, K, N, np.diag(measurement_noise))
+    f = identification_loglik_function(nx, nu, K, N, np.diag(measurement_variance))
     prior = process_noise_log_prior_function(nx, nu)
     theta = ca.MX.sym("theta", identification_layout(nx, nu).size)
-    Y = ca.MX.sym("Y", nx, (K + 1) * N)
+    Xm = ca.MX.sym("X_measured", nx, (K + 1) * N)
     U = ca.MX.sym("U", nu, K * N)
     a, b = ca.MX.sym("a"), ca.MX.sym("b")
-    p = ca.vertcat(ca.vec(Y), ca.vec(U), a, b)
+    p = ca.vertcat(ca.vec(Xm), ca.vec(U), a, b)
     # Per-measurement scaling, so IPOPT's tolerance means the same for every data size.
-    obj = -(f(theta, Y, U) + prior(theta, a, b)) / (N * (K + 1))
+    obj = -(f(theta, Xm, U) + prior(theta, a, b)) / (N * (K + 1))
     opts = {
         "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
         "ipopt.max_iter": int(max_iterations), "ipopt.tol": float(tolerance),
@@ -362,9 +362,9 @@ def ipopt_fit(observations, actions, R, init: IdentifiedModel, max_iterations=50
     nx = observations.shape[2]
     noise = tuple(float(v) for v in np.diag(R))
     solver = _solver(nx, nu, K, N, noise, int(max_iterations), float(tolerance))
-    Y, U = pack_identification_data(observations, actions)
+    Xm, U = pack_identification_data(observations, actions)
     qa, qb = (float(v) for v in process_noise_prior)
-    p = np.concatenate([Y.reshape(-1, order="F"), U.reshape(-1, order="F"), [qa, qb]])
+    p = np.concatenate([Xm.reshape(-1, order="F"), U.reshape(-1, order="F"), [qa, qb]])
     lbx = theta_lower_bounds(nx, nu, min_variance)
     x0 = pack_theta(init.A, init.B, init.c, init.Q, init.x1_mean, init.x1_cov, min_variance)
     x0 = np.maximum(x0, lbx + 1e-3 * np.sqrt(min_variance))  # strictly inside the bounds
@@ -450,10 +450,10 @@ def identify(observations, actions, settings, init: IdentifiedModel | None = Non
         model = naive_fit(observations, actions, s.min_variance * np.eye(nx), **kw)
         if s.method == "naive":
             return model
-        note = f"{s.method}: measurement_noise = 0, so the states are exact and least squares is the " \
+        note = f"{s.method}: measurement_variance = 0, so the states are exact and least squares is the " \
                "maximum-likelihood fit; ran the naive fit"
         return model._replace(events=model.events + (note,))
-    R = s.measurement_noise_cov(nx)
+    R = s.measurement_covariance(nx)
     if s.method == "naive":
         return naive_fit(observations, actions, R, **kw)
     if s.method == "bcls":

@@ -1,7 +1,7 @@
 """The identification Kalman likelihood as a CasADi graph (SPEC §2.5); a pure graph builder.
 
 ``log p(x̃_1 .. x̃_{K+1} | A, B, c, Q, m1, P1)`` for ``N`` rollouts with known inputs and the
-known measurement covariance ``R = diag(measurement_noise)``; it is the likelihood that
+known measurement covariance ``R = diag(measurement_variance)``; it is the likelihood that
 :func:`emgps_casadi.inference.kalman_smoother` computes numerically on the identification
 LGSSM of :mod:`.latent`, and the generic graph :func:`emgps_casadi.inference.symbolic_lgssm_loglik`
 symbolically (the tests check all three agree), written for exact first and second derivatives.
@@ -111,12 +111,12 @@ def _upper_inverse(U: ca.SX) -> ca.SX:
 
 
 @lru_cache(maxsize=8)
-def _kernels(nx: int, nu: int, measurement_noise: tuple):
+def _kernels(nx: int, nu: int, measurement_variance: tuple):
     """Return the SX kernels ``unpack: θ -> (A, B, c, Q, m1, P1)`` and one covariance step.
 
     ``cov_step(P, A, Q) -> (G, S⁻¹, log det S, P_next)`` with ``S = P + R`` (``C = I``),
     ``G = P S⁻¹ = I - R S⁻¹``, ``P_{k|k} = P - P S⁻¹ P = R - R S⁻¹ R`` and
-    ``P_next = A P_{k|k} Aᵀ + Q``. The covariances do not depend on the data. ``R = diag(measurement_noise)``
+    ``P_next = A P_{k|k} Aᵀ + Q``. The covariances do not depend on the data. ``R = diag(measurement_variance)``
     is a constant of the kernel, and ``S`` is inverted through its Cholesky factor: both
     keep the kernel, and so the exact Hessian, small. Per-step kernels called ``K + 1``
     times build much faster than one flat SX function of the whole pass.
@@ -137,7 +137,7 @@ def _kernels(nx: int, nu: int, measurement_noise: tuple):
         "unpack", [th], [A, B, th[lay.c.start : lay.c.stop], LQ @ LQ.T, th[lay.m1.start : lay.m1.stop], LP @ LP.T],
         ["theta"], ["A", "B", "c", "Q", "m1", "P1"],
     )
-    r = np.asarray(measurement_noise, dtype=float)
+    r = np.asarray(measurement_variance, dtype=float)
     R = ca.SX(ca.DM(ca.Sparsity.diag(nx), r.tolist()))  # structurally diagonal: fewer operations
     P = ca.SX.sym("P", nx, nx)
     As = ca.SX.sym("A", nx, nx)
@@ -167,11 +167,11 @@ def measurement_noise_key(R, nx: int) -> tuple:
 
 
 @lru_cache(maxsize=16)
-def _loglik_function(nx: int, nu: int, K: int, N: int, measurement_noise: tuple) -> ca.Function:
-    unpack, cov_step = _kernels(nx, nu, measurement_noise)
+def _loglik_function(nx: int, nu: int, K: int, N: int, measurement_variance: tuple) -> ca.Function:
+    unpack, cov_step = _kernels(nx, nu, measurement_variance)
     lay = identification_layout(nx, nu)
     theta = ca.MX.sym("theta", lay.size)
-    Y = ca.MX.sym("Y", nx, (K + 1) * N)
+    Xm = ca.MX.sym("X_measured", nx, (K + 1) * N)
     U = ca.MX.sym("U", nu, K * N)
     A, B, c, Q, m1, P = unpack(theta)
     M = ca.repmat(m1, 1, N)
@@ -179,17 +179,17 @@ def _loglik_function(nx: int, nu: int, K: int, N: int, measurement_noise: tuple)
     ll = -0.5 * N * (K + 1) * nx * LOG_2PI
     for k in range(K + 1):
         G, Sinv, logdet, P_next = cov_step(P, A, Q)
-        E = Y[:, k * N : (k + 1) * N] - M
+        E = Xm[:, k * N : (k + 1) * N] - M
         ll = ll - 0.5 * (N * logdet + ca.sum1(ca.sum2(E * (Sinv @ E))))
         if k < K:
             # Measurement update, then prediction, of all rollouts' means at once.
             M = A @ (M + G @ E) + B @ U[:, k * N : (k + 1) * N] + C
             P = P_next
-    return ca.Function("identification_loglik", [theta, Y, U], [ll], ["theta", "Y", "U"], ["loglik"])
+    return ca.Function("identification_loglik", [theta, Xm, U], [ll], ["theta", "X_measured", "U"], ["loglik"])
 
 
 def identification_loglik_function(nx: int, nu: int, K: int, N: int, R) -> ca.Function:
-    """Return the CasADi Function ``(θ, Y, U) -> log-likelihood`` of ``N`` rollouts.
+    """Return the CasADi Function ``(θ, X̃, U) -> log-likelihood`` of ``N`` rollouts.
 
     Parameters
     ----------
@@ -201,7 +201,7 @@ def identification_loglik_function(nx: int, nu: int, K: int, N: int, R) -> ca.Fu
     Returns
     -------
     casadi.Function
-        Inputs ``theta [size]``, ``Y [nx, (K+1)·N]`` (column ``k·N + n`` is ``x̃_{k+1}`` of
+        Inputs ``theta [size]``, ``X_measured [nx, (K+1)·N]`` (column ``k·N + n`` is ``x̃_{k+1}`` of
         rollout ``n``; see :func:`pack_identification_data`) and ``U [nu, K·N]``; output the summed
         log-likelihood ``-½ Σ_k [N (nx log 2π + log det S_k) + Σ_n ε_knᵀ S_k⁻¹ ε_kn]``. Built
         once per ``(nx, nu, K, N, R)`` and cached.
@@ -210,7 +210,7 @@ def identification_loglik_function(nx: int, nu: int, K: int, N: int, R) -> ca.Fu
 
 
 def pack_identification_data(observations, actions):
-    """Return ``(Y [nx, (K+1)·N], U [nu, K·N])``: the time-major columns the graph takes.
+    """Return ``(X̃ [nx, (K+1)·N], U [nu, K·N])``: the time-major columns the graph takes.
 
     The layout of every sequence graph of the package (:func:`emgps_casadi.inference.pack_sequences`).
     """

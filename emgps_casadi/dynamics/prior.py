@@ -18,7 +18,7 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import BayesianGaussianMixture
 from threadpoolctl import threadpool_limits
 
-from ..errors import UsageError
+from ..errors import UsageError, finite_array
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +58,7 @@ class GMMPrior:
         Passed to ``BayesianGaussianMixture`` (the authors: 100, 1e-5, 1e-2).
     weight_concentration_prior_type : str
         ``"dirichlet_distribution"`` (SPEC §2.1: a Dirichlet weight prior) or ``"dirichlet_process"``.
-    random_state : int or None
+    seed : int or None
 
     Attributes
     ----------
@@ -91,7 +91,7 @@ class GMMPrior:
         tol: float = 1e-5,
         mean_precision_prior: float = 1e-2,
         weight_concentration_prior_type: str = "dirichlet_distribution",
-        random_state: int | None = 0,
+        seed: int | None = 0,
     ):
         self.max_clusters = max_clusters
         self.min_samples_per_cluster = min_samples_per_cluster
@@ -101,7 +101,7 @@ class GMMPrior:
         self.tol = tol
         self.mean_precision_prior = mean_precision_prior
         self.weight_concentration_prior_type = weight_concentration_prior_type
-        self.random_state = random_state
+        self.seed = seed
         self.buffer_: deque = deque(maxlen=buffer_length)
         self._gmm: BayesianGaussianMixture | None = None
 
@@ -116,7 +116,7 @@ class GMMPrior:
             max_iter=settings.gmm_max_iter,
             tol=settings.gmm_tol,
             mean_precision_prior=settings.gmm_mean_precision_prior,
-            random_state=settings.random_state,
+            seed=settings.seed,
         )
 
     @property
@@ -146,14 +146,11 @@ class GMMPrior:
         -------
         self
         """
-        tuples = np.asarray(tuples, dtype=float)
+        tuples = finite_array("tuples", tuples)
         if tuples.ndim == 2:
             tuples = tuples[None]
         if tuples.ndim != 3 or tuples.shape[0] * tuples.shape[1] == 0:
             raise UsageError(f"tuples must have shape (N, K, D) with N, K >= 1, got {tuples.shape}")
-        if not np.all(np.isfinite(tuples)):
-            n, k, _ = np.argwhere(~np.isfinite(tuples))[0]
-            raise UsageError(f"tuples contain NaN or infinite values (rollout {n}, time step {k})")
         if self.buffer_ and self.buffer_[-1].shape[-1] != tuples.shape[-1]:
             raise UsageError(
                 f"tuple dimension changed from {self.buffer_[-1].shape[-1]} to {tuples.shape[-1]}; "
@@ -179,7 +176,7 @@ class GMMPrior:
                 max_iter=self.max_iter,
                 tol=self.tol,
                 warm_start=True,
-                random_state=self.random_state,
+                random_state=self.seed,
             )
         # The mixture's matrices are tiny (D ≈ 11): threaded BLAS only adds synchronisation,
         # which made each fit up to 5x slower on a loaded 2-core machine.

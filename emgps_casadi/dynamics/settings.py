@@ -7,13 +7,13 @@ naming them.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..costs import check_cost_channel
-from ..errors import UsageError
+from ..errors import UsageError, check_nonnegative, check_positive, finite_array
+from ..settings import Settings
 
 METHODS = ("latent-ipopt", "latent-em", "bcls", "naive")
 """Identification methods: latent-state maximum likelihood by IPOPT or by EM (SPEC §2.5),
@@ -24,14 +24,17 @@ CONDITIONING_MEANS = ("empirical", "posterior")
 
 
 @dataclass(frozen=True)
-class DynamicsSettings:
+class DynamicsSettings(Settings):
     """Settings of :func:`~emgps_casadi.dynamics.fit_dynamics` (SPEC §2).
 
-    Only ``measurement_noise`` has no default: the noise level is a property of the task
+    Only ``measurement_variance`` has no default: the noise level is a property of the task
     (:meth:`for_task` reads it), and guessing it would silently bias the fit (SPEC §2.5).
     """
 
-    measurement_noise: float | tuple[float, ...]
+    KIND = "dynamics setting"
+    RENAMED = {"measurement_noise": "measurement_variance", "random_state": "seed"}
+
+    measurement_variance: float | tuple[float, ...]
     """ϖ, the known measurement-noise *variance* of ``x̃ = x + N(0, ϖ I)``: a number, or one
     variance per state dimension. ``0`` means the states are measured exactly."""
 
@@ -134,8 +137,8 @@ class DynamicsSettings:
     process_noise_prior_scale: float = 1e-6
     """``ψ``: the per-dimension variance the process-noise prior shrinks ``Q`` towards."""
 
-    random_state: int | None = 0
-    """Seed of the GMM's initialisation."""
+    seed: int | None = 0
+    """Seed of the GMM's initialisation (scikit-learn's ``random_state``)."""
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -146,28 +149,24 @@ class DynamicsSettings:
                 f"conditioning_mean: unknown value {self.conditioning_mean!r} "
                 f"(choose from {', '.join(CONDITIONING_MEANS)})"
             )
-        w = np.atleast_1d(np.asarray(self.measurement_noise, dtype=float))
-        if w.ndim != 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
+        w = np.atleast_1d(finite_array("measurement_variance", self.measurement_variance))
+        if w.ndim != 1 or np.any(w < 0):
             raise UsageError(
-                f"measurement_noise: must be a non-negative variance or one per state, got {self.measurement_noise!r}"
+                f"measurement_variance: must be a non-negative variance or one per state, got {self.measurement_variance!r}"
             )
         if w.size > 1 and (np.any(w == 0) and np.any(w > 0)):
-            raise UsageError("measurement_noise: either all state dimensions are noisy or none is")
+            raise UsageError("measurement_variance: either all state dimensions are noisy or none is")
         object.__setattr__(
-            self, "measurement_noise", float(w[0]) if w.size == 1 else tuple(float(v) for v in w)
+            self, "measurement_variance", float(w[0]) if w.size == 1 else tuple(float(v) for v in w)
         )
         positive = ("exploration_variance", "cost_scale", "tolerance", "ipopt_tolerance", "min_variance",
                     "process_noise_prior_scale")
         for name in positive:
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-                raise UsageError(f"{name}: must be a positive number, got {v!r}")
+            check_positive(name, getattr(self, name), allow_none=False)
         nonneg = ("prior_strength", "regularization", "gmm_min_weight", "gmm_mean_precision_prior", "gmm_tol",
                   "process_noise_prior_strength")
         for name in nonneg:
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
-                raise UsageError(f"{name}: must be a non-negative number, got {v!r}")
+            check_nonnegative(name, getattr(self, name), allow_none=False)
         if self.gmm_min_weight >= 1:
             raise UsageError(f"gmm_min_weight: must be below 1, got {self.gmm_min_weight}")
         ints = {
@@ -185,54 +184,25 @@ class DynamicsSettings:
             raise UsageError(f"use_gmm: expected True or False, got {self.use_gmm!r}")
 
     # -- helpers ---------------------------------------------------------------------------
-    def measurement_noise_cov(self, nx: int) -> np.ndarray:
+    def measurement_covariance(self, nx: int) -> np.ndarray:
         """Return the measurement covariance ``ϖ I`` (or ``diag(ϖ)``), shape [nx, nx]."""
-        w = np.atleast_1d(np.asarray(self.measurement_noise, dtype=float))
+        w = np.atleast_1d(np.asarray(self.measurement_variance, dtype=float))
         if w.size not in (1, nx):
-            raise UsageError(f"measurement_noise has {w.size} entries but the state has {nx} dimensions")
+            raise UsageError(f"measurement_variance has {w.size} entries but the state has {nx} dimensions")
         return np.diag(np.broadcast_to(w, (nx,)).astype(float))
 
     @property
     def noise_free(self) -> bool:
         """Whether the states are measured exactly (``ϖ = 0``)."""
-        return not np.any(np.asarray(self.measurement_noise) > 0)
-
-    def replace(self, **changes) -> "DynamicsSettings":
-        """Return a validated copy with some fields replaced (unknown names raise ``ValueError``)."""
-        known = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise UsageError(f"{unknown[0]}: unknown dynamics setting (known: {', '.join(sorted(known))})")
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        """Return the settings as plain data (JSON/TOML-ready)."""
-        d = dataclasses.asdict(self)
-        if isinstance(d["measurement_noise"], tuple):
-            d["measurement_noise"] = list(d["measurement_noise"])
-        return d
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "DynamicsSettings":
-        """Return validated settings from plain data; unknown keys raise ``ValueError``."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise UsageError(f"{unknown[0]}: unknown dynamics setting (known: {', '.join(sorted(known))})")
-        if "measurement_noise" not in data:
-            raise UsageError("measurement_noise: missing (the known noise variance of the task)")
-        data = dict(data)
-        if isinstance(data["measurement_noise"], list):
-            data["measurement_noise"] = tuple(data["measurement_noise"])
-        return cls(**data)
+        return not np.any(np.asarray(self.measurement_variance) > 0)
 
     @classmethod
     def for_task(cls, task, **overrides) -> "DynamicsSettings":
-        """Return settings whose ``measurement_noise`` is the task's (0 under ``noise.mode = "initial"``),
+        """Return settings whose ``measurement_variance`` is the task's (0 under ``noise.mode = "initial"``),
         with the task's system's own defaults (:attr:`~emgps_casadi.tasks.System.dynamics_defaults`), then ``overrides``."""
         from ..tasks import system_class
 
         noise = task.noise
-        measurement_noise = noise.variance if noise.mode == "measurement" else 0.0
+        measurement_variance = noise.variance if noise.mode == "measurement" else 0.0
         defaults = system_class(task.system).dynamics_defaults
-        return cls(measurement_noise=measurement_noise).replace(**{**defaults, **overrides})
+        return cls(measurement_variance=measurement_variance).replace(**{**defaults, **overrides})

@@ -26,8 +26,8 @@ def ecm_gains(model: TVLGModel, controller: LinearGaussianController, moments: M
     ``G_k = (B^Pᵀ Π_k⁻¹ B^P)⁻¹ B^Pᵀ Π_k⁻¹ (Ψ_k - Ā_k S_k) S_k⁻¹`` with ``G_k = [F_k, e_k]`` (SPEC §5).
     Exact for state feedback only: with measurement noise ``Π_k`` depends on ``F_k`` too.
     """
-    if np.any(model.measurement_noise > 0):
-        raise UsageError("the closed-form ECM gains need measurement_noise = 0; use the IPOPT M-step")
+    if np.any(model.measurement_variance > 0):
+        raise UsageError("the closed-form ECM gains need measurement_variance = 0; use the IPOPT M-step")
     Pi = closed_loop_noise(model, controller)
     BP, Abar = model.BP, model.Abar
     nx = model.nx
@@ -59,7 +59,7 @@ def action_moments(model: TVLGModel, controller: LinearGaussianController, momen
     ``K_u = Σ B^Pᵀ Π⁻¹``; with ``M = [G - K_u Γ, K_u]`` acting on ``[z̄; ζ]``,
     ``E[u z̄ᵀ] = M [S; Ψ]`` and ``E[uuᵀ] = N(Σ - K_u B^P Σ) + M [[S, Ψᵀ], [Ψ, Φ]] Mᵀ``.
     ``Σ`` is the effective action noise ``Σ_k + F_k diag(ϖ) F_kᵀ`` of a controller acting on
-    measured states (the model's ``measurement_noise``).
+    measured states (the model's ``measurement_variance``).
     """
     Gamma = closed_loop_gamma(model, controller)
     Pi = closed_loop_noise(model, controller)
@@ -86,8 +86,8 @@ def state_action_mstep(model: TVLGModel, controller: LinearGaussianController, m
     state feedback: with measurement noise the action noise ``Σ + F diag(ϖ) Fᵀ`` couples
     ``F`` and ``Σ`` (use the IPOPT M-step).
     """
-    if np.any(model.measurement_noise > 0):
-        raise UsageError("the closed-form state-action M-step needs measurement_noise = 0; use the IPOPT M-step")
+    if np.any(model.measurement_variance > 0):
+        raise UsageError("the closed-form state-action M-step needs measurement_variance = 0; use the IPOPT M-step")
     am = action_moments(model, controller, moments)
     nx = model.nx
     G = np.linalg.solve(np.swapaxes(am.S, 1, 2), np.swapaxes(am.Euz, 1, 2)).swapaxes(1, 2)

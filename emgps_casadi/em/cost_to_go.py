@@ -21,7 +21,7 @@ def predicted_cost_to_go(model: TVLGModel, controller: LinearGaussianController,
     estimate. The state moments are propagated forward in closed form: with
     ``u = F x + e + noise`` the joint moments of ``y = [x; u]`` are ``[m; F m + e]`` and
     ``[[P, P Fᵀ], [F P, F P Fᵀ + Σ_k]]``, and ``E[½ yᵀ C y + cᵀ y + k]`` is exact for them.
-    The model's ``measurement_noise`` ϖ accounts for a controller acting on
+    The model's ``measurement_variance`` ϖ accounts for a controller acting on
     ``x̃ = x + N(0, diag ϖ)``: its action noise is then ``Σ_k + F_k diag(ϖ) F_kᵀ``.
     """
     m = np.asarray(model.x1_mean if m1 is None else m1, dtype=float)

@@ -65,11 +65,11 @@ def _state_action_q_sx(theta_k, par, nx: int, nu: int):
     o = nu * nu + nu * n1
     S = ca.reshape(par[o : o + n1 * n1], n1, n1)
     N = par[o + n1 * n1]
-    measurement_noise = par[o + n1 * n1 + 1 : o + n1 * n1 + 1 + nx]
+    measurement_variance = par[o + n1 * n1 + 1 : o + n1 * n1 + 1 + nx]
     F, e, U = theta_step_sx(theta_k, nx, nu)
     G = ca.horzcat(F, e)
     # the action noise of a controller acting on measured states: Σ + F diag(ϖ) Fᵀ
-    Sig = U.T @ U + F @ ca.diag(measurement_noise) @ F.T
+    Sig = U.T @ U + F @ ca.diag(measurement_variance) @ F.T
     W = Euu - G @ Euz.T - Euz @ G.T + G @ S @ G.T
     L = ca.chol(Sig)  # upper factor, Sig = LᵀL, exact in SX for these small sizes
     Linv = ca.solve(L, ca.SX.eye(nu))
@@ -78,12 +78,12 @@ def _state_action_q_sx(theta_k, par, nx: int, nu: int):
     return -0.5 * (N * (nu * LOG_2PI + logdet) + tr)
 
 
-def pack_action_moments(am: ActionMoments, measurement_noise) -> np.ndarray:
+def pack_action_moments(am: ActionMoments, measurement_variance) -> np.ndarray:
     """Return the u-latent kernel's parameter columns [nu² + nu(nx+1) + (nx+1)² + 1 + nx, K]."""
     K, nx = am.S.shape[0], am.S.shape[1] - 1
     vec = lambda a: np.stack([m.reshape(-1, order="F") for m in a])  # noqa: E731
     cols = [vec(am.Euu), vec(am.Euz), vec(am.S), np.full((K, 1), float(am.N)),
-            np.broadcast_to(np.asarray(measurement_noise, dtype=float), (K, nx))]
+            np.broadcast_to(np.asarray(measurement_variance, dtype=float), (K, nx))]
     return np.concatenate(cols, axis=1).T
 
 
@@ -155,7 +155,7 @@ class MStepSolver:
         if self.latent == "state":
             cols = np.vstack([pack_model(model), pack_moments(moments)])
         else:
-            cols = pack_action_moments(action_moments, model.measurement_noise)
+            cols = pack_action_moments(action_moments, model.measurement_variance)
         return cols.reshape(-1, order="F")
 
     @property

@@ -25,7 +25,7 @@ import numpy as np
 from ..costs import QuadraticCost, QuadraticExpansion, check_cost_channel
 from ..numerics import sample_gaussian, symmetrise
 from ..inference import LGSSM, TVLGModel, closed_loop
-from ..errors import UsageError
+from ..errors import UsageError, finite_array
 
 
 
@@ -89,25 +89,25 @@ def as_expansion(cost, K: int) -> QuadraticExpansion:
                      f"(emgps_casadi.costs.expand_along), got {type(cost).__name__}")
 
 
-def quadratic_pseudo_model(model: TVLGModel, cost, temperature: float) -> tuple[TVLGModel, np.ndarray]:
+def quadratic_pseudo_model(model: TVLGModel, cost, cost_weight: float) -> tuple[TVLGModel, np.ndarray]:
     """Return the model with the cost row replaced by pseudo-observations, and their values [K, ny].
 
     ``cost`` is a :class:`QuadraticCost` or a :class:`QuadraticExpansion` (SPEC §12). The new
-    outputs are ``L_k [x_k; u_k]`` with noise ``I / (2 temperature)`` independent of the
-    dynamics noise; observing ``z_k`` multiplies the likelihood by ``exp(-temperature · ℓ_k)``
+    outputs are ``L_k [x_k; u_k]`` with noise ``I / (2 cost_weight)`` independent of the
+    dynamics noise; observing ``z_k`` multiplies the likelihood by ``exp(-cost_weight · ℓ_k)``
     up to a constant, exactly for a quadratic cost.
     """
-    if temperature <= 0:
-        raise UsageError(f"temperature must be positive, got {temperature}")
+    if cost_weight <= 0:
+        raise UsageError(f"cost_weight must be positive, got {cost_weight}")
     K, nx = model.K, model.nx
     L, z, _ = pseudo_observations(as_expansion(cost, K), nx)
     ny = L.shape[1]
     Sigma_P = np.zeros((K, nx + ny, nx + ny))
     Sigma_P[:, :nx, :nx] = model.Sigma_P[:, :nx, :nx]
-    Sigma_P[:, nx:, nx:] = np.eye(ny) / (2.0 * temperature)
+    Sigma_P[:, nx:, nx:] = np.eye(ny) / (2.0 * cost_weight)
     pseudo = TVLGModel(
         Ad=model.Ad, Bd=model.Bd, Ay=L[:, :, :nx].copy(), By=L[:, :, nx:].copy(), cd=model.cd, cy=np.zeros((K, ny)),
-        Sigma_P=Sigma_P, x1_mean=model.x1_mean, x1_cov=model.x1_cov, measurement_noise=model.measurement_noise,
+        Sigma_P=Sigma_P, x1_mean=model.x1_mean, x1_cov=model.x1_cov, measurement_variance=model.measurement_variance,
     )
     return pseudo, z
 
@@ -132,7 +132,7 @@ def make_observations(
     cost,
     y_data=None,
     cost_channel: str = "linear",
-    temperature: float = 1.0,
+    cost_weight: float = 1.0,
 ) -> ObservationProblem:
     """Return the :class:`ObservationProblem` of ``mode`` (SPEC §6) on a fitted ``model``.
 
@@ -143,24 +143,21 @@ def make_observations(
     cost : QuadraticCost, or a cost's :class:`QuadraticExpansion` along the trajectory (used by ``quadratic``)
     y_data : array [N, K, ny] or [K, ny], the rollouts' cost channel (required by ``data``)
     cost_channel : the transform the model's output row carries (``target`` needs its zero-cost value)
-    temperature : ``λ - 1`` of ``quadratic``
+    cost_weight : ``λ - 1`` of ``quadratic``
     """
     K, ny = model.K, model.ny
     if mode == "quadratic":
-        pseudo, targets = quadratic_pseudo_model(model, cost, temperature)
+        pseudo, targets = quadratic_pseudo_model(model, cost, cost_weight)
         return ObservationProblem(pseudo, targets[None], False)
     if mode == "target":
         return ObservationProblem(model, np.full((1, K, ny), zero_cost_value(cost_channel)), False)
     if mode == "data":
         if y_data is None:
             raise UsageError("mode 'data' needs the rollouts' cost channel y_data [N, K, ny]")
-        y = np.asarray(y_data, dtype=float)
+        y = finite_array("y_data", y_data)
         y = y[None] if y.ndim == 2 else y
         if y.ndim != 3 or y.shape[1:] != (K, ny):
             raise UsageError(f"y_data must have shape (N, K, ny) = (N, {K}, {ny}), got {np.shape(y_data)}")
-        if not np.all(np.isfinite(y)):
-            n, k = np.argwhere(~np.isfinite(y))[0][:2]
-            raise UsageError(f"y_data has a NaN or infinite value in sequence {n} at step {k}")
         return ObservationProblem(model, y, False)
     if mode == "simulated":
         return ObservationProblem(model, np.zeros((1, K, ny)), True)

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..controllers import LinearGaussianController
-from ..costs import QuadraticCost, QuadraticExpansion, expand_along
+from ..costs import QuadraticCost, QuadraticExpansion, TestedAction, expand_along, with_tested_action_penalty
 from ..inference import closed_loop, expected_moments, filter_hessian, kalman_filter, kalman_smoother
 from .closed_form import action_moments
 from .cost_to_go import predicted_cost_to_go
@@ -101,16 +101,24 @@ class EMTrajectoryOptimizer:
     settings : EMSettings, optional
     cost_channel : "linear" | "exp"
         The transform of the cost the model's output row carries (what the dynamics fit used).
+    tested_action : TestedAction, optional
+        The action the task's success test looks at (:meth:`~emgps_casadi.tasks.System.tested_action`):
+        with ``settings.tested_action_weight > 0`` EM's objective adds the penalty on it
+        (:class:`~emgps_casadi.costs.TestedActionPenalty`); the predicted cost-to-go stays the task's.
 
-    The model's ``measurement_noise`` (the variance of the noise on the states the controller
+    The model's ``measurement_variance`` (the variance of the noise on the states the controller
     acts on) enters the closed loop as action noise ``F diag(ϖ) Fᵀ`` unless
     ``settings.noise_aware`` is off.
     """
 
-    def __init__(self, cost, settings: EMSettings | None = None, cost_channel: str = "linear"):
+    def __init__(self, cost, settings: EMSettings | None = None, cost_channel: str = "linear",
+                 tested_action: TestedAction | None = None):
         self.cost = cost
         self.settings = EMSettings() if settings is None else settings
         self.cost_channel = cost_channel
+        self.tested_action = tested_action
+        if self.settings.tested_action_weight:
+            with_tested_action_penalty(cost, tested_action, self.settings.tested_action_weight)  # refuse early
 
     # -- one fixed model ---------------------------------------------------------------------
     def problem(self, model, y=None, cost=None, controller=None, m1=None) -> ObservationProblem:
@@ -120,14 +128,15 @@ class EMTrajectoryOptimizer:
         ``model`` from ``m1`` (SPEC §12).
         """
         s = self.settings
-        cost = self.cost if cost is None else cost
+        cost = with_tested_action_penalty(self.cost if cost is None else cost, self.tested_action,
+                                          s.tested_action_weight)
         if not s.noise_aware:
-            model = model.replace(measurement_noise=0.0)
+            model = model.replace(measurement_variance=0.0)
         if s.mode == "quadratic" and not isinstance(cost, (QuadraticCost, QuadraticExpansion)):
             if controller is None:
                 raise UsageError("problem: a cost that is not quadratic needs the controller to expand it along")
             cost = expand_along(cost, model, controller, m1)
-        return make_observations(s.mode, model, cost, y, self.cost_channel, s.temperature)
+        return make_observations(s.mode, model, cost, y, self.cost_channel, s.cost_weight)
 
     def fit(self, model, controller0: LinearGaussianController, y=None, m1=None, P1=None, iterations: int = 10,
             rng: np.random.Generator | None = None, cost=None):
@@ -184,8 +193,8 @@ class EMTrajectoryOptimizer:
         K, nx, nu, ny = pm.K, pm.nx, pm.nu, pm.ny
         t0 = time.perf_counter()
         newton_rule = s.step_rule == "newton"
-        tol = s.newton_fallback_tol if newton_rule else s.ipopt_tol
-        solver = mstep_solver(K, nx, nu, ny, s.latent, s.iw_prior_dof, s.iw_prior_scale, tol, s.ipopt_max_iter)
+        tol = s.newton_fallback_tol if newton_rule else s.ipopt_tolerance
+        solver = mstep_solver(K, nx, nu, ny, s.latent, s.iw_prior_dof, s.iw_prior_scale, tol, s.ipopt_max_iterations)
         t_build = time.perf_counter() - t0  # the M-step NLP, built on the first call per shape
         executed = controller
         if newton_rule:

@@ -97,7 +97,8 @@ def run_em_task(task: str | Path | Task, out: str | Path, *, iterations: int | N
     each = range(len(task.conditions)) if conditions is None else conditions
     controller0 = [system.initial_controller(start, variance, c) for c in each]
     dyn = DynamicsSettings.for_task(task, **dynamics)
-    opt = EMTrajectoryOptimizer(system.cost(each[0]), em, cost_channel=dyn.cost_channel)
+    opt = EMTrajectoryOptimizer(system.cost(each[0]), em, cost_channel=dyn.cost_channel,
+                                tested_action=system.tested_action())
     _, records = opt.run(env, controller0, iterations, dynamics_settings=dyn, conditions=conditions, out_dir=out,
                          progress=progress)
     fig = plot_em_history(records, title=f"{task.name}: EM, {em.step_rule} step, mode {em.mode}")

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..config import UsageError
-from ..learning_loop.evaluation import EVALUATION_ROLLOUTS
+from ..errors import check_nonnegative, check_positive
+from ..settings import Settings
+from ..evaluation.fresh_rollouts import EVALUATION_ROLLOUTS
 
 OBSERVATION_MODES = ("quadratic", "target", "data", "simulated")
 """What the E-step conditions on (SPEC §6); see :mod:`emgps_casadi.em.observations`."""
@@ -37,12 +38,15 @@ closed-form M-step and more missing information)."""
 
 
 @dataclass(frozen=True)
-class EMSettings:
+class EMSettings(Settings):
     """Settings of :class:`~emgps_casadi.em.EMTrajectoryOptimizer`.
 
     An impossible value raises :class:`~emgps_casadi.config.UsageError` (a ``ValueError``) whose
     message starts with the field's name.
     """
+
+    KIND = "EM setting"
+    RENAMED = {"temperature": "cost_weight", "ipopt_tol": "ipopt_tolerance", "ipopt_max_iter": "ipopt_max_iterations"}
 
     step_rule: str = "newton"
     """See :data:`STEP_RULES`. Measured on the exact point mass (``docs/em_optimum.md``): from the
@@ -62,7 +66,7 @@ class EMSettings:
     ``step_rule="paper"``: ``"information"`` (paper eqs. 17–18, ``σ ← 𝓘_Σ σ`` with the SPEC §7
     safeguards), ``"mstep"`` (the M-step's ``Σ``) or ``"trace-constrained"`` (M-step subject to
     ``tr Σ_k ≤ tr Σ_k^i``, monotone by construction). Why not ``"information"`` with Newton:
-    measured on the exact point mass at the unbiased temperature 0.01, the pseudo-observations
+    measured on the exact point mass at the unbiased cost weight 0.01, the pseudo-observations
     carry little information, ``𝓘_Σ ≈ I`` and ``Σ`` shrank about 5 % per iteration (from
     ``Σ = 0.25 I``); a Newton step of ``L_θ(Y)`` in ``σ`` made it *grow* from the drift start
     (30 → 58 in four iterations: ``log E exp(-T·cost)`` is risk-seeking far from the optimum),
@@ -78,11 +82,11 @@ class EMSettings:
     0 % success, SPEC §7b). With ``step_rule="paper"`` it mostly re-parameterises ``Σ`` (the
     M-step hides ``F ϖ Fᵀ`` in ``Σ``); ``"newton"`` holds ``Σ`` so the gains see the noise."""
 
-    temperature: float = 0.01
+    cost_weight: float = 0.01
     """``λ - 1`` of the quadratic mode: the pseudo-observations carry ``exp(-(λ-1) Y_k)``. Exact
     inference on them maximises ``log E exp(-(λ-1) cost)``, a risk-seeking objective: its
     maximiser costs +10.8 % at 1, +0.10 % at 0.1 and equals the optimum at 0.01 (SPEC §7b).
-    Temperature is a bias, not a speed; the Newton step does not slow down when it is small."""
+    A large weight is a bias, not a speed; the Newton step does not slow down when it is small."""
 
     newton_steps: int = 5
     """``"newton"``: Levenberg–Marquardt steps on ``L_θ(Y)`` per EM iteration (each one exact
@@ -95,6 +99,13 @@ class EMSettings:
     newton_gradient_tol: float = 0.0
     """``"newton"``: stop the iteration once the Jacobi-scaled gradient's norm is at most this (0: only
     ``newton_steps`` or a vanishing rise stop it)."""
+
+    tested_action_weight: float = 0.0
+    """The weight ``w`` of a penalty ``w · (u − c)ᵀ W (u − c)`` on the action the task's success test looks
+    at, in the test's ellipse units (:class:`~emgps_casadi.costs.TestedActionPenalty`; SPEC §10
+    [departure]). 0 (default) is the paper's objective. On the exact point mass ``w = 30`` takes the
+    optimum's success from about 70 % to 100 % for a true cost within 0.01 % (``docs/tested_action.md``):
+    the test hinges on one nearly free gain."""
 
     newton_damping: float = 1e-3
     """``"newton"``: the initial damping ``μ`` of the Newton step (relative to the largest curvature); it is
@@ -127,7 +138,7 @@ class EMSettings:
     """Fresh rollouts per condition used by :meth:`run` to measure the true cost-to-go (at least 2,
     for its standard error)."""
 
-    ipopt_tol: float = 1e-10
+    ipopt_tolerance: float = 1e-10
     """IPOPT's ``tol`` for the M-step of ``step_rule="paper"``."""
 
     newton_fallback_tol: float = 1e-6
@@ -135,7 +146,7 @@ class EMSettings:
     Newton step by ``L``. Measured from the noise-blind LQR (K = 30, N = 10): 3 IPOPT iterations
     at 1e-6 against 17 at 1e-10, the same ``L`` to 1e-9."""
 
-    ipopt_max_iter: int = 200
+    ipopt_max_iterations: int = 200
     """IPOPT's ``max_iter`` for the M-step."""
 
     backtracking_steps: int = 8
@@ -182,22 +193,18 @@ class EMSettings:
         if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))
                                       or self.seed < 0):
             raise UsageError(f"seed: must be a non-negative integer or None, got {self.seed!r}")
-        for name in ("temperature", "chol_floor", "iw_prior_scale", "ipopt_tol", "newton_fallback_tol", "newton_damping"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-                raise UsageError(f"{name}: must be a positive number, got {v!r}")
+        for name in ("cost_weight", "chol_floor", "iw_prior_scale", "ipopt_tolerance", "newton_fallback_tol", "newton_damping"):
+            check_positive(name, getattr(self, name), allow_none=False)
         for name in ("noise_aware", "revert_on_rise"):
             if not isinstance(getattr(self, name), bool):
                 raise UsageError(f"{name}: expected True or False, got {getattr(self, name)!r}")
-        if not (isinstance(self.newton_gradient_tol, (int, float)) and np.isfinite(self.newton_gradient_tol)
-                and self.newton_gradient_tol >= 0):
-            raise UsageError(f"newton_gradient_tol: must be a non-negative number, got {self.newton_gradient_tol!r}")
+        check_nonnegative("newton_gradient_tol", self.newton_gradient_tol, allow_none=False)
+        check_nonnegative("tested_action_weight", self.tested_action_weight, allow_none=False)
         if not (isinstance(self.sigma_shrink, (int, float)) and 0 < self.sigma_shrink <= 1):
             raise UsageError(f"sigma_shrink: must be in (0, 1], got {self.sigma_shrink!r}")
-        if not (isinstance(self.iw_prior_dof, (int, float)) and np.isfinite(self.iw_prior_dof) and self.iw_prior_dof >= 0):
-            raise UsageError(f"iw_prior_dof: must be a non-negative number, got {self.iw_prior_dof!r}")
+        check_nonnegative("iw_prior_dof", self.iw_prior_dof, allow_none=False)
         for name, low in (("inner_iterations", 1), ("rollouts_per_condition", 1), ("evaluation_rollouts", 2),
-                          ("ipopt_max_iter", 1), ("backtracking_steps", 0), ("newton_steps", 1)):
+                          ("ipopt_max_iterations", 1), ("backtracking_steps", 0), ("newton_steps", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
                 raise UsageError(f"{name}: must be an integer >= {low}, got {v!r}")
@@ -206,21 +213,5 @@ class EMSettings:
     def paper(cls, **changes) -> "EMSettings":
         """Return the paper's iteration as this toolbox first implemented it: full M-step over
         ``(F, e, Σ)``, the information update, ``λ - 1 = 1``, noise-blind closed loop."""
-        return cls(step_rule="paper", covariance_update="information", temperature=1.0,
+        return cls(step_rule="paper", covariance_update="information", cost_weight=1.0,
                    noise_aware=False).replace(**changes)
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "EMSettings":
-        """Return validated settings from plain data (unknown keys raise :class:`~emgps_casadi.config.UsageError`)."""
-        return cls().replace(**dict(data))
-
-    def replace(self, **changes) -> "EMSettings":
-        """Return a validated copy with some fields replaced (unknown names raise :class:`~emgps_casadi.config.UsageError`)."""
-        known = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise UsageError(f"{unknown[0]}: unknown EM setting (known: {', '.join(sorted(known))})")
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)

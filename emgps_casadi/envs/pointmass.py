@@ -23,7 +23,7 @@ import pymunk
 from ..config import Task
 from ..controllers import LinearGaussianController
 from ..numerics import sample_gaussian
-from ..errors import UsageError
+from ..errors import UsageError, finite_array
 
 BODY_RADIUS = 0.5
 WALL_BOX = ((-20.0, 0.0), (20.0, 40.0))
@@ -171,9 +171,7 @@ class PointMass(gym.Env):
         if not 0 <= condition < len(self.conditions):
             raise UsageError(f"condition {condition} out of range: the task has {len(self.conditions)} conditions")
         if "x0" in options and options["x0"] is not None:
-            x = np.asarray(options["x0"], dtype=float).reshape(-1)
-            if x.shape != (4,) or not np.all(np.isfinite(x)):
-                raise UsageError(f"x0 must be 4 finite numbers [px, py, vx, vy], got {options['x0']!r}")
+            x = finite_array("x0 [px, py, vx, vy]", np.ravel(options["x0"]), shape=(4,))
         else:
             x = sample_gaussian(*self.conditions[condition].moments(), self.np_random)
         noise = self.task.noise
@@ -185,15 +183,11 @@ class PointMass(gym.Env):
         return self._observe(self._state), {"state": self._state.copy(), "condition": condition, "step": 0}
 
     def step(self, action):
-        u = np.asarray(action, dtype=float).reshape(-1)
-        if u.shape != (2,):
-            raise UsageError(f"action must have shape (2,), got {np.shape(action)}")
-        if not np.all(np.isfinite(u)):
-            raise UsageError(f"action must be finite, got {u}")
+        u = finite_array("action", np.ravel(action), shape=(2,))
         lim = self.task.physics.action_limit
         u = np.clip(u, -lim, lim)
         x = self._state
-        reward = -float(self.cost.Y(x, u))
+        reward = -float(self.cost.value(x, u))
         v_new = self._next_velocity(u)
         self.body.velocity = (float(v_new[0]), float(v_new[1]))
         self.space.step(self.task.physics.dt)

@@ -9,7 +9,6 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse
 from matplotlib.ticker import MaxNLocator
 
-from ..em.figures import plot_em_history  # EM's own figure, importable from here too
 from ..rollouts import Trajectories
 from ..errors import UsageError
 
@@ -20,9 +19,9 @@ def plot_trajectories(traj: Trajectories, target, title: str = "", radii=None) -
     """Return a figure of the true paths in the plane and the distance to the target over time.
 
     ``radii``: the success test's position ellipse to draw around the target (default: the
-    paper's, :class:`~emgps_casadi.metrics.SuccessTest`).
+    paper's, :class:`~emgps_casadi.evaluation.success_test.SuccessTest`).
     """
-    from ..metrics import SuccessTest
+    from .success_test import SuccessTest
 
     target = np.asarray(target, dtype=float)
     radii = SuccessTest().position_radii if radii is None else radii

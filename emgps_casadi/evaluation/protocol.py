@@ -4,7 +4,7 @@ A policy is judged on the true noisy system, never by a model's prediction: from
 test initial-state distributions (drawn around the training starts) it runs ``n_rollouts``
 times on the task's environment (:meth:`~emgps_casadi.tasks.System.make_env`), acting on the measured states, and every
 experiment is scored on its *true* states: the cost-to-go ``Σ_k Y_k`` and the paper's success
-test (:mod:`emgps_casadi.metrics`). The exact-model optimum and the noise-blind LQR, re-solved
+test (:mod:`emgps_casadi.evaluation.success_test`). The exact-model optimum and the noise-blind LQR, re-solved
 for every test distribution, are evaluated the same way (:func:`reference_evaluations`).
 
 Seeding: one seed per test distribution, spawned from the evaluation's seed, drives the
@@ -23,9 +23,9 @@ import numpy as np
 
 from ..config import Condition, Task
 from ..tasks import system_of
-from ..metrics import SuccessTest, tested_state_and_action
+from .success_test import SuccessTest, tested_state_and_action
 from ..rollouts import Policy, Trajectories, sample_rollouts
-from ..errors import UsageError
+from ..errors import UsageError, check_nonnegative
 
 _TEST_SET_KEYS = ("conditions", "source", "spread", "seed", "held_out")
 _EVALUATION_KEYS = ("cost_to_go", "final_position", "final_distance", "success", "action_variance",
@@ -91,8 +91,7 @@ class TestSet:
         if len(source) != len(conditions) or any(s < 0 for s in source):
             raise UsageError(f"source: need one non-negative training-condition index per test distribution "
                              f"({len(conditions)}), got {self.source!r}")
-        if not (np.isfinite(self.spread) and self.spread >= 0):
-            raise UsageError(f"spread: must be a non-negative number, got {self.spread!r}")
+        check_nonnegative("spread", self.spread, allow_none=False)
         object.__setattr__(self, "conditions", conditions)
         object.__setattr__(self, "source", source)
         object.__setattr__(self, "spread", float(self.spread))
@@ -156,8 +155,7 @@ def make_test_set(task: Task, n_dists: int = 10, spread: float = 0.5, seed: int 
         return held_out_test_set(task)
     if isinstance(n_dists, bool) or not isinstance(n_dists, (int, np.integer)) or n_dists < 1:
         raise UsageError(f"n_dists: must be a positive integer, got {n_dists!r}")
-    if not (isinstance(spread, (int, float, np.floating)) and np.isfinite(spread) and spread >= 0):
-        raise UsageError(f"spread: must be a non-negative number, got {spread!r}")
+    check_nonnegative("spread", spread, allow_none=False)
     if task.nx < 2:
         raise UsageError("task: the test set perturbs the position, the first two state entries")
     rng = np.random.default_rng(seed)
@@ -394,7 +392,7 @@ def reference_evaluations(task: Task, test_set: TestSet, n_rollouts: int = 10, s
     """Return ``{"oracle": …, "lqr": …}``: the exact-model yardsticks evaluated on the test set (SPEC §10).
 
     For every test distribution the exact-model optimum and the noise-blind LQR are solved for
-    that start (:func:`~emgps_casadi.trajopt.reference.exact_model_optimum`, about 1 s per
+    that start (:func:`~emgps_casadi.evaluation.yardsticks.exact_model_optimum`, about 1 s per
     distribution after a one-off graph build; cached) and run exactly like a policy, with the
     same seed, so a learned policy evaluated with that seed meets the same noise.
     ``action_variance`` is the executed exploration ``Σ_k`` of both (the default of the references).

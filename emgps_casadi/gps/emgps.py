@@ -21,7 +21,6 @@ policy keeps of what EM gained.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +39,8 @@ from ..policy import (GaussianMLPPolicy, PolicyLearner, PolicySettings, for_cond
                       with_condition_inputs)
 from ..rollouts import Trajectories
 from ..errors import UsageError
-from ..learning_loop.evaluation import EVALUATION_ROLLOUTS
+from ..settings import Settings
+from ..evaluation.fresh_rollouts import EVALUATION_ROLLOUTS
 
 EMGPS_ALGORITHMS = {"emgps-pi": "gps-pi", "emgps-ilqg": "gps-ilqg", "emgps-md": "gps-md"}
 """Each EM-GPS variant and the baseline whose controllers it starts from."""
@@ -52,8 +52,10 @@ def _guided_policy() -> PolicySettings:
 
 
 @dataclass(frozen=True)
-class EMGPSSettings:
+class EMGPSSettings(Settings):
     """Settings of :func:`run_emgps`."""
+
+    KIND = "EM-GPS setting"
 
     em: EMSettings = field(default_factory=EMSettings)
     """EM's settings (default: the Newton-accelerated step, SPEC §7b; :meth:`EMSettings.paper`
@@ -71,22 +73,6 @@ class EMGPSSettings:
         if isinstance(self.evaluation_rollouts, bool) or int(self.evaluation_rollouts) != self.evaluation_rollouts \
                 or self.evaluation_rollouts < 2:
             raise UsageError(f"evaluation_rollouts: expected an integer of at least 2, got {self.evaluation_rollouts!r}")
-
-    def to_dict(self) -> dict:
-        return {"em": self.em.to_dict(), "dynamics_method": self.dynamics_method, "policy": self.policy.to_dict(),
-                "evaluation_rollouts": self.evaluation_rollouts, "seed": self.seed}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "EMGPSSettings":
-        d = dict(d)
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise UsageError(f"{unknown[0]}: unknown EM-GPS setting")
-        if isinstance(d.get("em"), dict):
-            d["em"] = EMSettings.from_dict(d["em"])
-        if isinstance(d.get("policy"), dict):
-            d["policy"] = PolicySettings.from_dict(d["policy"])
-        return cls(**d)
 
 
 class EMGPSResult(NamedTuple):
@@ -130,9 +116,11 @@ def run_emgps(
     iterations = check_iterations(task.iterations if iterations is None else iterations)
     conditions = run_folder.check_conditions(conditions, len(task.conditions))
     dyn = DynamicsSettings.for_task(task, method=s.dynamics_method)
-    inputs = {c: system_of(task).target(c) for c in conditions}  # what the policy sees beside x̃ (SPEC §12)
+    system = system_of(task)
+    inputs = {c: system.target(c) for c in conditions}  # what the policy sees beside x̃ (SPEC §12)
     em_settings = s.em.with_task_defaults(task).replace(seed=s.seed)
-    optimizer = EMTrajectoryOptimizer(system_of(task).cost(conditions[0]), em_settings, cost_channel=dyn.cost_channel)
+    optimizer = EMTrajectoryOptimizer(system.cost(conditions[0]), em_settings, cost_channel=dyn.cost_channel,
+                                      tested_action=system.tested_action())
     out = None if out_dir is None else Path(out_dir)
     em_dir = None if out is None else out / "em"
     # the guided step's pairs, in memory: θ^{i+1} and the rollouts it was fitted on (a resumed run

@@ -29,7 +29,7 @@ from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from ..controllers import LinearGaussianController
 from ..numerics import symmetrise
-from ..errors import UsageError
+from ..errors import UsageError, check_nonnegative, finite_array
 
 FIRST_STEP_REGULARISATION = 1e-8
 """Added to the diagonal of ``Σ_xx`` at the first step only (GPS's first-step ``sig_reg``)."""
@@ -50,20 +50,12 @@ def linearize_policy(mean_fn, states: np.ndarray, policy_cov: np.ndarray,
     prior_strength : ``s`` of the module docstring (GPS's policy prior ``strength``, 1e-4);
         0 fits the data alone, which needs states that vary in every direction after step 0
     """
-    X = np.asarray(states, float)
-    if X.ndim != 3 or X.shape[0] < 2:
+    X = finite_array("states", states, ndim=3)
+    if X.shape[0] < 2:
         raise UsageError(f"states must have shape (N >= 2, K, nx), got {X.shape}")
-    if not np.all(np.isfinite(X)):
-        raise UsageError("states contain NaN or infinite values")
-    s = float(prior_strength)
-    if not (np.isfinite(s) and s >= 0):
-        raise UsageError(f"prior_strength: must be a non-negative number, got {prior_strength!r}")
+    s = float(check_nonnegative("prior_strength", prior_strength, allow_none=False))
     N, K, nx = X.shape
-    mu = np.asarray(mean_fn(X.reshape(N * K, nx)), float)
-    if mu.ndim != 2 or mu.shape[0] != N * K:
-        raise UsageError(f"mean_fn must return one action row per state row ({N * K}), got shape {mu.shape}")
-    if not np.all(np.isfinite(mu)):
-        raise UsageError("mean_fn returned NaN or infinite actions")
+    mu = finite_array("mean_fn(states)", mean_fn(X.reshape(N * K, nx)), shape=(N * K, None))  # a row per state
     nu = mu.shape[1]
     mu = mu.reshape(N, K, nu)
     try:

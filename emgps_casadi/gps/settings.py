@@ -3,12 +3,12 @@ point-mass examples, ``reference/gps-codebase-notes.md`` §3): one documented, f
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
 from ..policy import PolicySettings
 from ..errors import UsageError
-from ..learning_loop.evaluation import EVALUATION_ROLLOUTS
+from ..settings import Settings
+from ..evaluation.fresh_rollouts import EVALUATION_ROLLOUTS
 
 ALGORITHMS = ("gps-pi", "gps-ilqg", "gps-md")
 """GPS:PI (PI²-GPS, Chebotar et al. 2017), GPS:iLQG (PILQR-GPS, the same paper) and GPS:MD
@@ -45,13 +45,15 @@ def _baseline_policy() -> PolicySettings:
 
 
 @dataclass(frozen=True)
-class GPSSettings:
+class GPSSettings(Settings):
     """Settings of :func:`~emgps_casadi.gps.run_gps`.
 
     ``iterations`` is not here: it is the task's (``Task.iterations``) unless the caller says
     otherwise. Per-step schedules (PILQR's) are given by their first and last value and
     interpolated linearly over the horizon, as GPS's ``np.linspace(…, T)``.
     """
+
+    KIND = "GPS setting"
 
     algorithm: str = "gps-md"
     """One of :data:`ALGORITHMS`."""
@@ -150,31 +152,3 @@ class GPSSettings:
     def model_based(self) -> bool:
         """Whether the algorithm fits dynamics (GPS:PI is model-free)."""
         return self.algorithm != "gps-pi"
-
-    def replace(self, **changes) -> "GPSSettings":
-        """Return a validated copy with some fields replaced (unknown names raise ``ValueError``)."""
-        known = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise UsageError(f"{unknown[0]}: unknown GPS setting (known: {', '.join(sorted(known))})")
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        """Return the settings as a JSON-serialisable dict."""
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        d["policy"] = self.policy.to_dict()
-        for name in ("pilqr_kl_step", "pilqr_min_step_mult", "pilqr_max_step_mult"):
-            d[name] = list(d[name])
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "GPSSettings":
-        """Build settings from :meth:`to_dict`'s output (unknown keys are an error)."""
-        d = dict(d)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise UsageError(f"{unknown[0]}: unknown GPS setting (known: {', '.join(sorted(known))})")
-        if "policy" in d and isinstance(d["policy"], dict):
-            d["policy"] = PolicySettings.from_dict(d["policy"])
-        return cls(**d)

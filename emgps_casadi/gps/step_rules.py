@@ -54,7 +54,7 @@ def laplace_improvements(cost, previous: dict, linearization, model) -> tuple[fl
     ``controller``. Predicted improvement: ``L(π̄_prev; dyn_prev) − L(p_new; dyn_prev)``; actual:
     ``L(π̄_prev; dyn_prev) − L(π̄_cur; dyn_cur)``: how much of what the C-step promised the global
     policy delivered (``L`` the Laplace estimate of the expected total cost, GPS's
-    ``estimate_cost``). With a noise-aware model (``measurement_noise`` ϖ > 0) ``L`` also counts
+    ``estimate_cost``). With a noise-aware model (``measurement_variance`` ϖ > 0) ``L`` also counts
     the action noise ``F diag(ϖ) Fᵀ`` that a controller acting on measured states adds; GPS's
     models have no ϖ, and the GPS-style fit (``identification="gps"``) sets it to 0, so there the
     estimate is GPS's.

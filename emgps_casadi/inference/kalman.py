@@ -24,7 +24,7 @@ from scipy.linalg import lapack as _lapack
 from ..numerics import LOG_2PI
 from ..numerics import symmetrise
 from .lgssm import LGSSM, TVLGModel, closed_loop_gamma, closed_loop_noise
-from ..errors import NumericalError, UsageError
+from ..errors import NumericalError, UsageError, finite_array
 
 
 class FilterResult(NamedTuple):
@@ -114,7 +114,7 @@ def _prepare(lgssm: LGSSM, y, m1, P1, u):
     if not isinstance(lgssm, LGSSM):
         raise TypeError(f"expected an LGSSM, got {type(lgssm).__name__}")
     K, nx, ny = lgssm.K, lgssm.nx, lgssm.ny
-    y = np.asarray(y, dtype=float)
+    y = finite_array("y", y)
     if y.ndim == 2:
         batched = False
         Y = y[None]
@@ -125,35 +125,27 @@ def _prepare(lgssm: LGSSM, y, m1, P1, u):
         raise UsageError(f"y must have shape (K, ny) or (N, K, ny), got {y.shape}")
     if Y.shape[1:] != (K, ny):
         raise UsageError(f"y must have shape (K, ny) = {(K, ny)} (or (N, K, ny)), got {y.shape}")
-    if not np.all(np.isfinite(Y)):
-        raise UsageError("y contains NaN or infinite values")
     N = Y.shape[0]
     if lgssm.has_inputs:
         if u is None:
             raise UsageError(f"the LGSSM has known inputs (nu = {lgssm.nu}): pass u of shape (K, nu) or (N, K, nu)")
-        u = np.asarray(u, dtype=float)
+        u = finite_array("u", u)
         U = u[None] if u.ndim == 2 else u
         if U.ndim != 3 or U.shape[1:] != (K, lgssm.nu) or U.shape[0] not in (1, N):
             raise UsageError(f"u must have shape (K, nu) = {(K, lgssm.nu)} or (N, K, nu) with N = {N}, got {u.shape}")
-        if not np.all(np.isfinite(U)):
-            raise UsageError("u contains NaN or infinite values")
         U = np.broadcast_to(U, (N, K, lgssm.nu))
     else:
         if u is not None:
             raise UsageError("u was given but the LGSSM has no input matrices B, D")
         U = None
-    m1 = np.asarray(m1, dtype=float)
+    m1 = finite_array("m1", m1)
     if m1.shape == (nx,):
         M1 = np.broadcast_to(m1, (N, nx))
     elif m1.shape == (N, nx):
         M1 = m1
     else:
         raise UsageError(f"m1 must have shape ({nx},) or ({N}, {nx}), got {m1.shape}")
-    P1 = np.asarray(P1, dtype=float)
-    if P1.shape != (nx, nx):
-        raise UsageError(f"P1 must have shape ({nx}, {nx}), got {P1.shape}")
-    if not (np.all(np.isfinite(M1)) and np.all(np.isfinite(P1))):
-        raise UsageError("m1 or P1 contains NaN or infinite values")
+    P1 = finite_array("P1", P1, shape=(nx, nx))
     scale = max(1.0, float(np.max(np.abs(P1))))
     if np.max(np.abs(P1 - P1.T)) > 1e-9 * scale:
         raise UsageError("P1 is not symmetric")

@@ -80,7 +80,7 @@ def closed_loop_sx(theta_k, model_k, nx: int, nu: int, ny: int):
     SigmaP = symmetrise(ca.reshape(model_k[ml.Sigma_P], nx + ny, nx + ny))
     F, e, U = theta_step_sx(theta_k, nx, nu)
     # a controller acting on measured states adds the action noise F diag(ϖ) Fᵀ
-    Sigma = U.T @ U + F @ ca.diag(model_k[ml.measurement_noise]) @ F.T
+    Sigma = U.T @ U + F @ ca.diag(model_k[ml.measurement_variance]) @ F.T
     BP = ca.vertcat(Bd, By)
     Abar = ca.vertcat(ca.horzcat(Ad, cd), ca.horzcat(Ay, cy))
     Gamma = Abar + BP @ ca.horzcat(F, e)

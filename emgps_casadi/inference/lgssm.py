@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..numerics import symmetrise
-from ..errors import UsageError
+from ..errors import UsageError, finite_array
 
 _SYM_RTOL = 1e-9
 """Relative asymmetry tolerated in covariances (rounding from products such as ``B Σ Bᵀ``)."""
@@ -30,13 +30,7 @@ _PSD_RTOL = 1e-10
 
 
 def _as_array(owner: str, name: str, value, shape: tuple) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
-    if arr.shape != tuple(shape):
-        raise UsageError(f"{owner}.{name} must have shape {tuple(shape)}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        bad = np.argwhere(~np.isfinite(arr))[0]
-        raise UsageError(f"{owner}.{name} contains NaN or infinite values (first at index {tuple(bad)})")
-    return arr
+    return finite_array(f"{owner}.{name}", value, shape=shape)
 
 
 def _check_psd(owner: str, name: str, mats: np.ndarray, strict: bool = False) -> np.ndarray:
@@ -193,7 +187,7 @@ class TVLGModel:
     x1_mean : array [nx]
     x1_cov : array [nx, nx]
         Initial-state covariance (symmetric PSD; may be singular, e.g. ``diag(0.1, 0.1, 0, 0)``).
-    measurement_noise : float or array [nx], optional
+    measurement_variance : float or array [nx], optional
         Variances ϖ of the noise on the states a controller acts on (``u = F x̃ + e``,
         ``x̃ = x + N(0, diag ϖ)``, SPEC §1). The closed loop then carries the action noise
         ``Σ_k + F_k diag(ϖ) F_kᵀ`` (:func:`closed_loop_noise`). Default 0: exact state feedback.
@@ -208,7 +202,7 @@ class TVLGModel:
     Sigma_P: np.ndarray
     x1_mean: np.ndarray
     x1_cov: np.ndarray
-    measurement_noise: np.ndarray | float = 0.0
+    measurement_variance: np.ndarray | float = 0.0
 
     def __post_init__(self):
         Ad = np.asarray(self.Ad, dtype=float)
@@ -235,12 +229,12 @@ class TVLGModel:
         }
         arrays["Sigma_P"] = _check_psd("TVLGModel", "Sigma_P", arrays["Sigma_P"])
         arrays["x1_cov"] = _check_psd("TVLGModel", "x1_cov", arrays["x1_cov"][None])[0]
-        w = np.asarray(self.measurement_noise, dtype=float)
-        if w.ndim > 1 or w.size not in (1, nx) or not np.all(np.isfinite(w)) or np.any(w < 0):
+        w = finite_array("TVLGModel.measurement_variance", self.measurement_variance)
+        if w.ndim > 1 or w.size not in (1, nx) or np.any(w < 0):
             raise UsageError(
-                f"TVLGModel.measurement_noise must be a non-negative variance or one per state ({nx}), got {self.measurement_noise!r}"
+                f"TVLGModel.measurement_variance must be a non-negative variance or one per state ({nx}), got {self.measurement_variance!r}"
             )
-        arrays["measurement_noise"] = np.broadcast_to(w.reshape(-1), (nx,)).copy()
+        arrays["measurement_variance"] = np.broadcast_to(w.reshape(-1), (nx,)).copy()
         _freeze(self, **arrays)
 
     def replace(self, **changes) -> "TVLGModel":
@@ -304,7 +298,7 @@ def effective_action_cov(model: TVLGModel, controller) -> np.ndarray:
     independent noise of that covariance; with ``ϖ = 0`` it is ``Σ_k``.
     """
     F = controller.F
-    return controller.cov + np.einsum("kui,i,kvi->kuv", F, model.measurement_noise, F)
+    return controller.cov + np.einsum("kui,i,kvi->kuv", F, model.measurement_variance, F)
 
 
 def closed_loop_noise(model: TVLGModel, controller) -> np.ndarray:

@@ -35,7 +35,7 @@ class ModelLayout(NamedTuple):
     cd: slice
     cy: slice
     Sigma_P: slice
-    measurement_noise: slice
+    measurement_variance: slice
     size: int
 
 
@@ -102,7 +102,7 @@ def pack_model(model: TVLGModel) -> np.ndarray:
     """Return the model's per-step parameter columns, shape [n_model, K] (see :func:`model_layout`)."""
     return _columns([
         _vec(model.Ad), _vec(model.Bd), _vec(model.Ay), _vec(model.By), model.cd, model.cy, _vec(model.Sigma_P),
-        np.broadcast_to(model.measurement_noise, (model.K, model.nx)),
+        np.broadcast_to(model.measurement_variance, (model.K, model.nx)),
     ])
 
 

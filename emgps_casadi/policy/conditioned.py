@@ -13,17 +13,14 @@ from typing import Mapping
 
 import numpy as np
 
-from ..errors import UsageError
+from ..errors import UsageError, finite_array
 from .targets import PolicyTargets
 
 
 def _input(value) -> np.ndarray | None:
     if value is None:
         return None
-    v = np.asarray(value, dtype=float).reshape(-1)
-    if not np.all(np.isfinite(v)):
-        raise UsageError(f"condition input must be finite, got {value!r}")
-    return v
+    return finite_array("condition input", value).reshape(-1)
 
 
 def with_condition_inputs(pairs: PolicyTargets, inputs: Mapping[int, object]) -> PolicyTargets:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import UsageError
+from ..errors import UsageError, finite_array
 
 COVARIANCE_RULES = ("paper", "gps")
 
@@ -48,13 +48,11 @@ def policy_covariance(local_covariances: np.ndarray, rule: str = "paper") -> np.
     rule : ``"paper"`` (eq. 22) or ``"gps"``; see the module docstring.
     """
     check_rule(rule)
-    S = np.asarray(local_covariances, dtype=float)
+    S = finite_array("local_covariances", local_covariances)
     if S.ndim == 3:
         S = S[None]
     if S.ndim != 4 or S.shape[-1] != S.shape[-2]:
         raise UsageError(f"local_covariances must have shape (C, K, nu, nu), got {np.shape(local_covariances)}")
-    if not np.all(np.isfinite(S)):
-        raise UsageError("local_covariances contains NaN or infinite values")
     if np.linalg.eigvalsh(0.5 * (S + np.swapaxes(S, -1, -2))).min() <= 0:
         raise UsageError("local_covariances must be positive definite")
     d = _diagonal_precisions(np.linalg.inv(S), rule)  # [C, K, nu]

@@ -21,7 +21,7 @@ from .loss import precision_weighted_loss
 from .network import DTYPE, GaussianMLPPolicy
 from .optimisers import Validation, train_adam, train_lbfgs
 from .settings import PolicySettings
-from ..errors import UsageError
+from ..errors import UsageError, finite_array
 
 log = logging.getLogger(__name__)
 
@@ -38,22 +38,10 @@ def rollout_groups(step_index: np.ndarray) -> np.ndarray:
 
 
 # -- input checks ---------------------------------------------------------------------------------
-def _finite(name: str, value, ndim: int, dtype=float) -> np.ndarray:
-    arr = np.asarray(value, dtype=dtype)
-    if arr.ndim != ndim:
-        raise UsageError(f"{name} must have {ndim} dimensions, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise UsageError(f"{name} contains NaN or infinite values")
-    return arr
-
-
 def _index(name: str, value, n: int) -> np.ndarray:
-    arr = np.asarray(value)
-    if arr.shape != (n,):
-        raise UsageError(f"{name} must have shape ({n},), got {arr.shape}")
-    if arr.size and not np.issubdtype(arr.dtype, np.integer):
-        if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
-            raise UsageError(f"{name} must hold integers")
+    arr = finite_array(name, value, shape=(n,), dtype=None)
+    if arr.size and not np.issubdtype(arr.dtype, np.integer) and np.any(arr != np.round(arr)):
+        raise UsageError(f"{name}: must hold integers")
     return arr.astype(int)
 
 
@@ -114,15 +102,15 @@ class PolicyLearner:
 
     # -- validation ------------------------------------------------------------------------------
     def _check(self, states, target_means, target_precisions, step_index, condition_index, sample_weight):
-        X = _finite("states", states, 2)
+        X = finite_array("states", states, ndim=2)
         N, nx = X.shape
         if N == 0:
             raise UsageError("states must hold at least one sample")
-        M = _finite("target_means", target_means, 2)
+        M = finite_array("target_means", target_means, ndim=2)
         if M.shape[0] != N:
             raise UsageError(f"target_means must have {N} rows like states, got shape {M.shape}")
         nu = M.shape[1]
-        P = _finite("target_precisions", target_precisions, 3)
+        P = finite_array("target_precisions", target_precisions, ndim=3)
         if P.shape != (N, nu, nu):
             raise UsageError(f"target_precisions must have shape {(N, nu, nu)}, got {P.shape}")
         asym = np.abs(P - np.swapaxes(P, 1, 2)).max(axis=(1, 2))
@@ -141,7 +129,7 @@ class PolicyLearner:
         if k.min() < 0 or k.max() >= self.horizon:
             raise UsageError(f"step_index must lie in [0, {self.horizon}), got values in [{k.min()}, {k.max()}]")
         c = None if condition_index is None else _index("condition_index", condition_index, N)
-        w = np.ones(N) if sample_weight is None else _finite("sample_weight", sample_weight, 1)
+        w = np.ones(N) if sample_weight is None else finite_array("sample_weight", sample_weight, ndim=1)
         if w.shape != (N,):
             raise UsageError(f"sample_weight must have shape ({N},), got {w.shape}")
         if np.any(w < 0) or not w.sum() > 0:

@@ -25,7 +25,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..errors import UsageError
+from ..errors import UsageError, finite_array
 
 DTYPE = torch.float64
 """All tensors are float64: the networks are tiny, and double precision makes full-batch L-BFGS
@@ -189,11 +189,9 @@ class GaussianMLPPolicy:
     # -- covariance ------------------------------------------------------------------------------
     def set_variance(self, variance: np.ndarray) -> None:
         """Set the diagonal of ``Σ^L_k``, ``variance [K, nu]`` (strictly positive)."""
-        v = np.asarray(variance, dtype=float)
-        if v.shape != (self.horizon, self.nu):
-            raise UsageError(f"variance must have shape (K, nu) = {(self.horizon, self.nu)}, got {v.shape}")
-        if not np.all(np.isfinite(v)) or np.any(v <= 0):
-            raise UsageError("variance must be finite and strictly positive")
+        v = finite_array("variance", variance, shape=(self.horizon, self.nu))
+        if np.any(v <= 0):
+            raise UsageError("variance: must be strictly positive")
         self.variance = torch.as_tensor(v, dtype=DTYPE).clone()
 
     @property

@@ -2,21 +2,23 @@
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 from .covariance import check_rule
 from .network import ACTIVATIONS, INITIALISATIONS
 from .schedules import OPTIMIZERS, SCHEDULES, TrainingSchedule, check_schedule
 from ..errors import UsageError
+from ..settings import Settings
 
 
 @dataclass(frozen=True)
-class PolicySettings:
+class PolicySettings(Settings):
     """Hyper-parameters of the global policy and of its training (SPEC §9).
 
     Fields left ``None`` take the value of the named ``schedule`` (:data:`SCHEDULES`).
     """
+
+    KIND = "policy setting"
 
     hidden_sizes: tuple[int, ...] = (42, 42)
     """Widths of the hidden layers (GPS/paper: two layers of 42)."""
@@ -108,18 +110,3 @@ class PolicySettings:
         preset = SCHEDULES[self.schedule]
         values = {f: preset[f] if getattr(self, f) is None else getattr(self, f) for f in TrainingSchedule._fields}
         return check_schedule(TrainingSchedule(**values))
-
-    def to_dict(self) -> dict:
-        """Return the settings as a JSON-serialisable dict."""
-        d = dataclasses.asdict(self)
-        d["hidden_sizes"] = list(self.hidden_sizes)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PolicySettings":
-        """Build settings from :meth:`to_dict`'s output (unknown keys are an error)."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise UsageError(f"unknown PolicySettings fields {sorted(unknown)}")
-        return cls(**d)

@@ -27,7 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .covariance import policy_covariance
-from ..errors import UsageError
+from ..errors import UsageError, finite_array
 
 
 class Theorem1Bound(NamedTuple):
@@ -53,13 +53,11 @@ class Theorem1Bound(NamedTuple):
 
 
 def _covariances(name: str, value, ndim: int) -> np.ndarray:
-    S = np.asarray(value, dtype=float)
+    S = finite_array(name, value)
     if S.ndim == ndim - 1 and ndim == 4:
         S = S[None]
     if S.ndim != ndim or S.shape[-1] != S.shape[-2]:
         raise UsageError(f"{name} must have {ndim} dimensions ending in (nu, nu), got shape {np.shape(value)}")
-    if not np.all(np.isfinite(S)):
-        raise UsageError(f"{name} contains NaN or infinite values")
     if not np.allclose(S, np.swapaxes(S, -1, -2), rtol=1e-10, atol=1e-12):
         raise UsageError(f"{name} must be symmetric")
     if np.linalg.eigvalsh(S).min() <= 0:

@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 from .variants import VARIANTS, variant
 from ..errors import UsageError
+from ..settings import Settings
 
 
 @dataclass(frozen=True)
-class StudyConfig:
+class StudyConfig(Settings):
     """Everything that decides a study's numbers (stored in ``summary.json`` beside them)."""
+
+    KIND = "study setting"
 
     seeds: tuple[int, ...] = (0, 1, 2)
     """Training seeds; every variant runs on each (the EM-GPS rows from that seed's baseline)."""
@@ -75,11 +77,3 @@ class StudyConfig:
         if quick:
             return cls.quick(**{**system.quick_study, **changes})
         return cls(**{**system.study_defaults, **changes})
-
-    def replace(self, **changes) -> "StudyConfig":
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["seeds"], d["variants"] = list(self.seeds), list(self.variants)
-        return d

@@ -13,7 +13,7 @@ one sweep give the same table whatever executed them::
     seeds = [0, 1, 2]
     variants = ["GPS:MD", "EM-GPS:MD"]
     tasks = ["models/pointmass.toml"]      # relative to the sweep file
-    noise = [0.1, 0.3]                     # measurement-noise variances ϖ
+    measurement_variances = [0.1, 0.3]     # ϖ, the measurement-noise variances
     horizons = [30]
     quick = false                          # start from StudyConfig.quick() instead of the full study
 
@@ -37,7 +37,7 @@ from .reproduce import aggregate, cell_jobs, default_jobs, process_pool, study_j
 from .schedule import run_jobs
 from .variants import VARIANTS
 
-SWEEP_KEYS = {"seeds", "variants", "tasks", "noise", "horizons", "quick", "study"}
+SWEEP_KEYS = {"seeds", "variants", "tasks", "measurement_variances", "horizons", "quick", "study"}
 EXECUTORS = ("local", "dask")
 
 
@@ -46,7 +46,7 @@ class Sweep:
     """A parsed sweep file (see the module docstring)."""
 
     tasks: tuple
-    noise: tuple
+    measurement_variances: tuple
     horizons: tuple
     config: StudyConfig
 
@@ -55,7 +55,7 @@ class Sweep:
         out = []
         for path in self.tasks:
             base = load_task(path)
-            for v in self.noise:
+            for v in self.measurement_variances:
                 for K in self.horizons:
                     stem = Path(path).stem
                     out.append((f"{stem}_noise{v:g}_K{K}", stem, base.replace(noise__variance=v, horizon=K)))
@@ -93,10 +93,10 @@ def load_sweep(path) -> Sweep:
     for t in tasks:
         if not Path(t).is_file():
             raise UsageError(f"tasks: no such task file {t}")
-    noise = tuple(float(v) for v in _list(data, "noise", (int, float)))
+    variances = tuple(float(v) for v in _list(data, "measurement_variances", (int, float)))
     horizons = _list(data, "horizons", int)
-    if any(v < 0 for v in noise) or any(K < 2 for K in horizons):
-        raise UsageError(f"noise must be ≥ 0 and horizons ≥ 2, got noise {list(noise)}, horizons {list(horizons)}")
+    if any(v < 0 for v in variances) or any(K < 2 for K in horizons):
+        raise UsageError(f"measurement_variances must be ≥ 0 and horizons ≥ 2, got {list(variances)} and {list(horizons)}")
     quick = data.get("quick", False)
     if not isinstance(quick, bool):
         raise UsageError(f"quick: must be true or false, got {quick!r}")
@@ -108,7 +108,7 @@ def load_sweep(path) -> Sweep:
                          f"(known: {', '.join(sorted(fields))})")
     base = StudyConfig.quick() if quick else StudyConfig()
     config = base.replace(seeds=seeds, variants=variants, **study)
-    return Sweep(tasks, noise, horizons, config)
+    return Sweep(tasks, variances, horizons, config)
 
 
 @contextmanager
@@ -187,12 +187,12 @@ def run_sweep(sweep: Sweep, out, executor: str = "local", jobs: int | None = Non
                 rows.append({"point": name, "variant": v, "failed": True})
                 continue
             rows.append({"point": name, "task": stem,
-                         "noise": task.noise.variance, "horizon": task.horizon, "variant": v,
+                         "measurement_variance": task.noise.variance, "horizon": task.horizon, "variant": v,
                          "success_mean": row["success"]["mean"], "success_per_seed": row["success"]["per_seed"],
                          "n_experiments": row["success"]["n_experiments"], "cost_median": row["cost_median"],
                          "final_distance_mean": row["final_distance_mean"]})
     summary = {"rows": rows, "failed": failures, "config": config.to_dict(), "tasks": list(sweep.tasks),
-               "noise": list(sweep.noise), "horizons": list(sweep.horizons)}
+               "measurement_variances": list(sweep.measurement_variances), "horizons": list(sweep.horizons)}
     write_json(out / "sweep.json", summary)
     (out / "sweep.md").write_text(sweep_table(rows))
     return summary

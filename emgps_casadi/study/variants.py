@@ -22,6 +22,8 @@ class Variant:
     """EM-GPS: EM's step rule (``"paper"``: the paper's iteration, :meth:`EMSettings.paper`)."""
     step_input: bool = False
     """EM-GPS: the global policy also sees ``k / K``."""
+    tested_action_weight: float = 0.0
+    """EM-GPS: EM's penalty on the tested action's spread (:attr:`~emgps_casadi.em.EMSettings.tested_action_weight`)."""
     measures: str = ""
     """What the row is there to show (one line for the report)."""
 
@@ -48,6 +50,8 @@ VARIANTS: tuple[Variant, ...] = (
             measures="what the step rule adds: EM-GPS:MD with the paper's literal EM iteration"),
     Variant("EM-GPS:MD/step input", "emgps-md", start_from="GPS:MD", step_input=True,
             measures="what a time-varying policy keeps: EM-GPS:MD whose network also sees k/K"),
+    Variant("EM-GPS:MD/tested action", "emgps-md", start_from="GPS:MD", tested_action_weight=30.0,
+            measures="what success costs when asked for: EM-GPS:MD whose EM penalises the tested action (w = 30)"),
 )
 """Every row, baselines first (EM-GPS rows need their baseline's controllers)."""
 

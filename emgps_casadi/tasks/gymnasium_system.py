@@ -33,7 +33,7 @@ import numpy as np
 
 from ..config import NOISE_MODES
 from ..controllers import LinearGaussianController
-from ..errors import UsageError
+from ..errors import UsageError, check_nonnegative, check_positive, finite_array
 from .protocol import System
 
 __all__ = ["GymnasiumSystem", "MeasuredEnv", "StateSuccessTest", "mujoco_get_state", "mujoco_set_state"]
@@ -72,15 +72,15 @@ def mujoco_set_state(env, x) -> None:
 def _moments(i: int, cond) -> tuple[np.ndarray, np.ndarray | None]:
     """A condition's start: a :class:`~emgps_casadi.config.Condition` (mean, cov) or a state (an exact start)."""
     mean, cov = (cond.mean, cond.cov) if hasattr(cond, "mean") else (cond, None)
-    mean = np.asarray(mean, dtype=float)
-    if mean.ndim != 1 or mean.size == 0 or not np.all(np.isfinite(mean)):
-        raise UsageError(f"conditions[{i}]: expected a finite state vector as the mean, got {mean!r}")
+    mean = finite_array(f"conditions[{i}].mean", mean, ndim=1)
+    if mean.size == 0:
+        raise UsageError(f"conditions[{i}].mean: expected a state vector, got an empty one")
     if cov is None:
         return mean, None
-    P = np.asarray(cov, dtype=float)
     n = mean.size
-    if P.shape != (n, n) or not np.all(np.isfinite(P)) or not np.allclose(P, P.T):
-        raise UsageError(f"conditions[{i}].cov: expected a finite symmetric {n}x{n} matrix, got shape {P.shape}")
+    P = finite_array(f"conditions[{i}].cov", cov, shape=(n, n))
+    if not np.allclose(P, P.T):
+        raise UsageError(f"conditions[{i}].cov: must be symmetric")
     w, V = np.linalg.eigh(P)
     if w.min() < -1e-12 * max(1.0, w.max()):
         raise UsageError(f"conditions[{i}].cov: must be positive semidefinite (smallest eigenvalue {w.min():g})")
@@ -116,9 +116,7 @@ class MeasuredEnv(gym.Env):
             raise UsageError(f"env: expected a gymnasium environment, got {type(env).__name__}")
         if not isinstance(env.action_space, gym.spaces.Box):
             raise UsageError(f"env: its action space must be a Box (continuous actions), got {env.action_space}")
-        if isinstance(noise, bool) or not isinstance(noise, (int, float, np.floating, np.integer)) \
-                or not (np.isfinite(noise) and noise >= 0):
-            raise UsageError(f"noise: must be a non-negative variance, got {noise!r}")
+        check_nonnegative("noise", noise, allow_none=False)
         if noise_mode not in NOISE_MODES:
             raise UsageError(f"noise_mode: unknown value {noise_mode!r} (choose from {', '.join(NOISE_MODES)})")
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
@@ -213,9 +211,7 @@ class MeasuredEnv(gym.Env):
             mean, chol = self._starts[index]
             x0 = mean if chol is None else mean + chol @ self.np_random.standard_normal(self.nx)
         if "x0" in options:
-            x0 = np.asarray(options["x0"], dtype=float)
-            if x0.shape != (self.nx,) or not np.all(np.isfinite(x0)):
-                raise UsageError(f"x0: expected {self.nx} finite numbers, got shape {x0.shape}")
+            x0 = finite_array("x0", options["x0"], shape=(self.nx,))
         if x0 is not None and self.noise_mode == "initial" and self.noise > 0:
             x0 = x0 + np.sqrt(self.noise) * self.np_random.standard_normal(self.nx)
         if x0 is None:
@@ -230,11 +226,7 @@ class MeasuredEnv(gym.Env):
     def step(self, action):
         if self._state is None:
             raise UsageError("step: call reset first")
-        raw = np.asarray(action, dtype=float)
-        if raw.shape != (self.nu,):
-            raise UsageError(f"action must have shape ({self.nu},), got {raw.shape}")
-        if not np.all(np.isfinite(raw)):
-            raise UsageError(f"action must be finite, got {raw}")
+        raw = finite_array("action", action, shape=(self.nu,))
         u = np.clip(raw, self._low, self._high)
         x = self._state
         _, env_reward, env_terminated, env_truncated, env_info = self.env.step(u.reshape(self.env.action_space.shape))
@@ -312,7 +304,7 @@ class GymnasiumSystem(System):
 class StateSuccessTest:
     """Success: state components within ``radius`` of ``target`` at the tested state ``x_K`` (``states[:, K-1]``).
 
-    The tested step is the paper's (:mod:`emgps_casadi.metrics`: the last state depends on an
+    The tested step is the paper's (:mod:`emgps_casadi.evaluation.success_test`: the last state depends on an
     action no cost sees). ``index`` is one component or several (then the Euclidean distance);
     ``always_within``, if given, also requires every state ``x_1 … x_K`` within that distance of
     the target (e.g. a pole that never fell).
@@ -322,14 +314,13 @@ class StateSuccessTest:
         self.index = np.atleast_1d(np.asarray(index))
         if self.index.ndim != 1 or self.index.size == 0 or not np.issubdtype(self.index.dtype, np.integer):
             raise UsageError(f"index: expected a state index or a list of them, got {index!r}")
-        self.target = np.asarray(target, dtype=float)
+        self.target = finite_array("target", target)
         if self.target.ndim == 0:
             self.target = np.full(self.index.shape, float(self.target))
-        if self.target.shape != self.index.shape or not np.all(np.isfinite(self.target)):
+        if self.target.shape != self.index.shape:
             raise UsageError(f"target: expected {self.index.size} finite numbers (one per index), got {target!r}")
-        for name, v in (("radius", radius), ("always_within", always_within)):
-            if v is not None and not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-                raise UsageError(f"{name}: must be a positive number, got {v!r}")
+        check_positive("radius", radius, allow_none=False)
+        check_positive("always_within", always_within)
         self.radius = float(radius)
         self.always_within = None if always_within is None else float(always_within)
 

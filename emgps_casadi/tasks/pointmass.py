@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from ..controllers import LinearGaussianController
 from .. import envs
-from ..metrics import SuccessTest
+from ..evaluation.success_test import SuccessTest
 from .protocol import System, register_system
 
 

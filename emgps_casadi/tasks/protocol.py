@@ -20,7 +20,7 @@ import numpy as np
 
 from ..config import TaskSchema, register_task_schema, task_schema
 from ..controllers import LinearGaussianController
-from ..errors import UsageError
+from ..errors import UsageError, check_positive
 
 INITIAL_CONTROLLERS = ("zero", "drift", "lqr")
 """The starting controllers every system offers by name: ``"zero"`` (zero mean, GPS's ``init_pd``
@@ -89,12 +89,12 @@ class System(ABC):
         """
         if self.exact_linear_model() is None:
             return None
-        from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
+        from ..evaluation.yardsticks import exact_model_optimum, noise_blind_lqr
 
         return {"oracle": exact_model_optimum(self.task, condition).expected_cost,
                 "lqr": noise_blind_lqr(self.task, condition).expected_cost}
 
-    def yardstick_controllers(self, condition: int, action_variance: float = 1e-4) -> dict:
+    def yardstick_controllers(self, condition: int, controller_variance: float = 1e-4) -> dict:
         """Return the yardsticks' controllers from ``condition``, ``{"oracle": …, "lqr": …}``, to evaluate like a policy.
 
         By default the exact-model optimum and the noise-blind LQR (SPEC §10); a system without
@@ -102,15 +102,21 @@ class System(ABC):
         """
         if self.exact_linear_model() is None:
             raise UsageError(f"the {self.name} system has no exact linear model and no yardsticks of its own")
-        from ..trajopt.reference import exact_model_optimum, noise_blind_lqr
+        from ..evaluation.yardsticks import exact_model_optimum, noise_blind_lqr
 
-        return {"oracle": exact_model_optimum(self.task, condition, action_variance).controller,
-                "lqr": noise_blind_lqr(self.task, condition, action_variance).controller}
+        return {"oracle": exact_model_optimum(self.task, condition, controller_variance).controller,
+                "lqr": noise_blind_lqr(self.task, condition, controller_variance).controller}
 
     @abstractmethod
     def success_test(self):
         """Return the task's success test: ``passes(traj)`` [N] bool and ``distance(traj)`` [N] (the
-        true distance to the target at the tested state), e.g. :class:`~emgps_casadi.metrics.SuccessTest`."""
+        true distance to the target at the tested state), e.g. :class:`~emgps_casadi.evaluation.success_test.SuccessTest`."""
+
+    def tested_action(self):
+        """Return the :class:`~emgps_casadi.costs.TestedAction` the success test looks at, or ``None``
+        when its test names no action (what EM's ``tested_action_weight`` penalises)."""
+        test = self.success_test()
+        return test.tested_action(self.horizon, self.nu) if hasattr(test, "tested_action") else None
 
     @abstractmethod
     def drift_controller(self, variance: float, condition: int | None = None) -> LinearGaussianController:
@@ -122,17 +128,17 @@ class System(ABC):
 
     def success_probability(self, controller: LinearGaussianController, condition: int) -> float | None:
         """Return the exact probability that ``controller`` passes the success test from ``condition``
-        (:mod:`emgps_casadi.success_probability`), or ``None``.
+        (:mod:`emgps_casadi.evaluation.success_probability`), or ``None``.
 
         By default for a system with an exact linear model and the paper's two-ellipse test
-        (:class:`~emgps_casadi.metrics.SuccessTest`): a variance-free number beside the Monte-Carlo count.
+        (:class:`~emgps_casadi.evaluation.success_test.SuccessTest`): a variance-free number beside the Monte-Carlo count.
         """
         model, test = self.exact_linear_model(), self.success_test()
         if model is None or not isinstance(controller, LinearGaussianController) \
                 or not all(hasattr(test, a) for a in ("position_radii", "action_radii")):
             return None
-        from ..success_probability import ellipse_pair_probability, success_test_moments
-        from ..trajopt.reference import initial_state_moments, measurement_variances
+        from ..evaluation.success_probability import ellipse_pair_probability, success_test_moments
+        from ..evaluation.yardsticks import initial_state_moments, measurement_variances
 
         m1, P1 = initial_state_moments(self.task, condition)
         mean, cov = success_test_moments(*model, controller, m1, P1, measurement_variances(self.task, controller.nx))
@@ -146,8 +152,7 @@ class System(ABC):
         """
         if kind not in INITIAL_CONTROLLERS:
             raise UsageError(f"initial controller: unknown option {kind!r} (choose one of {', '.join(INITIAL_CONTROLLERS)})")
-        if not (np.isfinite(variance) and variance > 0):
-            raise UsageError(f"variance: must be positive, got {variance!r}")
+        check_positive("variance", variance, allow_none=False)
         if kind == "zero":
             return LinearGaussianController.constant(self.horizon, self.nx, self.nu, variance=variance)
         if kind == "drift":

@@ -10,7 +10,7 @@ cost whose Gauss–Newton expansion the learners use.
 The success test: the fingertip within 0.02 m of the target at ``x_{K−1}`` and the tested torque
 ``‖u_{K−2}‖ ≤ 0.2`` (:mod:`emgps_casadi.envs.reacher.success` gives the reason). The yardsticks
 are noise-aware iLQG and noise-blind iLQR on the simulator's derivatives, judged by Monte Carlo
-on the environment (:mod:`emgps_casadi.trajopt.reacher_yardsticks`).
+on the environment (:mod:`emgps_casadi.evaluation.reacher_yardsticks`).
 """
 
 from __future__ import annotations
@@ -37,8 +37,8 @@ class ReacherSystem(System):
     name = "reacher"
     nx, nu = 4, 2
     reference_names = {"oracle": "noise-aware iLQG", "lqr": "noise-blind iLQR"}
-    em_defaults = {"temperature": 10.0, "revert_on_rise": True}
-    """The step guard a nonlinear system needs (:attr:`EMSettings.revert_on_rise`); the temperature
+    em_defaults = {"cost_weight": 10.0, "revert_on_rise": True}
+    """The step guard a nonlinear system needs (:attr:`EMSettings.revert_on_rise`); the cost weight
     scaled to costs ~1e3 times smaller than the point mass's."""
     gps_defaults = {"initialisation": "drift", "initial_variance": 0.1}
     """GPS starts from the PD controller with torque noise of std 0.32 (GPS's 5 would saturate the ±1 torques)."""
@@ -94,7 +94,7 @@ class ReacherSystem(System):
         ``q*`` is ``condition``'s goal; without one, the mean of the conditions' goals (one
         controller for every condition: a start, not a solution).
         """
-        from ..trajopt.reacher_yardsticks import inverse_kinematics
+        from ..evaluation.reacher_yardsticks import inverse_kinematics
 
         conds = self._conditions if condition is None else [self._conditions[condition]]
         goals = []
@@ -106,13 +106,13 @@ class ReacherSystem(System):
         F = np.hstack([-kp * np.eye(2), -kd * np.eye(2)])
         return LinearGaussianController.constant(self.horizon, 4, 2, e=kp * q_goal, variance=variance, F=F)
 
-    def yardstick_controllers(self, condition: int, action_variance: float = 1e-6) -> dict:
+    def yardstick_controllers(self, condition: int, controller_variance: float = 1e-6) -> dict:
         """Noise-aware iLQG (``"oracle"``) and noise-blind iLQR (``"lqr"``) from ``condition`` (SPEC §12)."""
-        from ..trajopt.reacher_yardsticks import reacher_yardsticks
+        from ..evaluation.reacher_yardsticks import reacher_yardsticks
 
         t = self.task
         plan = t.noise.variance if t.noise.mode == "measurement" else 0.0
-        ys = reacher_yardsticks(self._conditions[condition], plan, self._cost, t.horizon, action_variance=action_variance)
+        ys = reacher_yardsticks(self._conditions[condition], plan, self._cost, t.horizon, controller_variance=controller_variance)
         return {"oracle": ys.noise_aware.controller, "lqr": ys.noise_blind.controller}
 
     def reference_costs(self, condition: int) -> dict | None:
@@ -129,7 +129,7 @@ class ReacherSystem(System):
 
 @functools.lru_cache(maxsize=64)
 def _reference_costs(task, condition: int) -> tuple:
-    from ..trajopt.reacher_yardsticks import evaluate, reacher_yardsticks
+    from ..evaluation.reacher_yardsticks import evaluate, reacher_yardsticks
 
     system = ReacherSystem(task)
     cond = system.reacher_condition(condition)

@@ -22,7 +22,7 @@ feedback the clipped actuator cannot give and can lose to the noise-blind one.
 A *system* provides ``K, nx, nu, x0, lower, upper`` and three methods:
 ``rollout(policy) -> (X [K+1, nx], U [K, nu])`` (noise-free, ``U`` as applied, i.e. clipped),
 ``linearize(X, U) -> (A, B, c)`` and ``expand(X, U, hessian) -> (C, c, const, C_K, c_K, const_K)``
-(absolute coordinates, ``y = [x; u]``). :class:`emgps_casadi.trajopt.reacher_yardsticks.ReacherPlant`
+(absolute coordinates, ``y = [x; u]``). :class:`emgps_casadi.evaluation.reacher_yardsticks.ReacherPlant`
 is the Reacher's.
 """
 
@@ -34,7 +34,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from ..controllers import LinearGaussianController
-from ..errors import UsageError
+from ..errors import UsageError, check_positive, finite_array
 from .noise_aware_lq import LQProblem, lqr_controller, moments, noise_aware_lq
 
 BOUND_TOLERANCE = 1e-9
@@ -57,10 +57,10 @@ class ILQGResult(NamedTuple):
 
 
 def _variances(name: str, value, nx: int) -> np.ndarray:
-    v = np.asarray(value, dtype=float)
+    v = finite_array(name, value)
     if v.ndim == 0:
         v = np.full(nx, float(v))
-    if v.shape != (nx,) or not np.all(np.isfinite(v)) or np.any(v < 0):
+    if v.shape != (nx,) or np.any(v < 0):
         raise UsageError(f"{name} must be a non-negative variance or {nx} of them, got {value!r}")
     return v
 
@@ -70,12 +70,12 @@ def _clamped(system, U: np.ndarray) -> np.ndarray:
     return (U <= lo + BOUND_TOLERANCE) | (U >= hi - BOUND_TOLERANCE)
 
 
-def lq_problem(system, X, U, noise, action_variance: float, hessian: str, clamped=None, box: bool = True) -> LQProblem:
+def lq_problem(system, X, U, noise, controller_variance: float, hessian: str, clamped=None, box: bool = True) -> LQProblem:
     """The linear model and cost expansion along ``(X, U)`` as an :class:`LQProblem` (``m0 = x0``, ``P0 = 0``)."""
     A, B, c = system.linearize(X, U)
     C, q, k0, CK, qK, kK = system.expand(X, U, hessian)
     return LQProblem(A=A, B=B, c=c, cost_C=C, cost_c=q, cost_const=k0, final_C=CK, final_c=qK, final_const=kK,
-                     m0=system.x0, noise=noise, action_cov=action_variance,
+                     m0=system.x0, noise=noise, action_cov=controller_variance,
                      clamped=(_clamped(system, U) if box else False) if clamped is None else clamped,
                      lower=system.lower, upper=system.upper)
 
@@ -104,7 +104,7 @@ def predicted_cost(system, controller: LinearGaussianController, noise, hessian:
     return moments(pr, F, U - np.einsum("kij,kj->ki", F, X[:-1])).total
 
 
-def ilqg(system, start, noise, plan_noise=None, action_variance: float = 1e-6, max_iter: int = 100,
+def ilqg(system, start, noise, plan_noise=None, controller_variance: float = 1e-6, max_iter: int = 100,
          tol: float = 1e-7, hessian: str = "gauss-newton", eval_hessian: str = "exact", box: bool = True) -> ILQGResult:
     """Run noise-aware iLQG (``plan_noise = noise``, the default) or noise-blind iLQR (``plan_noise = 0``).
 
@@ -114,7 +114,7 @@ def ilqg(system, start, noise, plan_noise=None, action_variance: float = 1e-6, m
     start : the initial nominal: open-loop actions ``[K, nu]``, or a policy ``(k, x) -> u`` rolled once
     noise : the true measurement noise variances ϖ (scalar or ``[nx]``), for ``expected_cost``
     plan_noise : ϖ in the planning (default ``noise``)
-    action_variance : the controller's ``Σ_k = action_variance·I`` (small: the yardstick is deterministic)
+    controller_variance : the controller's ``Σ_k = controller_variance·I`` (small: the yardstick is deterministic)
     max_iter, tol : stop after ``max_iter`` accepted steps, or once a step lowers the objective by
         less than ``tol`` relative, or when no step of the line search lowers it
     hessian : the cost expansion the solve plans with (Gauss–Newton keeps it PSD, SPEC §12)
@@ -126,23 +126,20 @@ def ilqg(system, start, noise, plan_noise=None, action_variance: float = 1e-6, m
     K, nx, nu = system.K, system.nx, system.nu
     noise = _variances("noise", noise, nx)
     plan = noise if plan_noise is None else _variances("plan_noise", plan_noise, nx)
-    if not (np.isfinite(action_variance) and action_variance > 0):
-        raise UsageError(f"action_variance: must be a positive number, got {action_variance!r}")
+    check_positive("controller_variance", controller_variance, allow_none=False)
     if int(max_iter) != max_iter or max_iter < 0:
         raise UsageError(f"max_iter: must be a non-negative integer, got {max_iter!r}")
     if callable(start):
         X, U = system.rollout(start)
     else:
-        U0 = np.asarray(start, dtype=float)
-        if U0.shape != (K, nu) or not np.all(np.isfinite(U0)):
-            raise UsageError(f"start must be a policy or finite actions of shape ({K}, {nu}), got {np.shape(start)}")
+        U0 = finite_array("start", start, shape=(K, nu))  # not a policy: open-loop actions
         X, U = system.rollout(lambda k, x: U0[k])
     t0 = time.perf_counter()
 
     def objective(X, U, F):
         # the planning expansion here too: the solve's gains are optimal for it, so a step that
         # leaves the nominal alone cannot raise it (with the exact one it can, far from the target)
-        pr = lq_problem(system, X, U, plan, action_variance, hessian)
+        pr = lq_problem(system, X, U, plan, controller_variance, hessian)
         return moments(pr, F, U - np.einsum("kij,kj->ki", F, X[:-1])).total
 
     F = np.zeros((K, nu, nx))
@@ -152,7 +149,7 @@ def ilqg(system, start, noise, plan_noise=None, action_variance: float = 1e-6, m
     converged = False
     it = 0
     while it < max_iter:
-        pr = lq_problem(system, X, U, plan, action_variance, hessian, box=box)
+        pr = lq_problem(system, X, U, plan, controller_variance, hessian, box=box)
         sol = noise_aware_lq(pr, start=start_ctl)
         solve_seconds.append(sol.info["seconds"])
         clamped_counts.append(int(pr.clamped.sum()))
@@ -187,9 +184,9 @@ def ilqg(system, start, noise, plan_noise=None, action_variance: float = 1e-6, m
             converged = True
             break
     e = U - np.einsum("kij,kj->ki", F, X[:-1])  # the controller's mean is the final nominal
-    cov = np.broadcast_to(action_variance * np.eye(nu), (K, nu, nu))
+    cov = np.broadcast_to(controller_variance * np.eye(nu), (K, nu, nu))
     ctl = LinearGaussianController.from_covariance(F, e, cov, computed_by="iLQG")
-    pr_eval = lq_problem(system, X, U, noise, action_variance, eval_hessian)
+    pr_eval = lq_problem(system, X, U, noise, controller_variance, eval_hessian)
     expected = moments(pr_eval, F, e).total
     info = {"iterations": it, "converged": converged, "history": history, "alphas": alphas,
             "solve_seconds": solve_seconds, "clamped": clamped_counts, "seconds": time.perf_counter() - t0,

@@ -25,7 +25,7 @@ import numpy as np
 from ..controllers import LinearGaussianController
 from ..costs import QuadraticCost
 from ..numerics import symmetrise
-from ..errors import NumericalError, UsageError
+from ..errors import NumericalError, UsageError, check_positive, finite_array
 
 ETA_MIN, ETA_MAX = 1e-8, 1e16
 DELTA0 = 1e-4
@@ -175,8 +175,7 @@ def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = Non
             raise UsageError("the cost is not convex in the action (Quu not positive definite) and there is no "
                              "previous controller to regularise it")
         return KLLQRResult(LinearGaussianController.from_covariance(*res, computed_by="LQR"), 1.0, 0.0, "unconstrained", 1)
-    if epsilon is None or not (np.isfinite(epsilon) and epsilon > 0):
-        raise UsageError(f"epsilon: a positive KL bound is needed with a previous controller, got {epsilon!r}")
+    check_positive("epsilon", epsilon, allow_none=False)  # the KL bound is required with a previous controller
     lo, hi = ETA_MIN, ETA_MAX
     eta = float(np.clip(eta0, ETA_MIN, ETA_MAX))
     best = None
@@ -305,8 +304,8 @@ def kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev: LinearGaussianController, ep
     """
     A, B, c, W, C, cvec = _problem(A, B, c, W, cost)
     K = A.shape[0]
-    eps = np.broadcast_to(np.asarray(epsilon, float), (K,)).copy()
-    if not np.all(np.isfinite(eps) & (eps > 0)):
+    eps = np.broadcast_to(finite_array("epsilon", epsilon), (K,)).copy()
+    if np.any(eps <= 0):
         raise UsageError(f"epsilon: per-step KL bounds must be positive, got {epsilon!r}")
     for name, n in (("bracket_iterations", bracket_iterations), ("secant_iterations", secant_iterations)):
         if isinstance(n, bool) or int(n) != n or n < 0:

@@ -46,7 +46,7 @@ import casadi as ca
 import numpy as np
 
 from ..controllers import LinearGaussianController
-from ..errors import UsageError
+from ..errors import UsageError, check_nonnegative, finite_array
 from ..numerics import symmetrise
 from ..casadi_buffers import BufferedCall
 from .moment_hessian import moment_nlp
@@ -56,14 +56,12 @@ METHODS = ("newton", "sweeps", "ipopt")
 
 # -- the problem ---------------------------------------------------------------------------------
 def _array(name: str, value, shape: tuple) -> np.ndarray:
-    a = np.asarray(value, dtype=float)
+    a = finite_array(name, value)
     if a.shape != shape:
         try:
             a = np.broadcast_to(a, shape).copy()
         except ValueError:
             raise UsageError(f"{name} must have shape {shape} (or broadcast to it), got {np.shape(value)}") from None
-    if not np.all(np.isfinite(a)):
-        raise UsageError(f"{name} contains NaN or infinite values")
     return a
 
 
@@ -817,8 +815,7 @@ def noise_aware_lq(problem: LQProblem, start: LinearGaussianController | None = 
         raise UsageError(f"problem must be an LQProblem, got {type(problem).__name__}")
     if method not in METHODS:
         raise UsageError(f"method: unknown value {method!r} (choose from {', '.join(METHODS)})")
-    if not (np.isfinite(tol) and tol >= 0):
-        raise UsageError(f"tol: must be a non-negative number, got {tol!r}")
+    check_nonnegative("tol", tol, allow_none=False)
     if int(max_iter) != max_iter or max_iter < 1:
         raise UsageError(f"max_iter: must be a positive integer, got {max_iter!r}")
     pr = problem

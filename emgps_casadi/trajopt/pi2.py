@@ -32,7 +32,7 @@ from scipy.optimize import minimize_scalar
 
 from ..controllers import LinearGaussianController
 from ..numerics import symmetrise
-from ..errors import UsageError
+from ..errors import UsageError, finite_array
 
 
 class PI2Result(NamedTuple):
@@ -92,12 +92,11 @@ def pi2_update(controller: LinearGaussianController, states: np.ndarray, actions
     covariance_damping : ``c`` above; 0 takes the weighted sample covariance as it is
     eta_min : the smallest temperature
     """
-    X, U, Y = np.asarray(states, float), np.asarray(actions, float), np.asarray(costs, float)
+    X, U = finite_array("states", states), finite_array("actions", actions)
+    Y = finite_array("costs", costs, ndim=2)
     N, K = Y.shape
     if U.shape[:2] != (N, K) or X.shape[0] != N or X.shape[1] < K:
         raise UsageError(f"states [N, K, nx], actions [N, K, nu] and costs [N, K] disagree: {X.shape}, {U.shape}, {Y.shape}")
-    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U)) and np.all(np.isfinite(Y))):
-        raise UsageError("PI²: the rollouts contain NaN or infinite values")
     if N < 2:
         raise UsageError(f"PI² needs at least 2 rollouts, got {N}")
     nu = controller.nu

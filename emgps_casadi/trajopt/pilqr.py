@@ -31,7 +31,7 @@ import numpy as np
 from ..controllers import LinearGaussianController
 from .kl_lqr import KLLQRResult, _time_varying, kl_lqr_per_step
 from .pi2 import reward_weighted, temperature
-from ..errors import UsageError
+from ..errors import UsageError, finite_array
 
 
 class PILQRResult(NamedTuple):
@@ -106,11 +106,10 @@ def pilqr_update(A, B, c, W, cost, prev: LinearGaussianController, states, actio
     A = np.asarray(A, float)
     K = A.shape[0]
     B, c, W = _time_varying(B, K, 2), _time_varying(c, K, 1), _time_varying(W, K, 2)
-    X, U, Y = np.asarray(states, float), np.asarray(actions, float), np.asarray(costs, float)
+    X, U = finite_array("states", states), finite_array("actions", actions)
+    Y = finite_array("costs", costs, ndim=2)
     if Y.shape[1] != K or U.shape[:2] != Y.shape or X.shape[0] != Y.shape[0]:
         raise UsageError(f"states, actions and costs disagree with K = {K}: {X.shape}, {U.shape}, {Y.shape}")
-    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U)) and np.all(np.isfinite(Y))):
-        raise UsageError("PILQR: the rollouts contain NaN or infinite values")
     eps = np.broadcast_to(np.asarray(epsilon, float), (K,))
     lqr = kl_lqr_per_step(A, B, c, W, cost, m1, P1, prev if kl_reference is None else kl_reference, eps, eta0=eta0)
     q = lqr.controller

@@ -1,6 +1,6 @@
 """MuJoCo's Reacher-v5 as a system: geometry, environment, cost, the simulator's derivatives and the
 success test (SPEC §12); the iterative yardsticks and their Monte Carlo are in
-:mod:`emgps_casadi.trajopt.reacher_yardsticks`.
+:mod:`emgps_casadi.evaluation.reacher_yardsticks`.
 
 Registered as ``emgps/Reacher-v0`` (``gymnasium.make("emgps/Reacher-v0", conditions=..., noise=...)``).
 """

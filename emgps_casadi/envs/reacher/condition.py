@@ -12,14 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...errors import UsageError
+from ...errors import UsageError, finite_array
 from .model import ReacherGeometry, reacher_geometry
 
 
 def _vector(name: str, value, n: int) -> np.ndarray:
-    v = np.asarray(value, dtype=float).reshape(-1)
-    if v.shape != (n,) or not np.all(np.isfinite(v)):
-        raise UsageError(f"{name} must be {n} finite numbers, got {value!r}")
+    v = finite_array(name, np.ravel(value), shape=(n,))
     v.setflags(write=False)
     return v
 

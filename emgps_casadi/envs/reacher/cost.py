@@ -17,7 +17,7 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
-from ...errors import UsageError
+from ...errors import UsageError, check_nonnegative, finite_array
 from .model import ReacherGeometry, fingertip_expr, reacher_geometry
 
 NX, NU = 4, 2
@@ -54,21 +54,16 @@ def cost_functions(rho: float, w_K: float, v_K: float, geometry: ReacherGeometry
 
 def _batch(name: str, value, n: int) -> tuple[np.ndarray, bool]:
     """``value`` as ``[N, n]`` finite floats, and whether it was a single vector."""
-    a = np.asarray(value, dtype=float)
+    a = finite_array(name, value)
     single = a.ndim == 1
     a = np.atleast_2d(a)
     if a.ndim != 2 or a.shape[1] != n:
         raise UsageError(f"{name} must have shape ({n},) or (N, {n}), got {np.shape(value)}")
-    if not np.all(np.isfinite(a)):
-        raise UsageError(f"{name} contains NaN or infinite values")
     return a, single
 
 
 def _target(target) -> np.ndarray:
-    t = np.asarray(target, dtype=float).reshape(-1)
-    if t.shape != (2,) or not np.all(np.isfinite(t)):
-        raise UsageError(f"target must be 2 finite numbers, got {target!r}")
-    return t
+    return finite_array("target", np.ravel(target), shape=(2,))
 
 
 @dataclass(frozen=True)
@@ -82,9 +77,7 @@ class ReacherCost:
 
     def __post_init__(self):
         for name in ("rho", "w_K", "v_K"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float, np.floating, np.integer)) and np.isfinite(v) and v >= 0):
-                raise UsageError(f"{name}: must be a finite non-negative number, got {v!r}")
+            v = check_nonnegative(name, getattr(self, name), allow_none=False)
             object.__setattr__(self, name, float(v))
         if self.rho <= 0:
             # Quu = 2ρI must be positive definite for the LQR solves

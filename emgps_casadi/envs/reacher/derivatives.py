@@ -24,7 +24,7 @@ import functools
 import mujoco
 import numpy as np
 
-from ...errors import UsageError
+from ...errors import UsageError, check_positive, finite_array
 from .condition import check_target
 from .model import geometry_from_model, reacher_frame_skip, reacher_model
 
@@ -52,7 +52,8 @@ class SimulatorDerivatives:
         self.frame_skip = reacher_frame_skip() if frame_skip is None else int(frame_skip)
         if self.frame_skip < 1:
             raise UsageError(f"frame_skip: must be at least 1, got {frame_skip!r}")
-        if not (np.isfinite(eps) and 0 < eps < 1e-2):
+        check_positive("eps", eps, allow_none=False)
+        if eps >= 1e-2:
             raise UsageError(f"eps: must be in (0, 1e-2), got {eps!r}")
         self.eps = float(eps)
         self.ctrl_lo = self.model.actuator_ctrlrange[:, 0].copy()
@@ -100,16 +101,14 @@ class SimulatorDerivatives:
 
         ``states`` is ``[K+1, 4]`` (the last row is not used) or ``[K, 4]``; ``actions`` is ``[K, 2]``.
         """
-        X = np.asarray(states, dtype=float)
-        U = np.asarray(actions, dtype=float)
+        X = finite_array("states", states)
+        U = finite_array("actions", actions)
         if U.ndim != 2 or U.shape[1] != NU or U.shape[0] < 1:
             raise UsageError(f"actions must have shape (K, {NU}), got {np.shape(actions)}")
         K = U.shape[0]
         if X.ndim != 2 or X.shape[1] != NX or X.shape[0] not in (K, K + 1):
             raise UsageError(f"states must have shape ({K + 1}, {NX}) or ({K}, {NX}) for {K} actions, "
                              f"got {np.shape(states)}")
-        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
-            raise UsageError("states and actions must be finite (NaN or infinite values found)")
         self._set_target(target)
         A, B, c = np.empty((K, NX, NX)), np.empty((K, NX, NU)), np.empty((K, NX))
         for k in range(K):
@@ -125,10 +124,7 @@ class SimulatorDerivatives:
 
 
 def _vector(name: str, value, n: int) -> np.ndarray:
-    v = np.asarray(value, dtype=float)
-    if v.shape != (n,) or not np.all(np.isfinite(v)):
-        raise UsageError(f"{name} must be {n} finite numbers, got {value!r}")
-    return v.copy()
+    return finite_array(name, value, shape=(n,)).copy()
 
 
 @functools.lru_cache(maxsize=1)

@@ -22,7 +22,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from ...errors import UsageError
+from ...errors import UsageError, check_nonnegative, finite_array
 from .condition import ReacherCondition
 from .cost import ReacherCost
 from .model import ARM_JOINTS, ENV_ID, TARGET_BODY, fingertip, geometry_from_model
@@ -67,8 +67,7 @@ class Reacher(gym.Env):
     def __init__(self, conditions: Sequence = (), *, noise: float = 0.0, noise_mode: str = "measurement",
                  horizon: int = 50, cost: ReacherCost | None = None, seed: int | None = None,
                  render_mode: str | None = None, initial_covs: Sequence | None = None):
-        if not (np.isfinite(noise) and noise >= 0):
-            raise UsageError(f"noise: must be a non-negative variance, got {noise!r}")
+        check_nonnegative("noise", noise, allow_none=False)
         if noise_mode not in NOISE_MODES:
             raise UsageError(f"noise_mode: unknown value {noise_mode!r} (choose from {', '.join(NOISE_MODES)})")
         if int(horizon) != horizon or horizon < 1:
@@ -104,9 +103,9 @@ class Reacher(gym.Env):
             raise UsageError(f"initial_covs: {len(covs)} covariances for {len(self.conditions)} conditions")
         out = []
         for i, P in enumerate(covs):
-            P = np.asarray(P, dtype=float)
-            if P.shape != (4, 4) or not np.all(np.isfinite(P)) or not np.allclose(P, P.T):
-                raise UsageError(f"initial_covs[{i}]: expected a finite symmetric 4x4 matrix, got shape {P.shape}")
+            P = finite_array(f"initial_covs[{i}]", P, shape=(4, 4))
+            if not np.allclose(P, P.T):
+                raise UsageError(f"initial_covs[{i}]: must be symmetric")
             w, V = np.linalg.eigh(P)
             if w.min() < -1e-12 * max(1.0, w.max()):
                 raise UsageError(f"initial_covs[{i}]: must be positive semidefinite (smallest eigenvalue {w.min():g})")
@@ -187,9 +186,7 @@ class Reacher(gym.Env):
         elif "x0" in options or "target" in options:
             if "x0" not in options or "target" not in options:
                 raise UsageError("reset: 'x0' and 'target' go together")
-            x0 = np.asarray(options["x0"], dtype=float).reshape(-1)
-            if x0.shape != (4,) or not np.all(np.isfinite(x0)):
-                raise UsageError(f"x0 must be 4 finite numbers [q1, q2, q̇1, q̇2], got {options['x0']!r}")
+            x0 = finite_array("x0 [q1, q2, q̇1, q̇2]", np.ravel(options["x0"]), shape=(4,))
             cond = ReacherCondition(q0=x0[:2], qdot0=x0[2:], target=options["target"], geometry=self.geometry)
         else:
             cond = None
@@ -208,11 +205,7 @@ class Reacher(gym.Env):
         return self._observe(self._state), self._info(condition=index)
 
     def step(self, action):
-        raw = np.asarray(action, dtype=float)
-        if raw.shape != (2,):
-            raise UsageError(f"action must have shape (2,), got {np.shape(action)}")
-        if not np.all(np.isfinite(raw)):
-            raise UsageError(f"action must be finite, got {raw}")
+        raw = finite_array("action", action, shape=(2,))
         u = np.clip(raw, self._ctrl_lo, self._ctrl_hi)
         clipped = int(np.count_nonzero(u != raw))
         cost = self.cost.running(self._state, u, self._target)

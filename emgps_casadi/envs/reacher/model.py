@@ -21,7 +21,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from ...errors import UsageError
+from ...errors import UsageError, finite_array
 
 ENV_ID = "Reacher-v5"
 ARM_BODIES = ("body0", "body1", "fingertip")
@@ -156,11 +156,9 @@ def reacher_geometry() -> ReacherGeometry:
 
 
 def _angles(x) -> np.ndarray:
-    x = np.asarray(x, dtype=float)
+    x = finite_array("fingertip(x)", x)
     if x.ndim == 0 or x.shape[-1] not in (2, 4):
         raise UsageError(f"fingertip: expected joint angles [..., 2] or states [..., 4], got shape {x.shape}")
-    if not np.all(np.isfinite(x)):
-        raise UsageError("fingertip: the state contains NaN or infinite values")
     return x[..., :2]
 
 

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...errors import UsageError
+from ...costs import TestedAction
+from ...errors import UsageError, check_positive, finite_array
 from .model import ReacherGeometry, fingertip
 
 SUCCESS_RADIUS = 0.02
@@ -47,14 +48,18 @@ def reacher_success(states, actions, target, radius: float = SUCCESS_RADIUS, act
     if U.shape != (N, K, 2):
         raise UsageError(f"actions must have shape {(N, K, 2)[1 if single else 0:]} to match states {np.shape(states)}, "
                          f"got {np.shape(actions)}")
-    t = np.asarray(target, dtype=float)
+    t = finite_array("target", target)
     if t.shape not in ((2,), (N, 2)):
         raise UsageError(f"target must have shape (2,) or ({N}, 2), got {t.shape}")
-    for name, v in (("radius", radius), ("action_radius", action_radius)):
-        if not (np.isfinite(v) and v > 0):
-            raise UsageError(f"{name}: must be a positive number, got {v!r}")
-    if not (np.all(np.isfinite(X[:, K - 1])) and np.all(np.isfinite(U[:, K - 2])) and np.all(np.isfinite(t))):
-        raise UsageError("the tested state, action or target contains NaN or infinite values")
+    check_positive("radius", radius, allow_none=False)
+    check_positive("action_radius", action_radius, allow_none=False)
+    # only the tested state and action need be finite
+    if single:
+        finite_array(f"states[{K - 1}]", X[0, K - 1])
+        finite_array(f"actions[{K - 2}]", U[0, K - 2])
+    else:
+        finite_array(f"states[:, {K - 1}]", X[:, K - 1])
+        finite_array(f"actions[:, {K - 2}]", U[:, K - 2])
     kw = {} if geometry is None else {"geometry": geometry}
     dist = np.linalg.norm(fingertip(X[:, K - 1], **kw) - t, axis=-1)
     ok = (dist <= radius) & (np.linalg.norm(U[:, K - 2], axis=-1) <= action_radius)
@@ -71,9 +76,7 @@ class ReacherSuccessTest:
 
     def __init__(self, targets, radius: float = SUCCESS_RADIUS, action_radius: float = ACTION_RADIUS,
                  geometry: ReacherGeometry | None = None):
-        t = np.asarray(targets, dtype=float)
-        if t.ndim != 2 or t.shape[1] != 2 or not np.all(np.isfinite(t)):
-            raise UsageError(f"targets must be finite with shape (C, 2), got {np.shape(targets)}")
+        t = finite_array("targets", targets, shape=(None, 2))
         self.targets, self.radius, self.action_radius, self.geometry = t, float(radius), float(action_radius), geometry
 
     def _targets(self, traj) -> np.ndarray:
@@ -81,6 +84,12 @@ class ReacherSuccessTest:
         if c.size and (c.min() < 0 or c.max() >= len(self.targets)):
             raise UsageError(f"rollouts of condition {int(c.max())}, but the success test knows {len(self.targets)} targets")
         return self.targets[c]
+
+    def tested_action(self, K: int, nu: int = 2):
+        """Return the tested action ``u_{K−2}`` (0-based ``actions[:, K−2]``) and its ball ``‖u‖ ≤ action_radius``."""
+        if K < 2:
+            raise UsageError(f"the success test needs K ≥ 2 steps, got K = {K}")
+        return TestedAction(K - 2, np.zeros(nu), np.eye(nu) / self.action_radius**2)
 
     def passes(self, traj) -> np.ndarray:
         """Per rollout, whether it passes [N] (bool)."""

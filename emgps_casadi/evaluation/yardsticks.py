@@ -28,9 +28,9 @@ from ..config import Task
 from ..controllers import LinearGaussianController
 from ..tasks import exact_linear_model
 from ..numerics import symmetrise
-from .lqr import finite_horizon_lqr
-from .moment_hessian import moment_nlp
-from ..errors import UsageError
+from ..trajopt.lqr import finite_horizon_lqr
+from ..trajopt.moment_hessian import moment_nlp
+from ..errors import check_positive
 
 
 class ReferenceController(NamedTuple):
@@ -65,7 +65,7 @@ def _step_sx(nx: int, nu: int):
     A, B, c = ca.SX.sym("A", nx, nx), ca.SX.sym("B", nx, nu), ca.SX.sym("c", nx)
     Qx, Qu = ca.SX.sym("Qx", nx, nx), ca.SX.sym("Qu", nu, nu)
     xs, us = ca.SX.sym("xs", nx), ca.SX.sym("us", nu)
-    noise, Sig = ca.SX.sym("measurement_noise", nx), ca.SX.sym("Sigma", nu, nu)
+    noise, Sig = ca.SX.sym("measurement_variance", nx), ca.SX.sym("Sigma", nu, nu)
     Su = Sig + F @ ca.diag(noise) @ F.T  # the action noise of feedback on x̃ (SPEC §7b)
     mu = F @ m + e
     dx, du = m - xs, mu - us
@@ -111,57 +111,56 @@ def _oracle_nlp(K: int, nx: int, nu: int) -> _OracleNLP:
     return _OracleNLP(K, nx, nu)
 
 
-def _parameters(task: Task, condition: int, action_cov: np.ndarray, measurement_noise: np.ndarray) -> np.ndarray:
+def _parameters(task: Task, condition: int, action_cov: np.ndarray, measurement_variance: np.ndarray) -> np.ndarray:
     A, B, c = exact_linear_model(task)
     cost = task.make_cost()
     K = task.horizon
     col = np.concatenate([A.reshape(-1, order="F"), B.reshape(-1, order="F"), c, cost.Qx.reshape(-1, order="F"),
-                          cost.Qu.reshape(-1, order="F"), cost.x_target, cost.u_target, measurement_noise])
+                          cost.Qu.reshape(-1, order="F"), cost.x_target, cost.u_target, measurement_variance])
     par = np.stack([np.concatenate([col, action_cov[k].reshape(-1, order="F")]) for k in range(K)], axis=1)
     m1, P1 = initial_state_moments(task, condition)
     return np.concatenate([par.reshape(-1, order="F"), m1, P1.reshape(-1, order="F")])
 
 
-def _action_chol(K: int, nu: int, action_variance: float) -> np.ndarray:
-    if not (np.isfinite(action_variance) and action_variance > 0):
-        raise UsageError(f"action_variance: must be a positive number, got {action_variance!r}")
-    return np.broadcast_to(np.sqrt(action_variance) * np.eye(nu), (K, nu, nu)).copy()
+def _action_chol(K: int, nu: int, controller_variance: float) -> np.ndarray:
+    check_positive("controller_variance", controller_variance, allow_none=False)
+    return np.broadcast_to(np.sqrt(controller_variance) * np.eye(nu), (K, nu, nu)).copy()
 
 
 def expected_cost(task: Task, controller: LinearGaussianController, condition: int = 0,
-                  measurement_noise=None) -> float:
+                  measurement_variance=None) -> float:
     """Return the closed-form ``E[Σ_k Y_k]`` of ``controller`` (acting on ``x̃``) on the exact model of ``task``."""
     nlp = _oracle_nlp(task.horizon, controller.nx, controller.nu)
-    noise = measurement_variances(task, controller.nx) if measurement_noise is None else \
-        np.broadcast_to(np.asarray(measurement_noise, float), (controller.nx,))
+    noise = measurement_variances(task, controller.nx) if measurement_variance is None else \
+        np.broadcast_to(np.asarray(measurement_variance, float), (controller.nx,))
     p = _parameters(task, condition, controller.cov, noise)
     return float(nlp.cost(nlp.pack(controller), p))
 
 
-def exact_model_optimum(task: Task, condition: int = 0, action_variance: float = 1e-4,
+def exact_model_optimum(task: Task, condition: int = 0, controller_variance: float = 1e-4,
                         start: LinearGaussianController | None = None) -> ReferenceController:
     """Return the oracle of ``task`` and ``condition``: the static feedback on ``x̃`` of least expected cost.
 
-    ``action_variance`` is the executed exploration ``Σ_k`` (default ``chol_floor²`` of EM, so
+    ``controller_variance`` is the executed exploration ``Σ_k`` (default ``chol_floor²`` of EM, so
     learned controllers are compared at the same noise); ``start`` is IPOPT's initial guess
     (default: the noise-blind LQR). The problem is non-convex in ``F``; from the LQR start IPOPT
     converges in about 35 iterations on the default task. Solves from the default start are
-    cached per ``(task, condition, action_variance)``: every loop and study asks for the same ones.
+    cached per ``(task, condition, controller_variance)``: every loop and study asks for the same ones.
     """
     if start is None:
-        return _optimum_from_lqr(task, int(condition), float(action_variance))
-    return _solve_optimum(task, condition, action_variance, start)
+        return _optimum_from_lqr(task, int(condition), float(controller_variance))
+    return _solve_optimum(task, condition, controller_variance, start)
 
 
 @lru_cache(maxsize=64)
-def _optimum_from_lqr(task: Task, condition: int, action_variance: float) -> ReferenceController:
-    return _solve_optimum(task, condition, action_variance, noise_blind_lqr(task, condition, action_variance).controller)
+def _optimum_from_lqr(task: Task, condition: int, controller_variance: float) -> ReferenceController:
+    return _solve_optimum(task, condition, controller_variance, noise_blind_lqr(task, condition, controller_variance).controller)
 
 
-def _solve_optimum(task: Task, condition: int, action_variance: float, start: LinearGaussianController):
+def _solve_optimum(task: Task, condition: int, controller_variance: float, start: LinearGaussianController):
     nx, nu = len(task.cost.x_target), len(task.cost.u_target)
     K = task.horizon
-    chol = _action_chol(K, nu, action_variance)
+    chol = _action_chol(K, nu, controller_variance)
     nlp = _oracle_nlp(K, nx, nu)
     p = _parameters(task, condition, np.einsum("kji,kjl->kil", chol, chol), measurement_variances(task, nx))
     t0 = time.perf_counter()
@@ -178,8 +177,8 @@ def _solve_optimum(task: Task, condition: int, action_variance: float, start: Li
     return ReferenceController("oracle", nlp.unpack(np.asarray(sol["x"]).ravel(), chol), float(sol["f"]), info)
 
 
-def noise_blind_lqr(task: Task, condition: int = 0, action_variance: float = 1e-4) -> ReferenceController:
+def noise_blind_lqr(task: Task, condition: int = 0, controller_variance: float = 1e-4) -> ReferenceController:
     """Return the finite-horizon LQR of the exact model (which ignores ϖ) and its expected cost under ϖ."""
     A, B, c = exact_linear_model(task)
-    ctl = finite_horizon_lqr(A, B, c, task.make_cost(), task.horizon, variance=action_variance)
+    ctl = finite_horizon_lqr(A, B, c, task.make_cost(), task.horizon, variance=controller_variance)
     return ReferenceController("lqr", ctl, expected_cost(task, ctl, condition), {})

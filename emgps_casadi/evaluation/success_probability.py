@@ -1,6 +1,6 @@
 """The paper's success probability of a linear-Gaussian controller on an exact linear model, without sampling.
 
-The success test (SPEC §10, :mod:`emgps_casadi.metrics`) asks for the true position ``x_K`` in one
+The success test (SPEC §10, :mod:`emgps_casadi.evaluation.success_test`) asks for the true position ``x_K`` in one
 ellipse and the action ``u_{K−1}`` in another. On a linear model ``x' = A x + B u + c`` under a
 controller ``u_k = F_k x̃_k + e_k + w_k`` acting on measurements ``x̃ = x + v`` (``v ~ N(0, ϖ)``,
 ``w_k ~ N(0, Σ_k)``), the pair ``(p_K, u_{K−1})`` is jointly Gaussian (:func:`success_test_moments`), so
@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .controllers import LinearGaussianController
-from .errors import NumericalError, UsageError
+from ..controllers import LinearGaussianController
+from ..errors import NumericalError, UsageError, finite_array
 
 ANGLES = 256
 """Ray angles of each 2-d integral (the integrands have square-root kinks at tangent rays: the
@@ -104,9 +104,7 @@ def _disk_mass(mean: np.ndarray, cov: np.ndarray, angles: int) -> np.ndarray:
 def ellipse_pair_probability(mean, cov, position_center, position_radii, action_center, action_radii,
                              angles: int = ANGLES, radial_nodes: int = RADIAL_NODES) -> float:
     """Return ``P(p ∈ E_x, u ∈ E_u)`` for ``(p, u) ~ N(mean [4], cov [4, 4])`` and axis-aligned ellipses (see the module docstring)."""
-    mean, cov = np.asarray(mean, float), np.asarray(cov, float)
-    if mean.shape != (4,) or cov.shape != (4, 4) or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
-        raise UsageError(f"mean [4] and cov [4, 4] must be finite, got shapes {mean.shape} and {cov.shape}")
+    mean, cov = finite_array("mean", mean, shape=(4,)), finite_array("cov", cov, shape=(4, 4))
     # scaled coordinates: both ellipses become unit disks
     s = np.concatenate([np.asarray(position_radii, float), np.asarray(action_radii, float)])
     o = np.concatenate([np.asarray(position_center, float), np.asarray(action_center, float)])

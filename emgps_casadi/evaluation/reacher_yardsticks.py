@@ -28,7 +28,7 @@ from ..envs.reacher import (
     reacher_success,
 )
 from ..errors import UsageError
-from .ilqg import ILQGResult, ilqg
+from ..trajopt.ilqg import ILQGResult, ilqg
 
 PD_GAINS = (1.0, 0.1)
 """``(k_p, k_d)`` of the PD starts: about critically damped with the gear of 200 (~10 steps to settle)."""
@@ -117,7 +117,7 @@ class Yardsticks(NamedTuple):
 
 
 def reacher_yardsticks(condition: ReacherCondition, noise: float, cost: ReacherCost | None = None,
-                       horizon: int = 50, action_variance: float = 1e-6, system: ReacherPlant | None = None,
+                       horizon: int = 50, controller_variance: float = 1e-6, system: ReacherPlant | None = None,
                        **ilqg_options) -> Yardsticks:
     """Run both iterative yardsticks of SPEC §12 on one condition under measurement noise ϖ = ``noise``."""
     system = ReacherPlant(condition, cost, horizon) if system is None else system
@@ -128,7 +128,7 @@ def reacher_yardsticks(condition: ReacherCondition, noise: float, cost: ReacherC
     best, starts = {}, {"noise_aware": {}, "noise_blind": {}}
     for variant, plan in (("noise_aware", noise), ("noise_blind", 0.0)):
         for name, q in zip(names, qs):
-            res = ilqg(system, pd_policy(q), noise, plan_noise=plan, action_variance=action_variance, **ilqg_options)
+            res = ilqg(system, pd_policy(q), noise, plan_noise=plan, controller_variance=controller_variance, **ilqg_options)
             res.info["start"] = name
             starts[variant][name] = res.planned_cost
             if variant not in best or res.planned_cost < best[variant].planned_cost:

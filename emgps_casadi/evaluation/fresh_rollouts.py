@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..metrics import summarize
+from .success_test import summarize
 from ..rollouts import sample_rollouts
 from ..tasks import system_of
 

@@ -6,12 +6,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..config import task_from_dict
-from ..errors import UsageError, check_at_least
+from ..errors import check_at_least, check_nonnegative
 from ..files import write_json
 from ..learning_loop.run_folder import finished_run
 from ..policy import GaussianMLPPolicy, for_condition
 from ..tasks import system_of
-from .protocol import evaluate_policy, make_test_set, reference_evaluations
+from ..evaluation.protocol import evaluate_policy, make_test_set, reference_evaluations
 
 
 @dataclass(frozen=True)
@@ -46,10 +46,8 @@ def evaluate_run(run_dir: str | Path, *, n_dists: int, n_rollouts: int, test_see
     hist = finished_run(run, "run_dir", needs=("policy.pt",), what="run with a policy")
     check_at_least("n_dists", n_dists, 1)
     check_at_least("n_rollouts", n_rollouts, 2)
-    if test_spread < 0:
-        raise UsageError(f"test_spread: must be non-negative, got {test_spread}")
-    if noise is not None and noise < 0:
-        raise UsageError(f"noise: must be a non-negative variance, got {noise}")
+    check_nonnegative("test_spread", test_spread, allow_none=False)
+    check_nonnegative("noise", noise)  # None: the run's task's
     task = task_from_dict(hist["task"])
     if noise is not None:
         task = task.replace(noise__variance=noise)
@@ -59,7 +57,7 @@ def evaluate_run(run_dir: str | Path, *, n_dists: int, n_rollouts: int, test_see
     ev = evaluate_policy(task, [for_condition(policy, seen.target(j)) for j in range(test_set.n_dists)], test_set,
                          n_rollouts, seed=test_seed)
     refs = reference_evaluations(task, test_set, n_rollouts, seed=test_seed)
-    result = {"run": str(run), "algorithm": hist.get("algorithm"), "noise_variance": task.noise.variance,
+    result = {"run": str(run), "algorithm": hist.get("algorithm"), "measurement_variance": task.noise.variance,
               "test_set": test_set.to_dict(), "n_rollouts": n_rollouts, "policy": ev.summary(),
               "reference": {name: r.summary() for name, r in refs.items()}}
     out = Path(out) if out else run / "evaluation.json"

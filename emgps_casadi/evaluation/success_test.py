@@ -18,8 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .rollouts import Trajectories
-from .errors import UsageError
+from ..costs import TestedAction
+from ..rollouts import Trajectories
+from ..errors import UsageError, finite_array
 
 
 @dataclass(frozen=True)
@@ -33,13 +34,10 @@ class SuccessTest:
 
     def __post_init__(self):
         for name in ("position_radii", "action_radii"):
-            r = np.asarray(getattr(self, name), dtype=float)
-            if r.shape != (2,) or not np.all(np.isfinite(r)) or np.any(r <= 0):
+            if np.any(finite_array(name, getattr(self, name), shape=(2,)) <= 0):
                 raise UsageError(f"{name}: need two positive radii, got {getattr(self, name)!r}")
         for name in ("position_center", "action_center"):
-            c = np.asarray(getattr(self, name), dtype=float)
-            if c.shape != (2,) or not np.all(np.isfinite(c)):
-                raise UsageError(f"{name}: need two finite coordinates, got {getattr(self, name)!r}")
+            finite_array(name, getattr(self, name), shape=(2,))
 
     def passes(self, traj: Trajectories) -> np.ndarray:
         """Return, per rollout, whether it passes this test [N] (bool): a task's success test (SPEC §12)."""
@@ -48,6 +46,15 @@ class SuccessTest:
     def distance(self, traj: Trajectories) -> np.ndarray:
         """Return the true distance to the target at the tested state [N]."""
         return final_distance(traj, self)
+
+    def tested_action(self, K: int, nu: int = 2) -> TestedAction:
+        """Return the action ellipse on ``u_{K−1}`` (0-based ``actions[:, K−2]``) over the first two actions."""
+        if K < 2:
+            raise UsageError(f"the success test needs a horizon K >= 2, got K = {K}")
+        center, metric = np.zeros(nu), np.zeros((nu, nu))
+        center[:2] = self.action_center
+        metric[:2, :2] = np.diag(1.0 / np.asarray(self.action_radii, float) ** 2)
+        return TestedAction(K - 2, center, metric)
 
     @classmethod
     def for_task(cls, task) -> "SuccessTest":
