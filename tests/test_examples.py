@@ -20,12 +20,16 @@ def test_em_observation_modes_quick(tmp_path):
     study = load("em_observation_modes")
     assert study.main(["--quick", "--out", str(tmp_path), "--modes", "quadratic", "data", "--rollouts", "8"]) == 0
     results = json.loads((tmp_path / "results.json").read_text())
-    assert set(results) == {"quadratic", "data"}
-    for mode, res in results.items():
+    assert set(results["modes"]) == {"quadratic", "data"}
+    for mode, res in results["modes"].items():
         its = [r["iteration"] for r in res["records"]]
         assert its == [0, 1, 2], mode
     table = (tmp_path / "em_observation_modes.md").read_text()
     assert "### mode `quadratic`" in table and "| 2 |" in table
+    assert f"revision `{results['git_revision']}`" in table
+    # the first → last line is computed from the records
+    last = np.mean([r["true_cost"] for r in results["modes"]["data"]["records"] if r["iteration"] == 2])
+    assert "`data`: " in table and f"→ {last:.4g} " in table
 
 
 def test_em_optimum_quick(tmp_path):
