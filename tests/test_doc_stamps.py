@@ -62,12 +62,7 @@ FLOORED = ("re-run just before the exact success probability stopped raising on 
 
 KNOWN_STALE = {
     "docs/em_process_noise_prior.md": FLOORED,
-    "docs/study/report.md": FLOORED + " (it cost this study's EM-GPS:iLQG its seed 1)",
-    "docs/reacher_em.md": FLOORED + " (the Reacher has no exact model, so none of its figures can change)",
-    "docs/reacher_ring.md": FLOORED + " (the Reacher has no exact model, so none of its figures can change)",
     "docs/em_observation_modes.md": "written by hand from an early run; its script's tables were never stamped",
-    "docs/gps_baselines.md": "2 seeds × 3 baselines × 3 fits, about an hour on 2 cores; the C-steps, the policy "
-                             "fit and the dynamics fit changed since",
     "docs/reacher_study/report.md": "the 3-seed Reacher study, about 40 min on 2 cores; the policy fit, the Newton "
                                     "step and the dynamics fit changed since",
     "docs/reacher_yardsticks.md": "about 25 min on 2 cores; the Reacher's cost expansions moved into shared code since",
