@@ -57,11 +57,7 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
-FLOORED = ("re-run just before the exact success probability stopped raising on a tested action that is a "
-           "function of the position (now a floored conditional covariance); only a run that raised can change")
-
 KNOWN_STALE = {
-    "docs/em_process_noise_prior.md": FLOORED,
     "docs/em_observation_modes.md": "written by hand from an early run; its script's tables were never stamped",
     "docs/reacher_study/report.md": "the 3-seed Reacher study, about 40 min on 2 cores; the policy fit, the Newton "
                                     "step and the dynamics fit changed since",
