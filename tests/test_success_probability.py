@@ -5,6 +5,7 @@ import pytest
 from scipy import integrate, stats
 
 from emgps_casadi import UsageError
+from emgps_casadi.errors import NumericalError
 from emgps_casadi.config import Task
 from emgps_casadi.evaluation.success_probability import ellipse_pair_probability, success_test_moments
 from emgps_casadi.tasks import exact_linear_model, system_of
@@ -100,3 +101,33 @@ def test_the_moments_match_the_closed_loop_and_bad_inputs_are_named(oracle):
     assert ellipse_pair_probability(mean, det, POS, POS_R, ACT, ACT_R) == pytest.approx(count, abs=0.01)
     # a system without an exact linear model has none
     assert system_of(Task().replace(physics__walls=True)).success_probability(ctl, 0) is None
+
+
+def test_a_position_confined_to_a_line_is_the_limit_and_an_indefinite_one_is_named():
+    """A diverging controller's tested position lies (nearly) on a line: entries of 1e60 whose smaller
+    eigenvalue is rounding, of either sign. That is the limit of a singular Gaussian, checked against a
+    Monte-Carlo count of the same singular Gaussian, where it used to raise; an indefinite matrix raises."""
+    rng = np.random.default_rng(7)
+    v, a, sigma = np.array([0.6, 0.8]), np.array([0.3, -0.5]), 0.7  # p = m_p + σ z v, u = m_u + σ z a + ε
+    Su = np.diag([0.02, 0.3])
+    mean = np.array([5.1, 19.6, 0.05, 0.2])
+    cov = sigma**2 * np.block([[np.outer(v, v), np.outer(v, a)], [np.outer(a, v), np.outer(a, a)]])
+    cov[2:, 2:] += Su
+    z = rng.normal(size=200_000)
+    pos = mean[:2] + sigma * z[:, None] * v
+    act = mean[2:] + sigma * z[:, None] * a + rng.multivariate_normal(np.zeros(2), Su, size=z.size)
+    inside = lambda w, c, r: np.sum(((w - np.asarray(c)) / np.asarray(r)) ** 2, axis=1) <= 1  # noqa: E731
+    count = np.mean(inside(pos, POS, POS_R) & inside(act, ACT, ACT_R))
+    assert 0.2 < count < 0.9
+    for rounding in (0.0, -1e-13, 1e-13):  # the small eigenvalue exactly 0, or rounding either side
+        c = cov.copy()
+        c[:2, :2] += rounding * np.outer([0.8, -0.6], [0.8, -0.6])
+        assert ellipse_pair_probability(mean, c, POS, POS_R, ACT, ACT_R) == pytest.approx(count, abs=0.01)
+    # the scale of a diverged rollout: no raise, and (far from the ellipses) no mass
+    huge = 1e60 * cov
+    huge[:2, :2] -= 1e43 * np.outer([0.8, -0.6], [0.8, -0.6])
+    assert ellipse_pair_probability(mean, huge, POS, POS_R, ACT, ACT_R) == pytest.approx(0.0, abs=1e-6)
+    bad = cov.copy()
+    bad[:2, :2] = np.array([[1.0, 0.0], [0.0, -0.5]])
+    with pytest.raises(NumericalError, match="tested position's covariance is not positive semi-definite"):
+        ellipse_pair_probability(mean, bad, POS, POS_R, ACT, ACT_R)

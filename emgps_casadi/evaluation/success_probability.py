@@ -34,6 +34,8 @@ RADIAL_NODES = 16
 """Gauss–Legendre nodes along each ray of the outer integral."""
 DEGENERATE_FLOOR = 1e-10
 """Smallest conditional action variance, relative to the action's scale (see :func:`ellipse_pair_probability`)."""
+ROUNDING = 1e-9
+"""A negative eigenvalue within this fraction of the largest is rounding (a singular covariance)."""
 RHO_MAX = 8.5
 """Where the outer integral's rays are cut (whitened radius)."""
 
@@ -101,6 +103,22 @@ def _disk_mass(mean: np.ndarray, cov: np.ndarray, angles: int) -> np.ndarray:
     return np.mean(np.exp(-0.5 * lo**2) - np.exp(-0.5 * hi**2), axis=-1)
 
 
+def _floored_position_covariance(Cpp: np.ndarray) -> np.ndarray:
+    """Return a singular tested-position covariance floored at ``DEGENERATE_FLOOR`` of its scale.
+
+    The position is (nearly) confined to a line when one direction of the state dominates, as in a
+    diverging controller's rollouts (entries of 1e60 whose smaller eigenvalue is rounding, of either
+    sign): the floor gives the limit of the outer integral, as for the conditional covariance below.
+    A covariance whose negative eigenvalue is beyond rounding is not a covariance: NumericalError.
+    """
+    Cpp = 0.5 * (Cpp + Cpp.T)
+    lam, V = np.linalg.eigh(Cpp)
+    if lam.max() <= 0 or lam.min() < -ROUNDING * lam.max():
+        raise NumericalError(f"success probability: the tested position's covariance is not positive "
+                             f"semi-definite (eigenvalues {lam[0]:.3g}, {lam[1]:.3g})")
+    return (V * np.maximum(lam, DEGENERATE_FLOOR * max(1.0, lam.max()))) @ V.T
+
+
 def ellipse_pair_probability(mean, cov, position_center, position_radii, action_center, action_radii,
                              angles: int = ANGLES, radial_nodes: int = RADIAL_NODES) -> float:
     """Return ``P(p ∈ E_x, u ∈ E_u)`` for ``(p, u) ~ N(mean [4], cov [4, 4])`` and axis-aligned ellipses (see the module docstring)."""
@@ -113,8 +131,8 @@ def ellipse_pair_probability(mean, cov, position_center, position_radii, action_
     try:
         Lp = np.linalg.cholesky(Cpp)
     except np.linalg.LinAlgError:
-        raise NumericalError("success probability: the tested position's covariance is not positive definite") \
-            from None
+        Cpp = _floored_position_covariance(Cpp)
+        Lp = np.linalg.cholesky(Cpp)
     gain = np.linalg.solve(Cpp, Cpu).T  # E[u | p] = m_u + gain (p − m_p)
     cond = Cuu - gain @ Cpu
     cond = 0.5 * (cond + cond.T)
