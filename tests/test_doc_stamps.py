@@ -57,11 +57,24 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
+SINGULAR = ("re-run at 10ad822, just before the exact success probability stopped raising on a tested position "
+            "confined to a line (now a floored covariance, as the conditional one); the change acts only where it "
+            "raised, and this run did not raise")
+REACHER_SINGULAR = ("re-run at 10ad822, just before the point mass's exact success probability stopped raising on a "
+                    "singular tested-position covariance; the Reacher has no exact model, so none of its figures can "
+                    "change")
+
 KNOWN_STALE = {
-    "docs/em_observation_modes.md": "written by hand from an early run; its script's tables were never stamped",
-    "docs/reacher_study/report.md": "the 3-seed Reacher study, about 40 min on 2 cores; the policy fit, the Newton "
-                                    "step and the dynamics fit changed since",
-    "docs/reacher_yardsticks.md": "about 25 min on 2 cores; the Reacher's cost expansions moved into shared code since",
+    "docs/em_optimum.md": SINGULAR,
+    "docs/em_process_noise_prior.md": SINGULAR,
+    "docs/tested_action.md": SINGULAR,
+    "docs/success_ridge.md": SINGULAR,
+    "docs/gps_baselines.md": SINGULAR,
+    "docs/study/report.md": SINGULAR,
+    "docs/reacher_em.md": REACHER_SINGULAR,
+    "docs/reacher_ring.md": REACHER_SINGULAR,
+    "docs/reacher_study/report.md": REACHER_SINGULAR,
+    "docs/em_observation_modes.md": "written by hand from an early run; its script now writes it, stamped",
     "docs/performance/bench.md": "timings of an earlier revision; re-measured only on a quiet machine",
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
