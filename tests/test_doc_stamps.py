@@ -67,14 +67,11 @@ REACHER_SINGULAR = ("re-run at 10ad822, just before the point mass's exact succe
 KNOWN_STALE = {
     "docs/em_optimum.md": SINGULAR,
     "docs/em_process_noise_prior.md": SINGULAR,
-    "docs/tested_action.md": SINGULAR,
-    "docs/success_ridge.md": SINGULAR,
     "docs/gps_baselines.md": SINGULAR,
     "docs/study/report.md": SINGULAR,
     "docs/reacher_em.md": REACHER_SINGULAR,
     "docs/reacher_ring.md": REACHER_SINGULAR,
     "docs/reacher_study/report.md": REACHER_SINGULAR,
-    "docs/em_observation_modes.md": "written by hand from an early run; its script now writes it, stamped",
     "docs/performance/bench.md": "timings of an earlier revision; re-measured only on a quiet machine",
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
