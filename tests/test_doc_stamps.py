@@ -65,7 +65,6 @@ REACHER_SINGULAR = ("re-run at 10ad822, just before the point mass's exact succe
                     "change")
 
 KNOWN_STALE = {
-    "docs/em_optimum.md": SINGULAR,
     "docs/em_process_noise_prior.md": SINGULAR,
     "docs/gps_baselines.md": SINGULAR,
     "docs/study/report.md": SINGULAR,
