@@ -67,7 +67,6 @@ REACHER_SINGULAR = ("re-run at 10ad822, just before the point mass's exact succe
 KNOWN_STALE = {
     "docs/em_process_noise_prior.md": SINGULAR,
     "docs/gps_baselines.md": SINGULAR,
-    "docs/study/report.md": SINGULAR,
     "docs/reacher_em.md": REACHER_SINGULAR,
     "docs/reacher_ring.md": REACHER_SINGULAR,
     "docs/reacher_study/report.md": REACHER_SINGULAR,
