@@ -70,7 +70,6 @@ KNOWN_STALE = {
     "docs/reacher_em.md": REACHER_SINGULAR,
     "docs/reacher_ring.md": REACHER_SINGULAR,
     "docs/reacher_study/report.md": REACHER_SINGULAR,
-    "docs/performance/bench.md": "timings of an earlier revision; re-measured only on a quiet machine",
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
