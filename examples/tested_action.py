@@ -7,7 +7,8 @@ optimum passes about 70 % of the time: success is one point on a ridge of nearly
 (``docs/success_ridge.md``). This script asks EM for success directly. It adds to the cost of the
 tested step the penalty ``w · uᵀ D⁻² u``, with ``D`` the ellipse's radii (the action in the ellipse's
 own units, so one unit is its edge), and runs EM on the exact model, without refitting, from the
-exact-model optimum until the expected penalised cost stops moving. For each weight it reports
+exact-model optimum for a fixed number of iterations (the table's last column is the last
+iteration's change of the true cost, to show it has settled). For each weight it reports
 the *true* cost (without the penalty) above the optimum's, the exact success probability and a
 Monte-Carlo count on the pymunk environment.
 
