@@ -236,7 +236,7 @@ def with_exploration(controller: LinearGaussianController, variance: float) -> L
     collecting rollouts for the fit: the eigenvalues of ``Σ_k`` below ``variance`` are lifted to
     it; ``F`` and ``e`` are unchanged.
     """
-    check_positive("variance", variance, allow_none=False)
+    check_positive("variance", variance)
     return LinearGaussianController.from_covariance(controller.F, controller.e,
                                                     floor_eigenvalues(controller.cov, float(variance)))
 

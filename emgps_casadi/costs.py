@@ -105,7 +105,7 @@ class TestedActionPenalty:
     __test__ = False  # not a pytest class
 
     def __init__(self, cost, tested: TestedAction, weight: float):
-        check_positive("tested_action_weight", weight, allow_none=False)
+        check_positive("tested_action_weight", weight)
         self.cost, self.tested, self.weight = cost, tested, float(weight)
         self.center = finite_array("tested action center", tested.center, shape=(cost.nu,))
         self.metric = finite_array("tested action metric", tested.metric, shape=(cost.nu, cost.nu))

@@ -35,10 +35,11 @@ def _is_real(value) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
-def check_positive(name: str, value, *, allow_none: bool = True, error: type[Exception] = UsageError):
+def check_positive(name: str, value, *, allow_none: bool = False, error: type[Exception] = UsageError):
     """Refuse the argument ``name`` unless it is a finite positive number; return it.
 
-    ``None`` passes where ``allow_none`` (a default is used); bools and non-numbers are refused.
+    ``None`` is refused unless ``allow_none`` (an optional argument whose default is used); bools and
+    non-numbers are refused.
     ``error`` is the exception raised.
     """
     if value is None and allow_none:
@@ -48,10 +49,11 @@ def check_positive(name: str, value, *, allow_none: bool = True, error: type[Exc
     return value
 
 
-def check_nonnegative(name: str, value, *, allow_none: bool = True, error: type[Exception] = UsageError):
+def check_nonnegative(name: str, value, *, allow_none: bool = False, error: type[Exception] = UsageError):
     """Refuse the argument ``name`` unless it is a finite number ``>= 0``; return it.
 
-    ``None`` passes where ``allow_none`` (a default is used); bools and non-numbers are refused.
+    ``None`` is refused unless ``allow_none`` (an optional argument whose default is used); bools and
+    non-numbers are refused.
     ``error`` is the exception raised.
     """
     if value is None and allow_none:

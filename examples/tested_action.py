@@ -48,16 +48,15 @@ def run_weight(task, condition: int, weight: float, iterations: int, rollouts: i
     """EM on the exact model with the penalised cost, from the optimum; the true cost and success after each iteration."""
     system = system_of(task)
     test = system.success_test()
-    step = system.tested_action().step
+    tested = system.tested_action()
     model = exact_model(task, condition)
     optimum = exact_model_optimum(task, condition)
-    opt = EMTrajectoryOptimizer(task.make_cost(), EMSettings(tested_action_weight=weight),
-                                tested_action=system.tested_action())
+    opt = EMTrajectoryOptimizer(task.make_cost(), EMSettings(tested_action_weight=weight), tested_action=tested)
     ctl, rows = optimum.controller, []
     for i in range(iterations + 1):
         rows.append({"iteration": i, "expected_cost": expected_cost(task, ctl, condition),
                      "success_probability": system.success_probability(ctl, condition),
-                     "tested_gain_x": float(ctl.F[step, 0, 0]), "tested_gain_y": float(ctl.F[step, 1, 1])})
+                     "tested_gain_x": float(ctl.F[tested.step, 0, 0]), "tested_gain_y": float(ctl.F[tested.step, 1, 1])})
         if i < iterations:
             ctl, _ = opt.fit(model, ctl, iterations=1)
     env = system.make_env()

@@ -47,12 +47,13 @@ def test_check_positive_passes(value):
     assert check_nonnegative("v", value) == value
 
 
-def test_checks_pass_none_unless_refused():
-    assert check_positive("v", None) is None and check_nonnegative("v", None) is None
+def test_checks_refuse_none_unless_allowed():
+    assert check_positive("v", None, allow_none=True) is None
+    assert check_nonnegative("v", None, allow_none=True) is None
     with pytest.raises(UsageError, match=r"^v: must be a positive number, got None$"):
-        check_positive("v", None, allow_none=False)
+        check_positive("v", None)
     with pytest.raises(UsageError, match=r"^v: must be a non-negative number, got None$"):
-        check_nonnegative("v", None, allow_none=False)
+        check_nonnegative("v", None)
 
 
 @pytest.mark.parametrize("value", [0, 0.0, -1.0, np.nan, np.inf, True, "1", [1.0], np.array(1.0)])

@@ -162,11 +162,11 @@ class DynamicsSettings(Settings):
         positive = ("exploration_variance", "cost_scale", "tolerance", "ipopt_tolerance", "min_variance",
                     "process_noise_prior_scale")
         for name in positive:
-            check_positive(name, getattr(self, name), allow_none=False)
+            check_positive(name, getattr(self, name))
         nonneg = ("prior_strength", "regularization", "gmm_min_weight", "gmm_mean_precision_prior", "gmm_tol",
                   "process_noise_prior_strength")
         for name in nonneg:
-            check_nonnegative(name, getattr(self, name), allow_none=False)
+            check_nonnegative(name, getattr(self, name))
         if self.gmm_min_weight >= 1:
             raise UsageError(f"gmm_min_weight: must be below 1, got {self.gmm_min_weight}")
         ints = {

@@ -138,7 +138,7 @@ class EMTrajectoryOptimizer:
             cost = expand_along(cost, model, controller, m1)
         return make_observations(s.mode, model, cost, y, self.cost_channel, s.cost_weight)
 
-    def fit(self, model, controller0: LinearGaussianController, y=None, m1=None, P1=None, iterations: int = 10,
+    def fit(self, model, controller0: LinearGaussianController, y=None, m1=None, P1=None, *, iterations: int,
             rng: np.random.Generator | None = None, cost=None):
         """Return ``(controller, history)`` after ``iterations`` EM iterations on a fixed ``model``.
 
@@ -404,12 +404,13 @@ class EMTrajectoryOptimizer:
         return theta_m, False, 0.0, upd.raw_eigenvalues
 
     # -- the real loop -------------------------------------------------------------------------
-    def run(self, env, controller0, iterations: int = 9, dynamics_settings=None, conditions=None,
+    def run(self, env, controller0, iterations: int, dynamics_settings=None, conditions=None,
             out_dir=None, progress: bool = False, on_iteration=None):
         """Return ``(controllers, records)`` of the real loop on ``env`` (see :func:`~.loop.run_em_loop`).
 
         ``env`` is the true system, or a :class:`~emgps_casadi.config.Task` whose system
-        (:func:`~emgps_casadi.tasks.system_of`) builds it.
+        (:func:`~emgps_casadi.tasks.system_of`) builds it. ``iterations`` has no default here: a
+        task's count is ``Task.iterations``, the paper's ``I = 9`` is ``StudyConfig.em_iterations``.
         """
         from .loop import run_em_loop
         from ..config import Task

@@ -194,15 +194,15 @@ class EMSettings(Settings):
                                       or self.seed < 0):
             raise UsageError(f"seed: must be a non-negative integer or None, got {self.seed!r}")
         for name in ("cost_weight", "chol_floor", "iw_prior_scale", "ipopt_tolerance", "newton_fallback_tol", "newton_damping"):
-            check_positive(name, getattr(self, name), allow_none=False)
+            check_positive(name, getattr(self, name))
         for name in ("noise_aware", "revert_on_rise"):
             if not isinstance(getattr(self, name), bool):
                 raise UsageError(f"{name}: expected True or False, got {getattr(self, name)!r}")
-        check_nonnegative("newton_gradient_tol", self.newton_gradient_tol, allow_none=False)
-        check_nonnegative("tested_action_weight", self.tested_action_weight, allow_none=False)
+        check_nonnegative("newton_gradient_tol", self.newton_gradient_tol)
+        check_nonnegative("tested_action_weight", self.tested_action_weight)
         if not (isinstance(self.sigma_shrink, (int, float)) and 0 < self.sigma_shrink <= 1):
             raise UsageError(f"sigma_shrink: must be in (0, 1], got {self.sigma_shrink!r}")
-        check_nonnegative("iw_prior_dof", self.iw_prior_dof, allow_none=False)
+        check_nonnegative("iw_prior_dof", self.iw_prior_dof)
         for name, low in (("inner_iterations", 1), ("rollouts_per_condition", 1), ("evaluation_rollouts", 2),
                           ("ipopt_max_iterations", 1), ("backtracking_steps", 0), ("newton_steps", 1)):
             v = getattr(self, name)

@@ -91,7 +91,7 @@ class TestSet:
         if len(source) != len(conditions) or any(s < 0 for s in source):
             raise UsageError(f"source: need one non-negative training-condition index per test distribution "
                              f"({len(conditions)}), got {self.source!r}")
-        check_nonnegative("spread", self.spread, allow_none=False)
+        check_nonnegative("spread", self.spread)
         object.__setattr__(self, "conditions", conditions)
         object.__setattr__(self, "source", source)
         object.__setattr__(self, "spread", float(self.spread))
@@ -155,7 +155,7 @@ def make_test_set(task: Task, n_dists: int = 10, spread: float = 0.5, seed: int 
         return held_out_test_set(task)
     if isinstance(n_dists, bool) or not isinstance(n_dists, (int, np.integer)) or n_dists < 1:
         raise UsageError(f"n_dists: must be a positive integer, got {n_dists!r}")
-    check_nonnegative("spread", spread, allow_none=False)
+    check_nonnegative("spread", spread)
     if task.nx < 2:
         raise UsageError("task: the test set perturbs the position, the first two state entries")
     rng = np.random.default_rng(seed)

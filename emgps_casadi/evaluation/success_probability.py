@@ -103,6 +103,13 @@ def _disk_mass(mean: np.ndarray, cov: np.ndarray, angles: int) -> np.ndarray:
     return np.mean(np.exp(-0.5 * lo**2) - np.exp(-0.5 * hi**2), axis=-1)
 
 
+def _eigenvalues_floored(C: np.ndarray, floor: float, lam=None, V=None) -> np.ndarray:
+    """Return the symmetric ``C`` with its eigenvalues raised to ``floor`` (``C`` itself if none is below)."""
+    if lam is None:
+        lam, V = np.linalg.eigh(C)
+    return C if lam.min() >= floor else (V * np.maximum(lam, floor)) @ V.T
+
+
 def _floored_position_covariance(Cpp: np.ndarray) -> np.ndarray:
     """Return a singular tested-position covariance floored at ``DEGENERATE_FLOOR`` of its scale.
 
@@ -116,7 +123,7 @@ def _floored_position_covariance(Cpp: np.ndarray) -> np.ndarray:
     if lam.max() <= 0 or lam.min() < -ROUNDING * lam.max():
         raise NumericalError(f"success probability: the tested position's covariance is not positive "
                              f"semi-definite (eigenvalues {lam[0]:.3g}, {lam[1]:.3g})")
-    return (V * np.maximum(lam, DEGENERATE_FLOOR * max(1.0, lam.max()))) @ V.T
+    return _eigenvalues_floored(Cpp, DEGENERATE_FLOOR * max(1.0, lam.max()), lam, V)
 
 
 def ellipse_pair_probability(mean, cov, position_center, position_radii, action_center, action_radii,
@@ -140,10 +147,7 @@ def ellipse_pair_probability(mean, cov, position_center, position_radii, action_
     # dwarfs its exploration, e.g. one that diverges) has a conditional covariance at rounding level:
     # floor it at DEGENERATE_FLOOR of the action's scale, so the inner probability tends to the
     # indicator of its conditional mean in the ellipse (the limit, integrated less finely).
-    lam, V = np.linalg.eigh(cond)
-    floor = DEGENERATE_FLOOR * max(1.0, np.abs(Cuu).max())
-    if lam.min() < floor:
-        cond = (V * np.maximum(lam, floor)) @ V.T
+    cond = _eigenvalues_floored(cond, DEGENERATE_FLOOR * max(1.0, np.abs(Cuu).max()))
     # outer integral over p in whitened coordinates η (p = m_p + Lp η), ray by ray
     phi = 2 * np.pi * np.arange(angles) / angles
     d = np.stack([np.cos(phi), np.sin(phi)], axis=1)

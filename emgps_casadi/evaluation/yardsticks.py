@@ -123,7 +123,7 @@ def _parameters(task: Task, condition: int, action_cov: np.ndarray, measurement_
 
 
 def _action_chol(K: int, nu: int, controller_variance: float) -> np.ndarray:
-    check_positive("controller_variance", controller_variance, allow_none=False)
+    check_positive("controller_variance", controller_variance)
     return np.broadcast_to(np.sqrt(controller_variance) * np.eye(nu), (K, nu, nu)).copy()
 
 

@@ -53,7 +53,7 @@ def linearize_policy(mean_fn, states: np.ndarray, policy_cov: np.ndarray,
     X = finite_array("states", states, ndim=3)
     if X.shape[0] < 2:
         raise UsageError(f"states must have shape (N >= 2, K, nx), got {X.shape}")
-    s = float(check_nonnegative("prior_strength", prior_strength, allow_none=False))
+    s = float(check_nonnegative("prior_strength", prior_strength))
     N, K, nx = X.shape
     mu = finite_array("mean_fn(states)", mean_fn(X.reshape(N * K, nx)), shape=(N * K, None))  # a row per state
     nu = mu.shape[1]

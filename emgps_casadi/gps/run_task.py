@@ -91,7 +91,7 @@ def run_gps_task(task: str | Path | Task, out: str | Path, algorithm: str, *, it
     # these in the words of iterations' ("must be at least"); GPSSettings checks its other fields itself
     check_at_least("rollouts_per_condition", settings.get("rollouts_per_condition"), 2)
     check_at_least("evaluation_rollouts", settings.get("evaluation_rollouts"), 2)
-    check_positive("initial_variance", settings.get("initial_variance"))
+    check_positive("initial_variance", settings.get("initial_variance"), allow_none=True)
     conditions = chosen_conditions(condition, len(task.conditions))
     env = system_of(task).make_env()
     if algorithm not in EMGPS_ALGORITHMS:

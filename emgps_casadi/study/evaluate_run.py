@@ -46,8 +46,8 @@ def evaluate_run(run_dir: str | Path, *, n_dists: int, n_rollouts: int, test_see
     hist = finished_run(run, "run_dir", needs=("policy.pt",), what="run with a policy")
     check_at_least("n_dists", n_dists, 1)
     check_at_least("n_rollouts", n_rollouts, 2)
-    check_nonnegative("test_spread", test_spread, allow_none=False)
-    check_nonnegative("noise", noise)  # None: the run's task's
+    check_nonnegative("test_spread", test_spread)
+    check_nonnegative("noise", noise, allow_none=True)  # None: the run's task's
     task = task_from_dict(hist["task"])
     if noise is not None:
         task = task.replace(noise__variance=noise)

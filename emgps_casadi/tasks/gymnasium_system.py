@@ -116,7 +116,7 @@ class MeasuredEnv(gym.Env):
             raise UsageError(f"env: expected a gymnasium environment, got {type(env).__name__}")
         if not isinstance(env.action_space, gym.spaces.Box):
             raise UsageError(f"env: its action space must be a Box (continuous actions), got {env.action_space}")
-        check_nonnegative("noise", noise, allow_none=False)
+        check_nonnegative("noise", noise)
         if noise_mode not in NOISE_MODES:
             raise UsageError(f"noise_mode: unknown value {noise_mode!r} (choose from {', '.join(NOISE_MODES)})")
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
@@ -319,8 +319,8 @@ class StateSuccessTest:
             self.target = np.full(self.index.shape, float(self.target))
         if self.target.shape != self.index.shape:
             raise UsageError(f"target: expected {self.index.size} finite numbers (one per index), got {target!r}")
-        check_positive("radius", radius, allow_none=False)
-        check_positive("always_within", always_within)
+        check_positive("radius", radius)
+        check_positive("always_within", always_within, allow_none=True)
         self.radius = float(radius)
         self.always_within = None if always_within is None else float(always_within)
 

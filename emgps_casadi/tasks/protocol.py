@@ -152,7 +152,7 @@ class System(ABC):
         """
         if kind not in INITIAL_CONTROLLERS:
             raise UsageError(f"initial controller: unknown option {kind!r} (choose one of {', '.join(INITIAL_CONTROLLERS)})")
-        check_positive("variance", variance, allow_none=False)
+        check_positive("variance", variance)
         if kind == "zero":
             return LinearGaussianController.constant(self.horizon, self.nx, self.nu, variance=variance)
         if kind == "drift":

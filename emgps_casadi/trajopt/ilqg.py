@@ -126,7 +126,7 @@ def ilqg(system, start, noise, plan_noise=None, controller_variance: float = 1e-
     K, nx, nu = system.K, system.nx, system.nu
     noise = _variances("noise", noise, nx)
     plan = noise if plan_noise is None else _variances("plan_noise", plan_noise, nx)
-    check_positive("controller_variance", controller_variance, allow_none=False)
+    check_positive("controller_variance", controller_variance)
     if int(max_iter) != max_iter or max_iter < 0:
         raise UsageError(f"max_iter: must be a non-negative integer, got {max_iter!r}")
     if callable(start):

@@ -175,7 +175,7 @@ def kl_lqr(A, B, c, W, cost, m1, P1, prev: LinearGaussianController | None = Non
             raise UsageError("the cost is not convex in the action (Quu not positive definite) and there is no "
                              "previous controller to regularise it")
         return KLLQRResult(LinearGaussianController.from_covariance(*res, computed_by="LQR"), 1.0, 0.0, "unconstrained", 1)
-    check_positive("epsilon", epsilon, allow_none=False)  # the KL bound is required with a previous controller
+    check_positive("epsilon", epsilon)  # the KL bound is required with a previous controller
     lo, hi = ETA_MIN, ETA_MAX
     eta = float(np.clip(eta0, ETA_MIN, ETA_MAX))
     best = None

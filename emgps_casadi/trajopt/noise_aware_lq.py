@@ -815,7 +815,7 @@ def noise_aware_lq(problem: LQProblem, start: LinearGaussianController | None = 
         raise UsageError(f"problem must be an LQProblem, got {type(problem).__name__}")
     if method not in METHODS:
         raise UsageError(f"method: unknown value {method!r} (choose from {', '.join(METHODS)})")
-    check_nonnegative("tol", tol, allow_none=False)
+    check_nonnegative("tol", tol)
     if int(max_iter) != max_iter or max_iter < 1:
         raise UsageError(f"max_iter: must be a positive integer, got {max_iter!r}")
     pr = problem

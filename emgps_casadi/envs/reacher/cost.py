@@ -77,7 +77,7 @@ class ReacherCost:
 
     def __post_init__(self):
         for name in ("rho", "w_K", "v_K"):
-            v = check_nonnegative(name, getattr(self, name), allow_none=False)
+            v = check_nonnegative(name, getattr(self, name))
             object.__setattr__(self, name, float(v))
         if self.rho <= 0:
             # Quu = 2ρI must be positive definite for the LQR solves

@@ -52,7 +52,7 @@ class SimulatorDerivatives:
         self.frame_skip = reacher_frame_skip() if frame_skip is None else int(frame_skip)
         if self.frame_skip < 1:
             raise UsageError(f"frame_skip: must be at least 1, got {frame_skip!r}")
-        check_positive("eps", eps, allow_none=False)
+        check_positive("eps", eps)
         if eps >= 1e-2:
             raise UsageError(f"eps: must be in (0, 1e-2), got {eps!r}")
         self.eps = float(eps)

@@ -67,7 +67,7 @@ class Reacher(gym.Env):
     def __init__(self, conditions: Sequence = (), *, noise: float = 0.0, noise_mode: str = "measurement",
                  horizon: int = 50, cost: ReacherCost | None = None, seed: int | None = None,
                  render_mode: str | None = None, initial_covs: Sequence | None = None):
-        check_nonnegative("noise", noise, allow_none=False)
+        check_nonnegative("noise", noise)
         if noise_mode not in NOISE_MODES:
             raise UsageError(f"noise_mode: unknown value {noise_mode!r} (choose from {', '.join(NOISE_MODES)})")
         if int(horizon) != horizon or horizon < 1:

@@ -51,15 +51,12 @@ def reacher_success(states, actions, target, radius: float = SUCCESS_RADIUS, act
     t = finite_array("target", target)
     if t.shape not in ((2,), (N, 2)):
         raise UsageError(f"target must have shape (2,) or ({N}, 2), got {t.shape}")
-    check_positive("radius", radius, allow_none=False)
-    check_positive("action_radius", action_radius, allow_none=False)
+    check_positive("radius", radius)
+    check_positive("action_radius", action_radius)
     # only the tested state and action need be finite
-    if single:
-        finite_array(f"states[{K - 1}]", X[0, K - 1])
-        finite_array(f"actions[{K - 2}]", U[0, K - 2])
-    else:
-        finite_array(f"states[:, {K - 1}]", X[:, K - 1])
-        finite_array(f"actions[:, {K - 2}]", U[:, K - 2])
+    rows, prefix = (0, "") if single else (slice(None), ":, ")  # a message names the caller's index
+    finite_array(f"states[{prefix}{K - 1}]", X[rows, K - 1])
+    finite_array(f"actions[{prefix}{K - 2}]", U[rows, K - 2])
     kw = {} if geometry is None else {"geometry": geometry}
     dist = np.linalg.norm(fingertip(X[:, K - 1], **kw) - t, axis=-1)
     ok = (dist <= radius) & (np.linalg.norm(U[:, K - 2], axis=-1) <= action_radius)
