@@ -57,20 +57,13 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
-SINGULAR = ("re-run at 10ad822, just before the exact success probability stopped raising on a tested position "
-            "confined to a line (now a floored covariance, as the conditional one); the change acts only where it "
-            "raised, and this run did not raise")
-REACHER_SINGULAR = ("re-run at 10ad822, just before the point mass's exact success probability stopped raising on a "
-                    "singular tested-position covariance; the Reacher has no exact model, so none of its figures can "
-                    "change")
+DEFAULTS = ("written before one default per quantity (check_positive refusing None unless allowed, the optimizer's "
+            "iterations without a default, the step rule's default in EMSettings only): no call's values changed")
 
-KNOWN_STALE = {
-    "docs/em_process_noise_prior.md": SINGULAR,
-    "docs/gps_baselines.md": SINGULAR,
-    "docs/reacher_em.md": REACHER_SINGULAR,
-    "docs/reacher_ring.md": REACHER_SINGULAR,
-    "docs/reacher_study/report.md": REACHER_SINGULAR,
-}
+KNOWN_STALE = {doc: DEFAULTS for doc in (
+    "docs/em_optimum.md", "docs/em_process_noise_prior.md", "docs/em_observation_modes.md", "docs/tested_action.md",
+    "docs/gps_baselines.md", "docs/reacher_em.md", "docs/reacher_ring.md", "docs/study/report.md",
+    "docs/reacher_study/report.md", "docs/performance/bench.md")}
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
 

@@ -61,8 +61,9 @@ class EMIteration:
     aux_mstep: float | None = None
     """``𝓛`` at the M-step's raw solution, before any safeguard (ECM: ``≥ aux_before``); ``None`` when
     the ``"newton"`` rule did not need the EM step."""
-    step_rule: str = "newton"
-    """The step rule of the settings that made this iteration (:attr:`EMSettings.step_rule`, whose default it repeats)."""
+    step_rule: str | None = None
+    """The step rule of the settings that made this iteration (:attr:`EMSettings.step_rule`; the optimizer
+    always sets it, ``None`` only in a record built by hand)."""
     newton: dict | None = None
     """``"newton"``: the decision (``"newton"`` or the ``"em"`` fallback), both likelihoods (the EM
     step's ``None`` when Newton rose and it was not run), the damping, step counts."""

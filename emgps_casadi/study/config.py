@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from .variants import VARIANTS, variant
 from ..errors import UsageError
+from ..evaluation.fresh_rollouts import EVALUATION_ROLLOUTS
 from ..settings import Settings
 
 
@@ -26,7 +27,7 @@ class StudyConfig(Settings):
     """Rollouts per condition and iteration of the baselines (``None``: each algorithm's default)."""
     em_rollouts: int = 10
     """Rollouts per condition and EM iteration (paper: S = 10)."""
-    evaluation_rollouts: int = 50
+    evaluation_rollouts: int = EVALUATION_ROLLOUTS
     """Fresh rollouts per condition of the per-iteration learning curves."""
     n_dists: int = 10
     """Test initial-state distributions (the paper's 10 starts)."""

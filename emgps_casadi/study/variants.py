@@ -18,8 +18,9 @@ class Variant:
     """The baseline's dynamics fit (``"gps"``: GPS's regression on the measured states)."""
     start_from: str | None = None
     """EM-GPS: the name of the baseline row whose final local controllers it starts from."""
-    step_rule: str = "newton"
-    """EM-GPS: EM's step rule (``"paper"``: the paper's iteration, :meth:`EMSettings.paper`)."""
+    step_rule: str | None = None
+    """EM-GPS: EM's step rule (``None``: :attr:`EMSettings.step_rule`'s default; ``"paper"``: the paper's
+    iteration, :meth:`EMSettings.paper`)."""
     step_input: bool = False
     """EM-GPS: the global policy also sees ``k / K``."""
     tested_action_weight: float = 0.0
