@@ -57,13 +57,7 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
-DEFAULTS = ("written before one default per quantity (check_positive refusing None unless allowed, the optimizer's "
-            "iterations without a default, the step rule's default in EMSettings only): no call's values changed")
-
-KNOWN_STALE = {doc: DEFAULTS for doc in (
-    "docs/em_optimum.md", "docs/em_process_noise_prior.md", "docs/em_observation_modes.md", "docs/tested_action.md",
-    "docs/gps_baselines.md", "docs/reacher_em.md", "docs/reacher_ring.md", "docs/study/report.md",
-    "docs/reacher_study/report.md", "docs/performance/bench.md")}
+KNOWN_STALE: dict[str, str] = {}
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
 
