@@ -56,7 +56,8 @@ def run_weight(task, condition: int, weight: float, iterations: int, rollouts: i
     for i in range(iterations + 1):
         rows.append({"iteration": i, "expected_cost": expected_cost(task, ctl, condition),
                      "success_probability": system.success_probability(ctl, condition),
-                     "tested_gain_x": float(ctl.F[tested.step, 0, 0]), "tested_gain_y": float(ctl.F[tested.step, 1, 1])})
+                     "tested_gain_x": float(ctl.F[tested.step, 0, 0]),
+                     "tested_gain_y": float(ctl.F[tested.step, 1, 1])})
         if i < iterations:
             ctl, _ = opt.fit(model, ctl, iterations=1)
     env = system.make_env()

@@ -88,7 +88,7 @@ def run_em_task(task: str | Path | Task, out: str | Path, *, iterations: int | N
     check_at_least("seed", settings.get("seed"), 0)
     system = system_of(task)
     variance = system.initial_variance if variance is None else variance
-    check_positive("variance", variance, allow_none=True)
+    check_positive("variance", variance)  # the system's default is a number: None cannot reach here
     conditions = chosen_conditions(condition, len(task.conditions))
     preset = EMSettings.paper if settings.get("step_rule") == "paper" else EMSettings
     em = preset(**{**system.em_defaults, **settings})
