@@ -29,6 +29,7 @@ import casadi as ca
 import numpy as np
 from scipy import linalg as sla
 
+from .identification_hessian import IdentificationHessLag
 from .latent import IdentifiedModel, LatentStates, initial_sample_moments, merge_events, model_loglik, smooth_states
 from .likelihood import (
     identification_layout,
@@ -303,7 +304,9 @@ def _solver(nx: int, nu: int, K: int, N: int, measurement_variance: tuple, max_i
 
     The parameters are ``(vec X̃, vec U, a, b)``, the last two the prior's coefficients
     (:func:`~.likelihood.process_noise_prior_coefficients`; ``0, 0`` for none), so one solver serves
-    every prior strength.
+    every prior strength. The objective and its gradient are the graph's; the Hessian is the
+    second-order adjoint of :mod:`.identification_hessian` (the same to rounding, several times
+    faster than casadi's own of the graph).
     """
     f = identification_loglik_function(nx, nu, K, N, np.diag(measurement_variance))
     prior = process_noise_log_prior_function(nx, nu)
@@ -318,9 +321,12 @@ def _solver(nx: int, nu: int, K: int, N: int, measurement_variance: tuple, max_i
         "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
         "ipopt.max_iter": int(max_iterations), "ipopt.tol": float(tolerance),
         "ipopt.hessian_approximation": "exact",
+        "hess_lag": IdentificationHessLag(nx, nu, K, N, measurement_variance),
     }
     try:
-        return ca.nlpsol("identify", "ipopt", {"x": theta, "p": p, "f": obj}, opts)
+        solver = ca.nlpsol("identify", "ipopt", {"x": theta, "p": p, "f": obj}, opts)
+        solver.hess_lag = opts["hess_lag"]  # the callback must live as long as the solver
+        return solver
     except RuntimeError as err:
         raise RuntimeError(f"latent-ipopt identification: building the NLP failed at K={K}, N={N}: {err}") from err
 
