@@ -27,12 +27,14 @@ import time
 from importlib import metadata
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import scipy.optimize
 
 from ..controllers import LinearGaussianController, theta_step_layout
 from ..dynamics import DynamicsFitter
-from ..dynamics.identification import _solver as identification_solver
+from ..dynamics.identification import _solver as identification_solver, naive_fit
+from ..dynamics.likelihood import pack_identification_data, pack_theta, theta_lower_bounds
 from ..em import EMSettings, mstep_solver
 from ..em.mstep import MStepSolver
 from ..inference import closed_loop, expected_loglik, expected_moments, kalman_smoother
@@ -226,9 +228,38 @@ def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
 
 
 # -- pipeline ------------------------------------------------------------------------------------
+def identification_figures(prob, repeat: int) -> list[Figure]:
+    """The identification's Hessian and solve, the second-order adjoint beside casadi's own, one problem."""
+    traj = prob.trajectories
+    N, K, nu = traj.actions.shape
+    nx = traj.observations.shape[2]
+    R = prob.dynamics.measurement_covariance(nx)
+    init = naive_fit(traj.observations, traj.actions, R, with_loglik=False)
+    noise = tuple(float(v) for v in np.diag(R))
+    Xm, U = pack_identification_data(traj.observations, traj.actions)
+    p = np.concatenate([Xm.reshape(-1, order="F"), U.reshape(-1, order="F"), [0.0, 0.0]])
+    lbx = theta_lower_bounds(nx, nu, 1e-6)
+    x0 = np.maximum(pack_theta(init.A, init.B, init.c, init.Q, init.x1_mean, init.x1_cov), lbx + 1e-6)
+    out, per = [], {}
+    for how, label in (("adjoint", "second-order adjoint"), ("casadi", "casadi forward-over-reverse")):
+        solver = identification_solver.__wrapped__(nx, nu, K, N, noise, 500, 1e-8, how)
+        hess = solver.get_function("nlp_hess_l")
+        per[how], *_ = measure(lambda: hess(x0, p, 1.0, ca.DM(0, 1)), repeat, min_time=0.0)
+        t_solve, _, _, sol = measure(lambda: solver(x0=x0, p=p, lbx=lbx), 1, min_time=0.0)
+        stats = solver.stats()
+        detail = (f"{stats['iter_count']} IPOPT iterations, {stats['return_status']}, "
+                  f"objective {float(sol['f']):.12g}")
+        out.append(Figure(f"pipeline.identification_hessian_{how}", f"identification Hessian (K={K}, N={N}), {label}",
+                          per[how], repeat, 1, "" if how == "adjoint" else f"{per[how] / per['adjoint']:.1f}x the adjoint's"))
+        out.append(Figure(f"pipeline.identification_solve_{how}", f"identification solve (K={K}, N={N}), {label}",
+                          t_solve, 1, 1, detail))
+    return out
+
+
 def pipeline_figures(repeat: int, study: bool, K: int = 30) -> list[Figure]:
     out = []
     prob = em_problem(K, 20)
+    out += identification_figures(prob, repeat)
     t_fit, *_ = measure(lambda: DynamicsFitter(prob.dynamics).fit(prob.trajectories), max(3, repeat // 2),
                         min_time=0.0)
     out.append(Figure("pipeline.fit", "dynamics fit (noise-aware, GMM prior, M = 20)", t_fit, max(3, repeat // 2), 1))

@@ -299,14 +299,15 @@ def em_fit(observations, actions, R, init: IdentifiedModel, max_iterations=3000,
 
 
 @lru_cache(maxsize=8)
-def _solver(nx: int, nu: int, K: int, N: int, measurement_variance: tuple, max_iterations: int, tolerance: float):
+def _solver(nx: int, nu: int, K: int, N: int, measurement_variance: tuple, max_iterations: int, tolerance: float,
+            hessian: str = "adjoint"):
     """Return IPOPT on ``-(loglik + log prior(Q)) / (N (K+1))`` with an exact Hessian, built once per shape.
 
     The parameters are ``(vec X̃, vec U, a, b)``, the last two the prior's coefficients
     (:func:`~.likelihood.process_noise_prior_coefficients`; ``0, 0`` for none), so one solver serves
     every prior strength. The objective and its gradient are the graph's; the Hessian is the
     second-order adjoint of :mod:`.identification_hessian` (the same to rounding, several times
-    faster than casadi's own of the graph).
+    faster than casadi's own of the graph, which ``hessian="casadi"`` selects for comparison).
     """
     f = identification_loglik_function(nx, nu, K, N, np.diag(measurement_variance))
     prior = process_noise_log_prior_function(nx, nu)
@@ -321,11 +322,14 @@ def _solver(nx: int, nu: int, K: int, N: int, measurement_variance: tuple, max_i
         "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
         "ipopt.max_iter": int(max_iterations), "ipopt.tol": float(tolerance),
         "ipopt.hessian_approximation": "exact",
-        "hess_lag": IdentificationHessLag(nx, nu, K, N, measurement_variance),
     }
+    if hessian == "adjoint":
+        opts["hess_lag"] = IdentificationHessLag(nx, nu, K, N, measurement_variance)
+    elif hessian != "casadi":
+        raise ValueError(f"hessian must be 'adjoint' or 'casadi', got {hessian!r}")  # a programming error
     try:
         solver = ca.nlpsol("identify", "ipopt", {"x": theta, "p": p, "f": obj}, opts)
-        solver.hess_lag = opts["hess_lag"]  # the callback must live as long as the solver
+        solver.hess_lag = opts.get("hess_lag")  # the callback must live as long as the solver
         return solver
     except RuntimeError as err:
         raise RuntimeError(f"latent-ipopt identification: building the NLP failed at K={K}, N={N}: {err}") from err
