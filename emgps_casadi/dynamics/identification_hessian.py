@@ -39,6 +39,9 @@ def _kron_self(M):
     return (M[:, None, :, None] * M[None, :, None, :]).reshape(n * n, n * n)
 
 
+_LOWER: dict = {}
+
+
 def _inverse_and_logdet(S):
     """``(S⁻¹, log det S)`` of a positive-definite ``S`` from one Cholesky factorisation."""
     c, info = dpotrf(S, lower=1)
@@ -46,8 +49,10 @@ def _inverse_and_logdet(S):
         Si, info = dpotri(c, lower=1)
     if info != 0:  # S = P + R with R > 0 is positive definite: only a non-finite P gets here
         raise np.linalg.LinAlgError(f"the innovation covariance is not positive definite (LAPACK info {info})")
-    Si = np.tril(Si) + np.tril(Si, -1).T
-    return Si, 2.0 * np.sum(np.log(np.diag(c)))
+    lower = _LOWER.get(S.shape[0])
+    if lower is None:
+        lower = _LOWER[S.shape[0]] = np.tri(S.shape[0], dtype=bool)
+    return np.where(lower, Si, Si.T), 2.0 * np.sum(np.log(np.diag(c)))  # LAPACK fills the lower triangle
 
 
 class IdentificationHessian:
