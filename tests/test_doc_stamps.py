@@ -57,7 +57,21 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
-KNOWN_STALE: dict[str, str] = {}
+HESSIAN = ("written before the identification's Hessian moved to the second-order adjoint "
+           "(dynamics/identification_hessian.py): the same Hessian to 1e-15 and the same IPOPT iterates "
+           "(tests/test_identification_hessian.py); re-run pending")
+
+KNOWN_STALE = {doc: HESSIAN for doc in (
+    "docs/em_observation_modes.md",
+    "docs/em_optimum.md",
+    "docs/em_process_noise_prior.md",
+    "docs/gps_baselines.md",
+    "docs/performance/bench.md",
+    "docs/reacher_em.md",
+    "docs/reacher_ring.md",
+    "docs/reacher_study/report.md",
+    "docs/study/report.md",
+    "docs/tested_action.md")}
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
 
