@@ -58,7 +58,7 @@ def test_results_are_written_as_json_markdown_and_a_plot(tmp_path):
     paths = write_results(results, tmp_path / "b.json")
     assert json.loads(paths["json"].read_text()) == results
     md = paths["markdown"].read_text()
-    assert "| one EM iteration | 250 ms | 3×1 | < 20 ms | estep 5 ms |" in md
+    assert "| one EM iteration | 250 ms | 3×1 | ≤ 30 ms | estep 5 ms |" in md
     assert "fit ∝ K^2.00 N^1.00" in md and md == markdown(results)
     assert paths["plot"].stat().st_size > 0
 

@@ -28,7 +28,7 @@ CORE = ("emgps_casadi/em/optimizer.py", "emgps_casadi/em/steps.py", "emgps_casad
         "emgps_casadi/dynamics", "emgps_casadi/inference", "emgps_casadi/learning_loop/skeleton.py",
         "emgps_casadi/evaluation/fresh_rollouts.py", "emgps_casadi/rollouts.py", "emgps_casadi/controllers.py",
         "emgps_casadi/costs.py", "emgps_casadi/casadi_cost.py", "emgps_casadi/evaluation/success_probability.py",
-        "emgps_casadi/tasks/protocol.py")
+        "emgps_casadi/tasks/protocol.py", "emgps_casadi/compiled_kernels.py")
 """The modules every EM run's figures depend on."""
 
 POINT_MASS = ("emgps_casadi/envs/pointmass.py", "emgps_casadi/tasks/pointmass.py", "emgps_casadi/evaluation/yardsticks.py",
@@ -58,8 +58,9 @@ DOCS = {
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
 HESSIAN = ("written before the identification's Hessian moved to the second-order adjoint "
-           "(dynamics/identification_hessian.py): the same Hessian to 1e-15 and the same IPOPT iterates "
-           "(tests/test_identification_hessian.py); re-run pending")
+           "(dynamics/identification_hessian.py) and the Newton step's kernels to compiled C "
+           "(compiled_kernels.py): the same Hessians to rounding (tests/test_identification_hessian.py, "
+           "tests/test_compiled_kernels.py), but a learning loop amplifies rounding; re-run pending")
 
 KNOWN_STALE = {doc: HESSIAN for doc in (
     "docs/em_observation_modes.md",

@@ -114,7 +114,11 @@ def test_exact_model_from_the_noise_blind_lqr(task, oracle):
 @pytest.mark.slow
 def test_exact_model_from_the_drift_controller(task, oracle):
     model = exact_model(task, 0)
-    new, hist = EMTrajectoryOptimizer(task.make_cost()).fit(model, drift_controller(task, 0.5), iterations=15)
+    # 25 iterations: from this weak start the path to the optimum depends on rounding (the trust
+    # region's accept/reject decisions), so iteration 15 was measured anywhere from +0.05 % to +4.8 %
+    # above the optimum's cost after changes of summation order alone; by iteration 25 both paths
+    # measured were at +0.014 %
+    new, hist = EMTrajectoryOptimizer(task.make_cost()).fit(model, drift_controller(task, 0.5), iterations=25)
     _check_against_oracle(task, oracle, new, 0.01, 0.60)
     assert np.all(np.diff(hist.column("trace_sum")) <= 1e-12)  # Σ shrinks to the floor, never grows
     assert hist[-1].trace_sum == pytest.approx(task.horizon * 2 * 0.01**2)  # every U_k at chol_floor·I

@@ -101,7 +101,7 @@ def test_all_lists_public_documented_names(subpackage):
 
 STAGES = {
     # the shared vocabulary at the bottom, then the pipeline in its order (README "Layout")
-    "numerics": 0, "files": 0, "errors": 0, "settings": 0, "casadi_buffers": 0, "config": 1, "costs": 1, "casadi_cost": 1, "controllers": 2,
+    "numerics": 0, "files": 0, "errors": 0, "settings": 0, "casadi_buffers": 0, "compiled_kernels": 0, "config": 1, "costs": 1, "casadi_cost": 1, "controllers": 2,
     "envs": 3, "rollouts": 3, "trajopt": 4, "tasks": 4, "evaluation": 4, "learning_loop": 4, "inference": 5, "dynamics": 6,
     "em": 7, "policy": 8, "gps": 9, "study": 11, "bench": 12, "cli": 13,
 }

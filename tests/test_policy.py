@@ -157,6 +157,35 @@ def test_policy_runs_in_sample_rollouts():
     assert abs(np.corrcoef(z[..., 0].ravel(), z[..., 1].ravel())[0, 1]) < 0.1  # Σ^L_k is diagonal
 
 
+@pytest.mark.parametrize("activation", ["relu", "tanh", "gelu"])
+def test_mean_equals_the_torch_forward_pass_and_follows_every_weight_update(activation):
+    """``mean`` (NumPy for relu and tanh, torch for the rest) against ``mean_tensor``, also after the
+    weights, the standardisation and the whole state change in place."""
+    policy = GaussianMLPPolicy(4, 2, 5, activation=activation, seed=3, step_input=True)
+    rng = np.random.default_rng(0)
+    obs, k = rng.normal(size=(7, 4)), rng.integers(0, 5, size=7)
+
+    def torch_mean():
+        with torch.no_grad():
+            return policy.mean_tensor(torch.as_tensor(policy.features(obs, k))).numpy()
+
+    np.testing.assert_allclose(policy.mean(obs, k), torch_mean(), rtol=1e-12, atol=1e-14)
+    assert policy.mean(obs[0], int(k[0])) == pytest.approx(torch_mean()[0], rel=1e-12)
+    before = policy.mean(obs, k)
+    opt = torch.optim.SGD(policy.parameters(), lr=0.5)
+    loss = policy.mean_tensor(torch.as_tensor(policy.features(obs, k))).square().sum()
+    loss.backward()
+    opt.step()  # in place
+    assert np.abs(policy.mean(obs, k) - before).max() > 1e-3
+    np.testing.assert_allclose(policy.mean(obs, k), torch_mean(), rtol=1e-12, atol=1e-14)
+    policy.freeze_standardisation(policy.features(obs, k))
+    np.testing.assert_allclose(policy.mean(obs, k), torch_mean(), rtol=1e-12, atol=1e-14)
+    other = GaussianMLPPolicy(4, 2, 5, activation=activation, seed=4, step_input=True)
+    policy.load_state_dict(other.state_dict())
+    np.testing.assert_allclose(policy.mean(obs, k), other.mean(obs, k), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(policy.mean(obs, k), torch_mean(), rtol=1e-12, atol=1e-14)
+
+
 def test_save_load_round_trips_exactly(tmp_path):
     X, M, P, k = small_targets()
     learner = PolicyLearner(5, PolicySettings(hidden_sizes=(8, 6), activation="tanh", epochs=3)).fit(X, M, P, k)

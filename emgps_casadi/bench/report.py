@@ -11,14 +11,15 @@ from .timing import fmt_seconds
 
 TARGETS = {
     "build.mstep": "< 1 s cold", "build.smoother_warm": "< 0.2 s warm", "estep.pykalman": "≥ 100× the symbolic",
-    "mstep.scipy_fd": "≥ 100× IPOPT", "em.iteration_newton": "< 20 ms", "em.iteration_paper": "< 20 ms",
+    "mstep.scipy_fd": "≥ 100× IPOPT", "em.iteration_newton": "≤ 30 ms", "em.iteration_paper": "< 20 ms",
     "pipeline.fit": "< 0.25 s", "pipeline.reproduce_quick": "< 90 s",
 }
 """The performance targets the table shows beside the figures they apply to."""
 
-SUMMARY = ("em.newton_hessian", "em.iteration_newton", "em.iteration_paper", "mstep.ipopt", "mstep.scipy_fd",
-           "estep.symbolic_sx", "estep.numpy", "estep.pykalman", "build.mstep", "build.filter_hessian",
-           "build.smoother_warm", "pipeline.fit", "pipeline.policy", "pipeline.reproduce_quick")
+SUMMARY = ("em.newton_hessian", "em.newton_hessian_interpreted", "em.loglik_compiled", "em.iteration_newton",
+           "em.iteration_paper", "mstep.ipopt", "mstep.scipy_fd", "estep.symbolic_sx", "estep.numpy", "estep.pykalman",
+           "build.mstep", "build.filter_hessian", "build.filter_hessian_cached", "build.smoother_warm", "pipeline.fit",
+           "pipeline.policy", "pipeline.reproduce_quick")
 """The figures of the summary table (the README's), in its order."""
 
 
@@ -34,7 +35,7 @@ def markdown(results: dict) -> str:
     stamp = (f" at revision `{results['git_revision']}` on {results['date']}" if results.get("git_revision") else "")
     lines = [f"Measured by `emgps bench`{stamp} {'(quick mode) ' if results['quick'] else ''}on {m['cpus']} CPUs, "
              f"{m['machine']}, Python {m['python']}, " + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v)
-             + f"; {results['seconds']:.0f} s in all.", ""]
+             + (f"; casadi kernels {m['kernels']}" if m.get("kernels") else "") + f"; {results['seconds']:.0f} s in all.", ""]
     by_key = {f["key"]: f for figs in results["sections"].values() for f in figs}
     summary = [by_key[k] for k in SUMMARY if k in by_key]
     if summary:

@@ -37,8 +37,9 @@ from ..dynamics.identification import _solver as identification_solver, naive_fi
 from ..dynamics.likelihood import pack_identification_data, pack_theta, theta_lower_bounds
 from ..em import EMSettings, mstep_solver
 from ..em.mstep import MStepSolver
-from ..inference import closed_loop, expected_loglik, expected_moments, kalman_smoother
-from ..inference.filter_hessian import FilterHessian, filter_hessian
+from ..compiled_kernels import kernel_report
+from ..inference import closed_loop, expected_loglik, expected_moments, kalman_filter, kalman_smoother
+from ..inference.filter_hessian import FilterHessian
 from ..inference.graphs import SymbolicInference
 from ..policy import PolicyLearner, PolicySettings, targets_from_controllers
 from ..rollouts import Trajectories, sample_rollouts
@@ -61,8 +62,10 @@ def machine() -> dict:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:  # pragma: no cover
             versions[name] = None
+    from ..compiled_kernels import compile_mode, compiler
+
     return {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
-            "versions": versions}
+            "versions": versions, "kernels": "interpreted" if compile_mode() == "off" or compiler() is None else "compiled"}
 
 
 # -- builds --------------------------------------------------------------------------------------
@@ -75,8 +78,24 @@ def build_figures(K: int = 30, N: int = 10) -> list[Figure]:
     t, _ = once(lambda: MStepSolver(K, nx, nu, ny, s.latent, s.iw_prior_dof, s.iw_prior_scale, s.ipopt_tolerance,
                                     s.ipopt_max_iterations))
     out.append(Figure("build.mstep", f"M-step NLP (IPOPT, K={K})", t, 1, 1))
-    t, _ = once(lambda: FilterHessian(K, nx, nu, ny))
-    out.append(Figure("build.filter_hessian", "Newton Hessian: per-step derivatives", t, 1, 1, "any N"))
+    # the per-step kernels compiled into an empty kernel cache, then loaded from it (as every later process does)
+    with tempfile.TemporaryDirectory() as tmp:
+        before = os.environ.get("EMGPS_KERNEL_CACHE")
+        os.environ["EMGPS_KERNEL_CACHE"] = tmp
+        try:
+            t_cold, _ = once(lambda: FilterHessian(K, nx, nu, ny, compile="now"))
+            t_warm, _ = once(lambda: FilterHessian(K, nx, nu, ny, compile="now"))
+        finally:
+            if before is None:
+                del os.environ["EMGPS_KERNEL_CACHE"]
+            else:
+                os.environ["EMGPS_KERNEL_CACHE"] = before
+    t, _ = once(lambda: FilterHessian(K, nx, nu, ny, compile="never"))
+    out += [Figure("build.filter_hessian", "Newton Hessian: per-step derivatives, compiled (empty cache)", t_cold, 1, 1,
+                   "any K and N; once per machine and shape"),
+            Figure("build.filter_hessian_cached", "Newton Hessian: per-step derivatives, loaded from the kernel cache",
+                   t_warm, 1, 1),
+            Figure("build.filter_hessian_interpreted", "Newton Hessian: per-step derivatives, interpreted", t, 1, 1)]
     noise = tuple(float(v) for v in np.broadcast_to(prob.dynamics.measurement_variance, (nx,)))
     t, _ = once(lambda: identification_solver.__wrapped__(nx, nu, K, N, noise, 500, 1e-8))
     out.append(Figure("build.identification", f"identification NLP (K={K}, N={N})", t, 1, 1, "per N"))
@@ -196,16 +215,30 @@ def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
     pm, Y = prob.problem.model, prob.problem.y
     m1, P1 = prob.model.x1_mean, prob.model.x1_cov
     index = np.setdiff1d(np.arange(prob.controller.to_theta().size), theta_step_layout(pm.nx, pm.nu).sigma_index(K))
-    fh = filter_hessian(K, pm.nx, pm.nu, pm.ny)
+    fh = FilterHessian(K, pm.nx, pm.nu, pm.ny, compile="now")
     t_fh, *_ = measure(lambda: fh(prob.controller, pm, Y, m1, P1, index=index), repeat)
+    # the same adjoint with its per-step kernels in casadi's virtual machine (not compiled)
+    fh_vm = FilterHessian(K, pm.nx, pm.nu, pm.ny, compile="never")
+    t_vm, *_ = measure(lambda: fh_vm(prob.controller, pm, Y, m1, P1, index=index), repeat)
     si = SymbolicInference(K, pm.nx, pm.nu, pm.ny, N=Y.shape[0])
     args = si.inputs(prob.controller, pm, Y, m1, P1)
     t_b, _ = once(lambda: si.loglik_hess_mean)
     t_ad, *_ = measure(lambda: si.loglik_hess_mean(*args), max(3, repeat // 2), min_time=0.0)
-    out += [Figure("em.newton_hessian", f"Newton Hessian [{index.size}²], second-order adjoint", t_fh,
-                   repeat, 1, f"{t_ad / t_fh:.0f}× faster than casadi's"),
+    kernels = kernel_report()["kernels"]
+    compiled_here = all(v in ("compiled", "loaded") for k, v in kernels.items() if k.startswith(("seq_", "cov_")))
+    how = "compiled kernels" if compiled_here else "kernels interpreted (no compiler)"
+    out += [Figure("em.newton_hessian", f"Newton Hessian [{index.size}²], second-order adjoint, {how}", t_fh,
+                   repeat, 1, f"{t_vm / t_fh:.1f}× the interpreted kernels, {t_ad / t_fh:.0f}× faster than casadi's"),
+            Figure("em.newton_hessian_interpreted", "Newton Hessian, second-order adjoint, kernels interpreted", t_vm,
+                   repeat, 1),
             Figure("em.newton_hessian_casadi", "Newton Hessian, casadi forward-over-reverse", t_ad, max(3, repeat // 2),
                    1, f"graph built in {t_b:.2f} s")]
+    # the likelihood alone, as the Newton step's candidates need it: one compiled pass against NumPy's filter
+    t_ll, *_ = measure(lambda: fh.loglik(prob.controller, pm, Y, m1, P1), repeat)
+    t_np, *_ = measure(lambda: kalman_filter(closed_loop(pm, prob.controller), Y, m1, P1), repeat)
+    out += [Figure("em.loglik_compiled", f"L_θ(Y), one pass of the filter's {how}", t_ll, repeat, 1,
+                   f"{t_np / t_ll:.1f}× NumPy's filter"),
+            Figure("em.loglik_numpy", "L_θ(Y), NumPy's filter (closed loop built and checked)", t_np, repeat, 1)]
     for rule, settings in (("newton", EMSettings()), ("paper", EMSettings.paper())):
         p = em_problem(K, N, settings=settings)
         p.optimizer.iterate(p.problem, p.controller, m1, P1, p.model)  # builds the graphs once
@@ -301,7 +334,7 @@ def scaling_rows(horizons, rollouts, repeat: int) -> list[dict]:
         fit.fit(prob.trajectories)  # the identification NLP of this N, built once
         t_f, *_ = measure(lambda: DynamicsFitter(prob.dynamics).fit(prob.trajectories), 1, min_time=0.0, warmup=False)
         index = np.setdiff1d(np.arange(theta0.size), solver.sigma_index)
-        fh = filter_hessian(K, pm.nx, pm.nu, pm.ny)
+        fh = FilterHessian(K, pm.nx, pm.nu, pm.ny, compile="now")
         t_h, *_ = measure(lambda: fh(prob.controller, pm, Y, m1, P1, index=index), 1, min_time=0.0)
         rows.append({"K": K, "N": N, "estep": t_e, "mstep": t_m, "fit": t_f, "newton_hessian": t_h})
     return rows

@@ -93,6 +93,7 @@ class MStepSolver:
     def __init__(self, K: int, nx: int, nu: int, ny: int, latent: str, iw_dof: float, iw_scale: float,
                  tol: float, max_iter: int):
         self.K, self.nx, self.nu, self.ny, self.latent = K, nx, nu, ny, latent
+        self.has_prior = iw_dof > 0
         lay = theta_step_layout(nx, nu)
         self.layout = lay
         p = lay.size
@@ -237,6 +238,8 @@ class MStepSolver:
 
     def log_prior(self, theta: np.ndarray) -> float:
         """Return the inverse-Wishart log prior of ``θ``'s covariances (0 without a prior)."""
+        if not self.has_prior:  # the kernel's prior output is the constant 0: skip its evaluation
+            return 0.0
         return float(np.sum(np.asarray(self._kernel(*self._steps(theta, None))[1])))
 
     def prior_gradient(self, theta: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..controllers import LinearGaussianController
 from ..costs import QuadraticCost, QuadraticExpansion, TestedAction, expand_along, with_tested_action_penalty
-from ..inference import closed_loop, expected_moments, filter_hessian, kalman_filter, kalman_smoother
+from ..inference import closed_loop, expected_moments, filter_hessian, kalman_smoother
 from .closed_form import action_moments
 from .cost_to_go import predicted_cost_to_go
 from .information import information_update
@@ -84,10 +84,6 @@ class EMHistory(list):
 
     def to_dicts(self) -> list[dict]:
         return [dataclasses.asdict(it) for it in self]
-
-
-def _loglik(problem: ObservationProblem, controller, m1, P1) -> float:
-    return float(np.sum(kalman_filter(closed_loop(problem.model, controller), problem.y, m1, P1).loglik))
 
 
 class EMTrajectoryOptimizer:
@@ -219,13 +215,14 @@ class EMTrajectoryOptimizer:
         t_e = time.perf_counter() - t0
 
         seen: dict[bytes, float] = {}
+        filter_loglik = filter_hessian(K, nx, nu, ny).loglik  # the Newton Hessian's own filter, compiled
 
         def L(theta):
             # memoised: the accepted candidate's likelihood is also the record's loglik_new
             key = theta.tobytes()
             if key not in seen:
                 c = LinearGaussianController.from_theta(theta, K, nx, nu)
-                seen[key] = _loglik(problem, c, m1, P1) + solver.log_prior(theta)
+                seen[key] = filter_loglik(c, pm, Y, m1, P1) + solver.log_prior(theta)
             return seen[key]
 
         seen[theta_i.tobytes()] = L0

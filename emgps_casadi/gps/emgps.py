@@ -34,6 +34,7 @@ from ..dynamics import DynamicsSettings
 from ..em import EMSettings, EMTrajectoryOptimizer
 from ..em.loop import LoopRecord
 from ..learning_loop import check_iterations, evaluate_controller, run_folder
+from ..compiled_kernels import kernel_report
 from ..files import package_versions, write_json
 from ..policy import (GaussianMLPPolicy, PolicyLearner, PolicySettings, for_condition, targets_from_controllers,
                       with_condition_inputs)
@@ -155,7 +156,7 @@ def run_emgps(
         learner.policy_.save(out / "policy.pt")
         write_json(out / "history.json", {
             "algorithm": "emgps", "settings": s.to_dict(), "task": to_dict(task), "conditions": conditions,
-            "versions": package_versions(),
+            "versions": package_versions(), "kernels": kernel_report(),
             "iterations": iterations, "completed_iterations": iterations, "em_seconds": em_seconds,
             "em_records": [r.__dict__ for r in em_records], "policy_records": policy_records})
     return EMGPSResult(controllers, learner.policy_, em_records, policy_records)

@@ -31,22 +31,49 @@ import casadi as ca
 import numpy as np
 
 from ..casadi_buffers import BufferedCall
+from ..compiled_kernels import compiled
 from ..controllers import theta_step_layout
 from ..errors import UsageError
 from .kernels import closed_loop_sx, kf_step_sx
 from .lgssm import TVLGModel
 from .packing import model_layout, pack_model, pack_sequences
 
+COMPILE_MODES = ("deferred", "now", "never")
+"""How :class:`FilterHessian` evaluates its per-step kernels: ``"deferred"`` loads the compiled ones the
+kernel cache holds and compiles the others after :data:`COMPILE_AFTER` calls; ``"now"`` compiles them
+at construction; ``"never"`` keeps casadi's virtual machine."""
+
+COMPILE_AFTER = 100
+"""Calls after which a deferred instance compiles its kernels: about seven EM iterations (five Hessians
+and ten likelihoods each), so a learning run repays the compiler's seconds (about 30 s for the point
+mass's shape, once per machine) and a short fit or a test's one-off shape never compiles (with 20,
+a cold test suite compiled the kernels of 7 shapes)."""
+
+_BLOCK_ROWS = 256
+"""Rows of ``Z`` (steps × per-step rows) per matrix product of the assembly: large enough for the
+product to run at BLAS speed, small enough to keep two blocks of ``n`` columns in cache-sized memory."""
+
 
 class FilterHessian:
     """``L_θ(Y)``, its gradient and its exact Hessian for one shape ``(K, nx, nu, ny)``, any N.
 
     Obtain instances through :func:`filter_hessian` (cached per shape). Building the per-step
-    derivative Functions takes a fraction of a second; they are independent of N.
+    derivative Functions takes a fraction of a second; they are independent of K and N, and are
+    evaluated as compiled C (:mod:`~emgps_casadi.compiled_kernels`; ``compile`` is one of
+    :data:`COMPILE_MODES`).
     """
 
-    def __init__(self, K: int, nx: int, nu: int, ny: int):
+    def __init__(self, K: int, nx: int, nu: int, ny: int, compile: str = "deferred"):
+        if compile not in COMPILE_MODES:
+            raise UsageError(f"compile must be one of {COMPILE_MODES}, got {compile!r}")
         self.K, self.nx, self.nu, self.ny = K, nx, nu, ny
+        self.compile, self.calls = compile, 0
+        self._sources: dict = {}  # the interpreted Functions, by attribute
+
+        def kernel(fn, attr=None):
+            if attr is not None:
+                self._sources[attr] = fn
+            return fn if compile == "never" else compiled(fn, build=compile == "now")
         self.theta_layout = theta_step_layout(nx, nu)
         p = self.p = self.theta_layout.size
         n_mod = model_layout(nx, nu, ny).size
@@ -67,16 +94,27 @@ class FilterHessian:
         z_cov = ca.vertcat(Pv, th)  # the shared covariance step: (vec P, θ_k)
         opts = {"cse": True}
         # one sequence: m_{k+1|k}, ℓ_k and their first derivatives in (m, P, θ_k)
-        self._seq = ca.Function("seq_step", [m, Pv, th, mod, y],
-                                [mp, ll, ca.densify(ca.jacobian(mp, z_seq)), ca.gradient(ll, z_seq)], opts)
+        self._seq = kernel(ca.Function("seq_step", [m, Pv, th, mod, y],
+                                [mp, ll, ca.densify(ca.jacobian(mp, z_seq)), ca.gradient(ll, z_seq)], opts), "_seq")
         # the covariance recursion: P_{k+1|k} and its Jacobian in (P, θ_k) (data-free)
-        self._cov = ca.Function("cov_step", [Pv, th, mod], [Ppv, ca.densify(ca.jacobian(Ppv, z_cov))], opts)
+        self._cov = kernel(ca.Function("cov_step", [Pv, th, mod], [Ppv, ca.densify(ca.jacobian(Ppv, z_cov))], opts), "_cov")
         # second order: the Hessians of the stage Lagrangians
         H_seq, _ = ca.hessian(ll + ca.dot(lam_m, mp), z_seq)
         H_cov, _ = ca.hessian(ca.dot(lam_P, Ppv), z_cov)
-        self._seq_hess = ca.Function("seq_hess", [m, Pv, th, mod, y, lam_m], [ca.densify(H_seq)], opts)
-        self._cov_hess = ca.Function("cov_hess", [Pv, th, mod, lam_P], [ca.densify(H_cov)], opts)
+        self._seq_hess = kernel(ca.Function("seq_hess", [m, Pv, th, mod, y, lam_m], [ca.densify(H_seq)], opts), "_seq_hess")
+        self._cov_hess = kernel(ca.Function("cov_hess", [Pv, th, mod, lam_P], [ca.densify(H_cov)], opts), "_cov_hess")
+        self._kernel = kernel
         self._maps: dict = {}
+        self._loglik_passes: dict = {}
+
+    def _count_call(self) -> None:
+        """Compile the kernels not in the cache once this instance has been called often enough."""
+        self.calls += 1
+        if self.compile == "deferred" and self.calls == COMPILE_AFTER:
+            for attr, fn in self._sources.items():
+                setattr(self, attr, compiled(fn))
+            self._maps.clear()
+            self._loglik_passes.clear()
 
     def _mapped(self, name: str, n: int, shared=()) -> BufferedCall:
         """``name`` mapped over ``n`` columns; the inputs ``shared`` are given once, not repeated."""
@@ -85,6 +123,56 @@ class FilterHessian:
             fn = getattr(self, name)
             self._maps[key] = BufferedCall(fn.map(f"{fn.name()}_{n}", "serial", n, list(shared), []))
         return self._maps[key]
+
+    def _loglik_pass(self, N: int) -> BufferedCall:
+        """The filter over the horizon for ``N`` sequences: a ``mapaccum`` over the K steps of the
+        (compiled) one-sequence step mapped over the sequences, and the shared covariance step."""
+        if N not in self._loglik_passes:
+            if "_loglik_seq" not in self._sources:  # built on the first loglik call
+                nx, nu, ny, p = self.nx, self.nu, self.ny, self.p
+                m, Pv, y = ca.SX.sym("m", nx), ca.SX.sym("P", nx * nx), ca.SX.sym("y_k", ny)
+                th, mod = ca.SX.sym("theta_k", p), ca.SX.sym("model_k", model_layout(nx, nu, ny).size)
+                Gamma, Pi = closed_loop_sx(th, mod, nx, nu, ny)
+                A, b, C, d = Gamma[:nx, :nx], Gamma[:nx, nx], Gamma[nx:, :nx], Gamma[nx:, nx]
+                Q, S, R = Pi[:nx, :nx], Pi[:nx, nx:], Pi[nx:, nx:]
+                _, _, mp, Pp, _, _, ll = kf_step_sx(m, ca.reshape(Pv, nx, nx), y, A, b, C, d, Q, R, S)
+                opts = {"cse": True}
+                self._loglik_seq = self._kernel(ca.Function("loglik_seq", [m, Pv, th, mod, y], [mp, ll], opts),
+                                                "_loglik_seq")
+                self._loglik_cov = self._kernel(ca.Function("loglik_cov", [Pv, th, mod], [ca.vec(Pp)], opts),
+                                                "_loglik_cov")
+            seq, cov = self._loglik_seq, self._loglik_cov
+            nx, n_mod = self.nx, model_layout(self.nx, self.nu, self.ny).size
+            s = ca.MX.sym("s", nx * N + nx * nx)
+            th, mod, y = ca.MX.sym("theta_k", self.p), ca.MX.sym("model_k", n_mod), ca.MX.sym("y_k", self.ny, N)
+            Pv = s[nx * N:]
+            # the sequences share (P, θ_k, model_k) and their ℓ_k are summed
+            Mp, ll = seq.map(N, [False, True, True, True, False], [False, True])(ca.reshape(s[:nx * N], nx, N), Pv, th, mod, y)
+            step = ca.Function(f"loglik_step_{N}", [s, th, mod, y], [ca.vertcat(ca.vec(Mp), cov(Pv, th, mod)), ll])
+            self._loglik_passes[N] = BufferedCall(step.mapaccum(f"loglik_{N}_{self.K}", self.K))
+        return self._loglik_passes[N]
+
+    def loglik(self, theta, model: TVLGModel, y, m1=None, P1=None) -> float:
+        """Return ``L_θ(Y)`` alone (the value of :meth:`__call__`, by one compiled pass over the horizon)."""
+        theta, Y, N, Theta, Mod, m1, P1 = self._inputs(theta, model, y, m1, P1)
+        self._count_call()
+        s0 = np.concatenate([np.tile(m1, N), P1.reshape(-1, order="F")])
+        return float(np.sum(self._loglik_pass(N)(s0, Theta, Mod, Y)[1]))
+
+    def _inputs(self, theta, model, y, m1, P1):
+        K, nx, p = self.K, self.nx, self.p
+        theta = np.asarray(theta.to_theta() if hasattr(theta, "to_theta") else theta, dtype=float).reshape(-1)
+        if theta.size != K * p:
+            raise UsageError(f"theta must have {K * p} entries for K={K}, nx={nx}, nu={self.nu}; got {theta.size}")
+        if (model.K, model.nx, model.nu, model.ny) != (K, nx, self.nu, self.ny):
+            raise UsageError(f"model (K, nx, nu, ny) = {(model.K, model.nx, model.nu, model.ny)} does not match "
+                             f"{(K, nx, self.nu, self.ny)}")
+        Y = pack_sequences(y)  # [ny, K·N], time-major
+        if Y.shape[0] != self.ny or Y.shape[1] % K:
+            raise UsageError(f"y must hold sequences of shape (K, ny) = ({K}, {self.ny}); got {np.shape(y)}")
+        m1 = np.asarray(model.x1_mean if m1 is None else m1, float).reshape(nx)
+        P1 = np.asarray(model.x1_cov if P1 is None else P1, float)
+        return theta, Y, Y.shape[1] // K, theta.reshape(K, p).T, pack_model(model), m1, P1
 
     def __call__(self, theta, model: TVLGModel, y, m1=None, P1=None, index=None):
         """Return ``(L, ∇L, ∇²L)`` of the closed-loop filter likelihood (summed over the sequences).
@@ -100,21 +188,9 @@ class FilterHessian:
             Only these directions are propagated, so a smaller block is cheaper.
         """
         K, nx, p = self.K, self.nx, self.p
-        theta = np.asarray(theta.to_theta() if hasattr(theta, "to_theta") else theta, dtype=float).reshape(-1)
-        if theta.size != K * p:
-            raise UsageError(f"theta must have {K * p} entries for K={K}, nx={nx}, nu={self.nu}; got {theta.size}")
-        if (model.K, model.nx, model.nu, model.ny) != (K, nx, self.nu, self.ny):
-            raise UsageError(f"model (K, nx, nu, ny) = {(model.K, model.nx, model.nu, model.ny)} does not match "
-                             f"{(K, nx, self.nu, self.ny)}")
-        Y = pack_sequences(y)  # [ny, K·N], time-major
-        if Y.shape[0] != self.ny or Y.shape[1] % K:
-            raise UsageError(f"y must hold sequences of shape (K, ny) = ({K}, {self.ny}); got {np.shape(y)}")
-        N = Y.shape[1] // K
+        theta, Y, N, Theta, Mod, m1, P1 = self._inputs(theta, model, y, m1, P1)
+        self._count_call()
         index = np.arange(K * p) if index is None else np.asarray(index, dtype=int)
-        Theta = theta.reshape(K, p).T  # [p, K]
-        Mod = pack_model(model)
-        m1 = np.asarray(model.x1_mean if m1 is None else m1, float).reshape(nx)
-        P1 = np.asarray(model.x1_cov if P1 is None else P1, float)
 
         # -- forward: the states, the first derivatives (each step one mapped call over N) ------
         seq, cov = self._mapped("_seq", N, shared=(1, 2, 3)), self._mapped("_cov", 1)
@@ -161,37 +237,53 @@ class FilterHessian:
         Hc = self._mapped("_cov_hess", K)(cols(Pv.T), Theta, Mod, cols(lam_P[1:].T))[0]
         Wc = Hc.reshape(nP + p, K, nP + p).transpose(1, 0, 2)  # [K, nP+p, nP+p]
 
-        # -- the reduced Hessian: forward sensitivities T_k, assembled stage by stage -------------
+        # -- the reduced Hessian: forward sensitivities T_k, assembled in blocks of steps ----------
+        # Z_k = [T_k; E_k] has a row per sequence state entry, per entry of P and per θ_k entry; its
+        # columns past the directions of steps ≤ k are zero. Each step's Z_k and W_k Z_k go into a
+        # block of steps, and H += Zᵀ (W Z) is one matrix product per block, over the block's
+        # nonzero columns.
         n = index.size
         step_of, local = np.divmod(index, p)
         if np.any(np.diff(step_of) < 0):
             raise UsageError("index must list the parameters in time order (as θ does)")
+        ends = np.searchsorted(step_of, np.arange(K), side="right")  # directions of steps ≤ k
+        rows_m, nzs = N * nx, nP + p  # the sequences' rows, the shared rows (P, θ_k)
+        nzf = rows_m + nzs
+        block = max(1, _BLOCK_ROWS // nzf)
+        Zb = np.zeros((block, nzf, n))
+        WZb = np.zeros((block, nzf, n))
         Tm = np.zeros((N, nx, n))
         TP = np.zeros((nP, n))
         H = np.zeros((n, n))
+        first = 0  # the block's first step
         for k in range(K):
-            c = int(np.searchsorted(step_of, k, side="right"))  # directions of steps ≤ k: the rest are 0
-            own = np.flatnonzero(step_of[:c] == k)
-            if c == 0:
-                continue
-            tm, tP = Tm[:, :, :c], TP[:, :c]
-            E = np.zeros((p, c))
-            E[local[own], own] = 1.0
-            Za = np.vstack([tP, E])  # the shared rows (P, θ_k)
-            W = Ws[k]
-            Wmm, Wma, Waa = W[:, sm, sm], W[:, sm, nm:], W[:, nm:, nm:]
-            X = np.einsum("nij,njc->nic", Wmm, tm)
-            Hk = tm.reshape(N * nx, c).T @ X.reshape(N * nx, c)
-            cross = np.einsum("nic,nia->ca", tm, Wma) @ Za
-            Hk += cross + cross.T
-            Wa = Waa.sum(0)
-            Wa += Wc[k]
-            Hk += Za.T @ Wa @ Za
-            H[:c, :c] += Hk
-            # T_{k+1} = ∂f/∂s T_k + ∂f/∂θ_k E_k
-            J = Jm[k]
-            Tm[:, :, :c] = (np.einsum("nij,njc->nic", J[:, :, sm], tm) + np.einsum("nia,ac->nic", J[:, :, nm:], Za))
-            TP[:, :c] = JP[k] @ Za
+            c = int(ends[k])
+            j = k - first
+            if c:
+                tm = Tm[:, :, :c]
+                Za = Zb[j, rows_m:, :c]  # the shared rows: T_P, then E_k
+                Za[:nP] = TP[:, :c]
+                own = np.arange(ends[k - 1] if k else 0, c)
+                Za[nP + local[own], own] = 1.0
+                Zb[j, :rows_m, :c] = tm.reshape(rows_m, c)
+                W = Ws[k]
+                Wmm, Wma, Waa = W[:, sm, sm], W[:, sm, nm:], W[:, nm:, nm:]
+                WZb[j, :rows_m, :c] = (np.einsum("nij,njc->nic", Wmm, tm) + Wma @ Za).reshape(rows_m, c)
+                Wa = Waa.sum(0)
+                Wa += Wc[k]
+                WZb[j, rows_m:, :c] = np.einsum("nia,nic->ac", Wma, tm) + Wa @ Za
+                # T_{k+1} = ∂f/∂s T_k + ∂f/∂θ_k E_k
+                J = Jm[k]
+                Tm[:, :, :c] = np.einsum("nij,njc->nic", J[:, :, sm], tm) + J[:, :, nm:] @ Za
+                TP[:, :c] = JP[k] @ Za
+            if j == block - 1 or k == K - 1:
+                cb = c  # the block's last step has the most nonzero columns
+                if cb:
+                    Z = Zb[: j + 1, :, :cb].reshape(-1, cb)
+                    H[:cb, :cb] += Z.T @ WZb[: j + 1, :, :cb].reshape(-1, cb)
+                Zb[: j + 1] = 0.0
+                WZb[: j + 1] = 0.0
+                first = k + 1
         H = 0.5 * (H + H.T)
         return L, grad, H
 

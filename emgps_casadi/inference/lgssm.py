@@ -35,19 +35,25 @@ def _as_array(owner: str, name: str, value, shape: tuple) -> np.ndarray:
 
 def _check_psd(owner: str, name: str, mats: np.ndarray, strict: bool = False) -> np.ndarray:
     """Return the symmetrised ``mats[k]``; raise if one is asymmetric, indefinite or (strict) singular."""
-    out = np.empty_like(mats)
-    for k, M in enumerate(mats):
-        scale = max(1.0, float(np.max(np.abs(M))))
-        if np.max(np.abs(M - M.T)) > _SYM_RTOL * scale:
-            raise UsageError(f"{owner}.{name}[{k}] is not symmetric (max |M - Mᵀ| = {np.max(np.abs(M - M.T)):.3g})")
-        M = symmetrise(M)
-        eig = np.linalg.eigvalsh(M)
-        top = max(1.0, float(np.max(np.abs(eig))))
-        if eig[0] < -_PSD_RTOL * top:
-            raise UsageError(f"{owner}.{name}[{k}] is not positive semi-definite (smallest eigenvalue {eig[0]:.3g})")
-        if strict and eig[0] <= _PSD_RTOL * top:
-            raise UsageError(f"{owner}.{name}[{k}] is not positive definite (smallest eigenvalue {eig[0]:.3g})")
-        out[k] = M
+    if mats.shape[0] == 0:
+        return mats.copy()
+    scale = np.maximum(1.0, np.max(np.abs(mats), axis=(1, 2)))
+    asym = np.max(np.abs(mats - np.swapaxes(mats, 1, 2)), axis=(1, 2))
+    bad = np.flatnonzero(asym > _SYM_RTOL * scale)
+    if bad.size:
+        k = int(bad[0])
+        raise UsageError(f"{owner}.{name}[{k}] is not symmetric (max |M - Mᵀ| = {asym[k]:.3g})")
+    out = symmetrise(mats)
+    eig = np.linalg.eigvalsh(out)  # all steps in one call, ascending per step
+    top = np.maximum(1.0, np.max(np.abs(eig), axis=1))
+    bad = np.flatnonzero(eig[:, 0] < -_PSD_RTOL * top)
+    if bad.size:
+        k = int(bad[0])
+        raise UsageError(f"{owner}.{name}[{k}] is not positive semi-definite (smallest eigenvalue {eig[k, 0]:.3g})")
+    bad = np.flatnonzero(eig[:, 0] <= _PSD_RTOL * top) if strict else bad
+    if bad.size:
+        k = int(bad[0])
+        raise UsageError(f"{owner}.{name}[{k}] is not positive definite (smallest eigenvalue {eig[k, 0]:.3g})")
     return out
 
 

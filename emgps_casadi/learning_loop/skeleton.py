@@ -9,7 +9,8 @@ rollouts to a caller in memory (EM-GPS's guided step). What differs is a :class:
 plugged into :func:`run_loop`.
 
 ``history.json`` has one schema for every loop: the step's configuration (what a resume must
-match), ``versions``, ``iterations``, ``completed_iterations``, ``records`` (one per condition
+match), ``versions``, ``kernels`` (how the casadi kernels were evaluated: compiled or interpreted,
+:func:`~emgps_casadi.compiled_kernels.kernel_report`), ``iterations``, ``completed_iterations``, ``records`` (one per condition
 and evaluation, the step's record type) and the step's own entries (GPS: ``policy_fits``).
 """
 
@@ -24,6 +25,7 @@ from typing import Protocol
 import numpy as np
 
 from ..errors import UsageError
+from ..compiled_kernels import kernel_report
 from ..files import package_versions, write_json
 from . import run_folder
 
@@ -150,7 +152,7 @@ def run_loop(step: LoopStep, iterations: int, out_dir=None, progress: bool = Fal
         if out is not None:
             step.save(out, completed)
             write_json(out / run_folder.HISTORY, {
-                **step.config, "versions": package_versions(), "iterations": iterations,
+                **step.config, "versions": package_versions(), "kernels": kernel_report(), "iterations": iterations,
                 "completed_iterations": completed, "records": [r.__dict__ for r in step.records], **step.history()})
 
     def failed(err, i):

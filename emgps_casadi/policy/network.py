@@ -42,6 +42,10 @@ ACTIVATIONS = {
 }
 """Hidden-layer activations by name."""
 
+_NUMPY_ACTIVATIONS = {"relu": lambda z: np.maximum(z, 0.0), "tanh": np.tanh}
+"""The activations :meth:`GaussianMLPPolicy.mean` evaluates in NumPy (the same function to rounding);
+the others go through torch."""
+
 INITIALISATIONS = ("torch", "gps")
 """``"torch"``: PyTorch's default ``U(±1/√fan_in)`` for weights and biases; ``"gps"``: GPS's Caffe
 ``N(0, 0.01²)`` weights and zero biases (cbfinn/gps ``construct_fc_network``)."""
@@ -250,18 +254,50 @@ class GaussianMLPPolicy:
         """Return the mean action ``μ^L(obs[, k/K])``; ``obs [..., nx]`` → ``[..., nu]``.
 
         ``k`` (int or int array broadcastable to ``obs.shape[:-1]``) is required when
-        ``step_input`` and ignored otherwise.
+        ``step_input`` and ignored otherwise. Evaluated in NumPy where the activation allows
+        (:meth:`_numpy_layers`): a rollout asks for one state at a time, and torch's dispatch
+        took about 100 µs of each such call against about 13 µs for the same products in NumPy.
         """
         z = self.features(obs, k)
-        with torch.no_grad():
-            return self.mean_tensor(torch.as_tensor(z, dtype=DTYPE)).numpy()
+        layers = self._numpy_layers()
+        if layers is None:
+            with torch.no_grad():
+                return self.mean_tensor(torch.as_tensor(z, dtype=DTYPE)).numpy()
+        weights, shift, scale = layers
+        act = _NUMPY_ACTIVATIONS[self.activation]
+        h = (z - shift) * scale
+        for i, (Wt, b) in enumerate(weights):
+            h = h @ Wt + b
+            if i < len(weights) - 1:
+                h = act(h)
+        return h
+
+    def _numpy_layers(self):
+        """Return ``([(Wᵀ, b) per layer], input_mean, input_scale)`` as NumPy copies, or ``None``
+        where the activation has no NumPy twin.
+
+        Re-read whenever a parameter or the standardisation changed: the key holds each tensor's
+        identity and torch's version counter, which every in-place update (an optimiser step,
+        ``load_state_dict``) advances, so a cached copy is never stale.
+        """
+        if self.activation not in _NUMPY_ACTIVATIONS:
+            return None
+        tensors = [*self.network.parameters(), self.input_mean, self.input_scale]
+        key = tuple((id(t), t._version) for t in tensors)
+        cached = getattr(self, "_numpy_cache", None)
+        if cached is None or cached[0] != key:
+            linear = [m for m in self.network if isinstance(m, torch.nn.Linear)]
+            weights = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linear]
+            cached = self._numpy_cache = (key, (weights, self.input_mean.numpy().copy(),
+                                                self.input_scale.numpy().copy()))
+        return cached[1]
 
     def act(self, k: int, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Return an action sampled from ``N(μ^L(obs[, k/K]), Σ^L_k)``."""
         if not 0 <= k < self.horizon:
             raise UsageError(f"k must lie in [0, {self.horizon}), got {k}")
         mu = self.mean(obs, k)
-        return mu + rng.standard_normal(mu.shape) * np.sqrt(self.variance[k].numpy())
+        return mu + rng.standard_normal(mu.shape) * np.sqrt(self.variance.numpy()[k])
 
     def __call__(self, k: int, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return self.act(k, obs, rng)
