@@ -57,22 +57,13 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
-HESSIAN = ("written before the identification's Hessian moved to the second-order adjoint "
-           "(dynamics/identification_hessian.py) and the Newton step's kernels to compiled C "
-           "(compiled_kernels.py): the same Hessians to rounding (tests/test_identification_hessian.py, "
-           "tests/test_compiled_kernels.py), but a learning loop amplifies rounding; re-run pending")
-
-KNOWN_STALE = {doc: HESSIAN for doc in (
-    "docs/em_observation_modes.md",
-    "docs/em_optimum.md",
-    "docs/em_process_noise_prior.md",
-    "docs/gps_baselines.md",
-    "docs/performance/bench.md",
-    "docs/reacher_em.md",
-    "docs/reacher_ring.md",
-    "docs/reacher_study/report.md",
-    "docs/study/report.md",
-    "docs/tested_action.md")}
+KNOWN_STALE = {
+    "docs/em_observation_modes.md": (
+        "its re-run at 7d2cca2 stopped with numpy's LinAlgError ('Singular matrix') in the exact success "
+        "probability of a diverged controller: ellipse_pair_probability solves with the tested position's "
+        "covariance by LU after its Cholesky factorisation succeeded; the fix (solve with that factor) "
+        "changes evaluation code every EM document depends on, so it waits for the next re-run of them all"),
+}
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
 
