@@ -60,9 +60,11 @@ DOCS = {
 KNOWN_STALE = {
     "docs/em_observation_modes.md": (
         "its re-run at 7d2cca2 stopped with numpy's LinAlgError ('Singular matrix') in the exact success "
-        "probability of a diverged controller: ellipse_pair_probability solves with the tested position's "
-        "covariance by LU after its Cholesky factorisation succeeded; the fix (solve with that factor) "
-        "changes evaluation code every EM document depends on, so it waits for the next re-run of them all"),
+        "probability of a diverged controller: the tested position's covariance (entries of 1e83, eigenvalues "
+        "7e63 and 1e83) is singular to working precision, yet its Cholesky factorisation succeeds by rounding, "
+        "so ellipse_pair_probability does not floor it and LU then meets a zero pivot. The fix (floor by the "
+        "eigenvalue ratio, solve with the factor) changes evaluation code every EM document depends on, so it "
+        "waits for the next re-run of them all"),
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
