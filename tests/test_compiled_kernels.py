@@ -81,8 +81,7 @@ def test_the_newton_hessian_compiled_equals_interpreted_and_its_likelihood_numpy
     model = model.replace(measurement_variance=rng.uniform(0.0, 0.3, nx))
     y = rng.standard_normal((N, K, ny))
     fast, slow = FilterHessian(K, nx, nu, ny, compile="now"), FilterHessian(K, nx, nu, ny, compile="never")
-    states = [v for k, v in ck.kernel_report()["kernels"].items() if k.startswith(("seq_", "cov_"))]
-    assert states and all(v in ("compiled", "loaded") for v in states)
+    assert all(getattr(fast, k).class_name() == "External" for k in ("_seq", "_cov", "_seq_hess", "_cov_hess"))
     for a, b in zip(fast(ctrl, model, y), slow(ctrl, model, y)):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
     ref = float(np.sum(kalman_filter(closed_loop(model, ctrl), y, model.x1_mean, model.x1_cov).loglik))
