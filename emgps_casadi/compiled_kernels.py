@@ -36,12 +36,15 @@ from pathlib import Path
 
 import casadi as ca
 
+from .files import atomic_path
+
 log = logging.getLogger(__name__)
 
 CFLAGS = ("-O1", "-fPIC", "-shared")
-"""The compiler's flags. ``-O1`` against ``-O0``: the Newton Hessian's four kernels compile in
-about 30 s instead of 10 s (once per shape, then loaded from the cache) and run about 2x faster
-(measured by ``emgps bench``); no flag that lets the compiler reorder floating-point arithmetic."""
+"""The compiler's flags. ``-O1`` against ``-O0``, measured side by side in one run on a 2-core
+machine: the Newton Hessian's four kernels (point mass, K = 30) compile in 39 s instead of 14 s
+(once per shape, then loaded from the cache), the Hessian takes 14.8 ms instead of 18.6 ms; no
+flag that lets the compiler reorder floating-point arithmetic."""
 
 _report: dict[str, str] = {}
 """Per kernel name: how it is evaluated (``compiled``, ``loaded``, or ``interpreted: <why>``)."""
@@ -111,15 +114,11 @@ def _build(fn: ca.Function, cc: str, library: Path) -> None:
         gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         gen.add(fn)
         gen.generate(tmp + os.sep)
-        partial = library.with_name(f".{library.name}.{os.getpid()}.tmp")
-        try:
+        with atomic_path(library) as partial:
             res = subprocess.run([cc, *CFLAGS, str(Path(tmp) / f"{name}.c"), "-o", str(partial)],
                                  capture_output=True, text=True)
             if res.returncode != 0:
                 raise RuntimeError(f"{Path(cc).name} exited with {res.returncode}: {res.stderr.strip()[-500:]}")
-            os.replace(partial, library)
-        finally:
-            partial.unlink(missing_ok=True)
 
 
 def compiled(fn: ca.Function, build: bool = True) -> ca.Function:

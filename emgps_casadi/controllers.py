@@ -158,6 +158,11 @@ class LinearGaussianController:
         eta = rng.standard_normal(mean.shape)
         return mean + eta @ self.chol[k]
 
+    def act_batch(self, k: int, x: np.ndarray, rngs) -> np.ndarray:
+        """Return :meth:`act` for each row of ``x [n, nx]``, row ``i``'s noise drawn with ``rngs[i]``."""
+        eta = np.stack([rng.standard_normal(self.nu) for rng in rngs])
+        return self.mean(k, x) + eta @ self.chol[k]
+
     def __call__(self, k: int, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return self.act(k, x, rng)
 

@@ -145,7 +145,10 @@ def sample_rollouts(
 
     The policy sees only the measured state (``obs``); the true state comes from
     ``info["state"]``. One seed drives the environment (initial states, measurement noise)
-    and the policy's exploration noise, so the result is reproducible.
+    and the policy's exploration noise, so the result is reproducible. Each rollout has its own
+    seeds, so an environment with ``reset_batch`` / ``step_batch`` (the point mass) runs them all in
+    lockstep, and any other one at a time through gymnasium's ``reset`` / ``step``, with the same
+    rollouts (to rounding: the policy's products are taken over the batch).
 
     Parameters
     ----------
@@ -167,36 +170,12 @@ def sample_rollouts(
     K = env.horizon
     low, high = getattr(env.action_space, "low", None), getattr(env.action_space, "high", None)
     root = np.random.SeedSequence(seed)
-    child_seeds = root.spawn(len(conditions) * n_per_condition)
-    states, obs_all, actions, cond_idx, rewards = [], [], [], [], []
-    for j, c in enumerate(conditions):
-        for s in range(n_per_condition):
-            ss = child_seeds[j * n_per_condition + s]
-            env_seed, pol_seed = ss.generate_state(2)
-            rng = np.random.default_rng(int(pol_seed))
-            obs, info = env.reset(seed=int(env_seed), options={"condition": c})
-            xs, os_, us, rs = [info["state"]], [obs], [], []
-            for k in range(K):
-                u = np.asarray(policy(k, obs, rng), dtype=float).reshape(-1)
-                if not np.all(np.isfinite(u)):
-                    raise FloatingPointError(f"policy returned a non-finite action at step {k} (condition {c})")
-                obs, reward, terminated, truncated, info = env.step(u)
-                if terminated and k < K - 1:
-                    # time-varying controllers and the fitted models need every rollout K steps long
-                    raise UsageError(f"the environment terminated at step {k + 1} of {K} (condition {c}); the "
-                                     "learners need fixed-horizon rollouts: turn the environment's termination off")
-                us.append(u)
-                rs.append(float(info.get("env_reward", reward)))
-                xs.append(info["state"])
-                os_.append(obs)
-            states.append(xs)
-            obs_all.append(os_)
-            actions.append(us)
-            rewards.append(rs)
-            cond_idx.append(c)
-    states = np.asarray(states)
-    actions = np.asarray(actions)
-    cond_idx = np.asarray(cond_idx, dtype=int)
+    # rollout i: its environment's seed and its policy's generator, whichever way it is run
+    seeds = [ss.generate_state(2) for ss in root.spawn(len(conditions) * n_per_condition)]
+    cond_idx = np.repeat(np.asarray(conditions, dtype=int), n_per_condition)
+    env_seeds, rngs = [int(s[0]) for s in seeds], [np.random.default_rng(int(s[1])) for s in seeds]
+    run = _lockstep if runs_in_lockstep(env) else _one_by_one
+    states, obs_all, actions, rewards = run(env, policy, K, env_seeds, rngs, cond_idx)
     applied = actions if low is None else np.clip(actions, low, high)
     Y = np.empty(actions.shape[:2])
     for c in conditions:
@@ -210,8 +189,85 @@ def sample_rollouts(
         observed_costs=np.exp(-Y),
         condition=cond_idx,
         applied=applied,
-        env_rewards=np.asarray(rewards, dtype=float),
+        env_rewards=rewards,
     )
+
+
+def runs_in_lockstep(env) -> bool:
+    """Whether :func:`sample_rollouts` runs ``env``'s episodes in lockstep (``reset_batch`` / ``step_batch``).
+
+    Only where those are the batch form of the ``reset`` and ``step`` in use: each defined by the
+    class that defines its one-episode twin or by a subclass of it, and none replaced on the
+    instance. A subclass or an instance that changes ``step`` alone (a system of one's own built on
+    the point mass) is run one episode at a time, through its own ``step``.
+    """
+    if not callable(getattr(env, "reset_batch", None)) or not callable(getattr(env, "step_batch", None)):
+        return False
+    if any(name in vars(env) for name in ("reset", "step", "reset_batch", "step_batch")):
+        return False
+
+    def owner(name):
+        return next((cls for cls in type(env).__mro__ if name in vars(cls)), None)
+
+    return issubclass(owner("step_batch"), owner("step")) and issubclass(owner("reset_batch"), owner("reset"))
+
+
+def batch_actions(policy, k: int, obs: np.ndarray, rngs) -> np.ndarray:
+    """Return the actions [n, nu] of ``policy`` at step ``k`` for the observations ``obs [n, nx]``,
+    row ``i`` drawn with ``rngs[i]``: the policy's ``act_batch`` where it has one (one product for
+    all rows), else one call per row."""
+    act = getattr(policy, "act_batch", None)
+    if act is not None:
+        return np.asarray(act(k, obs, rngs), dtype=float)
+    return np.stack([np.asarray(policy(k, o, rng), dtype=float).reshape(-1) for o, rng in zip(obs, rngs)])
+
+
+def _check_actions(u: np.ndarray, k: int, conditions) -> None:
+    bad = ~np.all(np.isfinite(u), axis=-1)
+    if np.any(bad):
+        c = sorted(set(np.asarray(conditions)[np.atleast_1d(bad)].tolist()))
+        raise FloatingPointError(f"policy returned a non-finite action at step {k} (condition "
+                                 f"{', '.join(map(str, c))})")
+
+
+def _lockstep(env, policy, K, env_seeds, rngs, conditions):
+    """All rollouts at once: the environment's ``reset_batch`` / ``step_batch`` (each rollout its
+    own random stream, as :meth:`~emgps_casadi.envs.PointMass.reset_batch` documents) and the
+    policy's :func:`batch_actions`."""
+    obs, x = env.reset_batch(env_seeds, conditions)
+    obs_all, states, actions, rewards = [obs], [x], [], []
+    for k in range(K):
+        u = batch_actions(policy, k, obs, rngs)
+        if u.shape != (len(rngs), env.action_space.shape[0]):
+            raise UsageError(f"the policy's act_batch returned shape {u.shape} at step {k}, expected "
+                             f"{(len(rngs), env.action_space.shape[0])}")
+        _check_actions(u, k, conditions)
+        obs, reward, x = env.step_batch(u)
+        obs_all.append(obs), states.append(x), actions.append(u), rewards.append(reward)
+    return (np.stack(states, axis=1), np.stack(obs_all, axis=1), np.stack(actions, axis=1),
+            np.stack(rewards, axis=1).astype(float))
+
+
+def _one_by_one(env, policy, K, env_seeds, rngs, conditions):
+    """Each rollout in turn through gymnasium's ``reset`` and ``step``."""
+    states, obs_all, actions, rewards = [], [], [], []
+    for env_seed, rng, c in zip(env_seeds, rngs, conditions):
+        obs, info = env.reset(seed=env_seed, options={"condition": int(c)})
+        xs, os_, us, rs = [info["state"]], [obs], [], []
+        for k in range(K):
+            u = np.asarray(policy(k, obs, rng), dtype=float).reshape(-1)
+            _check_actions(u, k, [c])
+            obs, reward, terminated, truncated, info = env.step(u)
+            if terminated and k < K - 1:
+                # time-varying controllers and the fitted models need every rollout K steps long
+                raise UsageError(f"the environment terminated at step {k + 1} of {K} (condition {c}); the "
+                                 "learners need fixed-horizon rollouts: turn the environment's termination off")
+            us.append(u)
+            rs.append(float(info.get("env_reward", reward)))
+            xs.append(info["state"])
+            os_.append(obs)
+        states.append(xs), obs_all.append(os_), actions.append(us), rewards.append(rs)
+    return np.asarray(states), np.asarray(obs_all), np.asarray(actions), np.asarray(rewards, dtype=float)
 
 
 def condition_cost(env, c: int, cost=None):

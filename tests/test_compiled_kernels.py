@@ -103,10 +103,12 @@ def test_a_deferred_newton_hessian_compiles_after_enough_calls_and_loads_what_is
     ref = FilterHessian(K, nx, nu, ny, compile="never")(ctrl, model, y)
     lazy(ctrl, model, y), lazy.loglik(ctrl, model, y)
     assert not list(cache.glob("*.so"))  # two calls: nothing compiled
+    assert not lazy.kernels_compiled
     for a, b in zip(lazy(ctrl, model, y), ref):  # the third compiles, then evaluates compiled
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
     assert len(list(cache.glob("*.so"))) == 6  # four Hessian kernels, two of the likelihood
-    assert isinstance(lazy.loglik(ctrl, model, y), float)
+    assert isinstance(lazy.loglik(ctrl, model, y), float) and lazy.kernels_compiled
     fresh = FilterHessian(K, nx, nu, ny)  # a new process's instance: loaded at once
-    assert fresh._seq_hess.class_name() == "External"
-    assert FilterHessian(K, nx, nu, ny, compile="never")._seq_hess.class_name() != "External"
+    assert fresh._seq_hess.class_name() == "External" and fresh.kernels_compiled
+    never = FilterHessian(K, nx, nu, ny, compile="never")
+    assert never._seq_hess.class_name() != "External" and not never.kernels_compiled

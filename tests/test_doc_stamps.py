@@ -58,13 +58,11 @@ DOCS = {
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
 KNOWN_STALE = {
-    "docs/em_observation_modes.md": (
-        "its re-run at 7d2cca2 stopped with numpy's LinAlgError ('Singular matrix') in the exact success "
-        "probability of a diverged controller: the tested position's covariance (entries of 1e83, eigenvalues "
-        "7e63 and 1e83) is singular to working precision, yet its Cholesky factorisation succeeds by rounding, "
-        "so ellipse_pair_probability does not floor it and LU then meets a zero pivot. The fix (floor by the "
-        "eigenvalue ratio, solve with the factor) changes evaluation code every EM document depends on, so it "
-        "waits for the next re-run of them all"),
+    doc: ("the rollouts in lockstep, IPOPT's barrier start in the identification and the exact success "
+          "probability's floor changed code every one of them depends on: all are re-run together, at one revision")
+    for doc in ("docs/em_optimum.md", "docs/em_process_noise_prior.md", "docs/em_observation_modes.md",
+                "docs/gps_baselines.md", "docs/performance/bench.md", "docs/reacher_em.md", "docs/reacher_ring.md",
+                "docs/reacher_study/report.md", "docs/study/report.md", "docs/success_ridge.md", "docs/tested_action.md")
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 

@@ -477,16 +477,30 @@ def test_with_exploration_raises_the_covariance_floor():
 def test_dynamics_fitter_buffers_and_warm_starts():
     settings = DynamicsSettings(0.05, buffer_length=2, gmm_min_samples_per_cluster=20)
     fitter = DynamicsFitter(settings)
-    iters, pooled = [], []
+    from emgps_casadi.dynamics.identification import naive_fit
+    from emgps_casadi.dynamics.latent import model_loglik
+
+    kw = dict(min_variance=settings.min_variance, regularization=settings.regularization)
+    pooled, batches, previous = [], [], None
     for seed in range(3):
-        fitter.fit(simulate_ltv(20, 0.05, seed=20 + seed, truth=ti_truth()))
+        batches.append(simulate_ltv(20, 0.05, seed=20 + seed, truth=ti_truth()))
+        fitter.fit(batches[-1])
         assert_valid_model(fitter.model_)
-        iters.append(fitter.fit_report_.identified.n_iter)
         pooled.append(fitter.report_["n_pooled"])
-        assert fitter.report_["iterations"] == iters[-1]
+        ident = fitter.fit_report_.identified
+        assert fitter.report_["iterations"] == ident.n_iter
+        # the solve started from the previous identification (warm start), the first from the naive fit:
+        # its starting log-likelihood on the pooled rollouts is that model's
+        obs = np.concatenate([b.observations for b in batches[-2:]])
+        act = np.concatenate([b.actions for b in batches[-2:]])
+        R = settings.measurement_covariance(obs.shape[2])
+        start = previous if previous is not None else naive_fit(obs, act, R, with_loglik=False, **kw)
+        assert ident.history[0] == pytest.approx(model_loglik(start, R, obs, act), rel=1e-12)
+        if previous is not None:
+            assert abs(ident.history[0] - model_loglik(naive_fit(obs, act, R, **kw), R, obs, act)) > 1e-3
+        previous = ident
     assert pooled == [20, 40, 40]
     assert fitter.report_["prior"] == "gmm" and fitter.report_["cost_channel"] == "linear"
-    assert max(iters[1:]) < iters[0], iters  # warm start from the previous identification
 
 
 # -- fit reports: every fallback is recorded, nothing is relabelled --------------------------------

@@ -9,6 +9,7 @@ from gymnasium.utils.env_checker import check_env
 
 from emgps_casadi.config import Task
 from emgps_casadi.envs import PointMass
+from emgps_casadi.errors import UsageError
 
 
 def closed_form_step(x, u, dt=0.05, g=(0.0, -10.0), c=0.1, actuation="velocity"):
@@ -143,3 +144,19 @@ def test_bad_action():
         env.step(np.zeros(3))
     with pytest.raises(ValueError, match="finite"):
         env.step(np.array([np.nan, 0.0]))
+
+
+def test_lockstep_episodes_refuse_bad_input_by_name():
+    env = PointMass()
+    with pytest.raises(UsageError, match="step_batch before reset_batch"):
+        env.step_batch(np.zeros((2, 2)))
+    with pytest.raises(UsageError, match="one condition per seed, got 2 seeds and 1 conditions"):
+        env.reset_batch([1, 2], [0])
+    with pytest.raises(UsageError, match="condition 5 out of range"):
+        env.reset_batch([1], [5])
+    obs, states = env.reset_batch([1, 2, 3], [0, 1, 0])
+    assert obs.shape == states.shape == (3, 4)
+    with pytest.raises(ValueError, match=r"actions.*shape \(3, 2\)"):
+        env.step_batch(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="actions.*not finite|actions.*NaN"):
+        env.step_batch(np.full((3, 2), np.nan))

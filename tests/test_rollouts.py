@@ -105,10 +105,51 @@ def test_an_environment_that_terminates_early_is_refused_by_name():
         obs, r, _, truncated, info = step(u)
         return obs, r, info["step"] == 3, truncated, info
 
-    env.step = terminating
+    env.step = terminating  # replaced on the instance: the rollouts run it, one episode at a time
     ctl = LinearGaussianController.constant(env.horizon, 4, 2, variance=0.1)
     with pytest.raises(UsageError, match=r"terminated at step 3 of 30 \(condition 0\)"):
         sample_rollouts(env, ctl, [0], 1, seed=0)
+
+
+def _one_at_a_time(task):
+    """The point mass without its lockstep methods: sample_rollouts runs gymnasium's reset and step."""
+    env = PointMass(task)
+    env.reset_batch = None
+    return env
+
+
+@pytest.mark.parametrize("physics", [{}, {"physics__walls": True, "physics__action_limit": 25.0},
+                                     {"physics__actuation": "acceleration", "physics__speed_cap": 3.0},
+                                     {"noise__mode": "initial"}])
+def test_lockstep_rollouts_equal_rollouts_one_at_a_time(physics):
+    """The point mass's lockstep batch against gymnasium's reset/step, rollout for rollout: each
+    rollout has its own random streams and the physics' arithmetic per row is the same, so they agree
+    bit for bit (walls hit and actions clipped where the physics has them); a network's products over
+    a batch sum in another order than one state's, so its rollouts agree to rounding."""
+    from emgps_casadi import Task
+    from emgps_casadi.policy import GaussianMLPPolicy
+    from emgps_casadi.policy.conditioned import ConditionedPolicy
+
+    task = Task().replace(**physics)
+    # far-reaching feedback with large exploration: walls and the action limit are met
+    ctl = LinearGaussianController.constant(task.horizon, 4, 2, variance=60.0, F=-3 * np.eye(2, 4), e=[5.0, 150.0])
+    net = GaussianMLPPolicy(nx=6, nu=2, horizon=task.horizon, initial_variance=2.0)
+    policies = {"controller": ctl, "network on [x̃; target]": ConditionedPolicy(net, [5.0, 20.0]),
+                "a plain callable": lambda k, x, rng: -x[:2] + rng.normal(size=2)}
+    for name, policy in policies.items():
+        a = sample_rollouts(PointMass(task), policy, [0, 1], 6, seed=4)
+        b = sample_rollouts(_one_at_a_time(task), policy, [0, 1], 6, seed=4)
+        for field in ("states", "observations", "actions", "applied", "costs", "env_rewards", "condition"):
+            if name.startswith("network"):
+                np.testing.assert_allclose(getattr(a, field), getattr(b, field), rtol=1e-10, atol=1e-10,
+                                           err_msg=f"{name}: {field}")
+            else:
+                np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=f"{name}: {field}")
+        if "walls" in str(physics) and name == "controller":
+            assert a.clipped().sum() > 0 and np.any(a.states[:, 1:, 1] == 39.5)  # the ceiling, radius 0.5 below y = 40
+    # an action that is not finite is named with its condition, in lockstep too
+    with pytest.raises(FloatingPointError, match=r"non-finite action at step 2 \(condition 1\)"):
+        sample_rollouts(PointMass(task), lambda k, x, r: np.full(2, np.nan if k == 2 else 0.0), [1], 2)
 
 
 def test_reacher_rollouts_record_applied_actions_costs_and_the_envs_own_reward():
@@ -137,3 +178,27 @@ def test_reacher_rollouts_record_applied_actions_costs_and_the_envs_own_reward()
     # to 1e-5: Reacher-v5 measures between the bodies' centres of mass, the fingertip here is its frame
     np.testing.assert_allclose(traj.env_rewards, own, atol=1e-5)
     assert np.abs(traj.env_rewards - own).max() > 0  # and it is the environment's own number, not ours
+
+
+def test_only_an_environment_whose_step_is_its_lockstep_step_runs_in_lockstep():
+    """A system of one's own that changes the point mass's step is sampled through that step."""
+    from emgps_casadi.rollouts import runs_in_lockstep
+
+    class Doubled(PointMass):
+        def step(self, action):
+            return super().step(2.0 * np.asarray(action))
+
+    class Batched(Doubled):  # one that also gives the batch form of its step
+        def step_batch(self, actions):
+            return super().step_batch(2.0 * np.asarray(actions))
+
+    replaced = PointMass(horizon=5)
+    replaced.step = lambda u: PointMass.step(replaced, 2.0 * np.asarray(u))
+    assert runs_in_lockstep(PointMass()) and runs_in_lockstep(Batched())
+    assert not runs_in_lockstep(Doubled()) and not runs_in_lockstep(replaced)
+    ctl = LinearGaussianController.constant(5, 4, 2, e=np.array([1.0, 1.0]), variance=1e-12)
+    doubled = [sample_rollouts(e, ctl, [0], 2, seed=0).states for e in (Doubled(horizon=5), replaced, Batched(horizon=5))]
+    plain = sample_rollouts(PointMass(horizon=5), ctl, [0], 2, seed=0).states
+    assert np.abs(doubled[0] - plain).max() > 0.1
+    for other in doubled[1:]:
+        np.testing.assert_array_equal(other, doubled[0])

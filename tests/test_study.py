@@ -7,6 +7,7 @@ import pytest
 
 from emgps_casadi.cli import main
 from emgps_casadi.config import Task
+from emgps_casadi.controllers import load_controllers
 from emgps_casadi.study import StudyConfig, reproduce
 from emgps_casadi.study.cells import cell_folder
 from emgps_casadi.study.reproduce import aggregate
@@ -64,6 +65,12 @@ def test_aggregates_are_recomputed_from_the_cells(tiny_study):
     assert row["success"]["per_seed"] == [int(np.sum(cell["policy"]["success"]))]
     assert row["cost_median"] == pytest.approx(float(np.median(cell["policy"]["cost_to_go"])))
     assert row["final_distance_mean"] == pytest.approx(float(np.mean(ev.final_distance)))
+    assert row["cost_median_per_seed"] == [pytest.approx(float(np.median(cell["policy"]["cost_to_go"])))]
+    # the tested step's gains are the saved local controllers' (step K−2, 0-based)
+    saved = load_controllers(cell_folder(out, "EM-GPS:MD", 0) / "controllers.npz")
+    gains = summary["variants"]["EM-GPS:MD"]["tested_gain_per_seed"]["0"]
+    for c, ctl in enumerate(saved):
+        np.testing.assert_array_equal(gains[str(c)], ctl.F[tiny_task().horizon - 2])
     again = aggregate({"GPS:MD": {0: cell}}, {}, config.replace(variants=("GPS:MD",)))
     assert again["GPS:MD"]["cost_q3"] == pytest.approx(row["cost_q3"])
 

@@ -127,6 +127,17 @@ def test_a_position_confined_to_a_line_is_the_limit_and_an_indefinite_one_is_nam
     huge = 1e60 * cov
     huge[:2, :2] -= 1e43 * np.outer([0.8, -0.6], [0.8, -0.6])
     assert ellipse_pair_probability(mean, huge, POS, POS_R, ACT, ACT_R) == pytest.approx(0.0, abs=1e-6)
+    # singular to working precision, yet its Cholesky factorisation succeeds by rounding (smaller
+    # eigenvalue 4e64 against 3e81) while an LU solve meets an exact zero pivot: as a diverged
+    # controller's exact moments once were
+    w = np.array([0.05, 0.25])
+    line = 1e83 * sigma**2 * np.block([[np.outer(w, w), np.outer(w, a)], [np.outer(a, w), np.outer(a, a)]])
+    line[2:, 2:] += 1e83 * Su
+    scaled = line[:2, :2] / np.outer(POS_R, POS_R)  # as the function sees it, the ellipse a unit disk
+    np.linalg.cholesky(scaled)
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.solve(scaled, np.eye(2))
+    assert ellipse_pair_probability(mean, line, POS, POS_R, ACT, ACT_R) == pytest.approx(0.0, abs=1e-6)
     bad = cov.copy()
     bad[:2, :2] = np.array([[1.0, 0.0], [0.0, -0.5]])
     with pytest.raises(NumericalError, match="tested position's covariance is not positive semi-definite"):

@@ -37,8 +37,7 @@ def test_every_task_file_runs_through_the_protocol(path):
         A, B, c = model
         x0, u = np.array([1.0, 6.0, 0.5, -0.2]), np.array([3.0, -2.0])
         env.reset(seed=0, options={"x0": x0})
-        env.step(u)
-        np.testing.assert_allclose(env.unwrapped._get_state(), A @ x0 + B @ u + c, atol=1e-9)
+        np.testing.assert_allclose(env.step(u)[4]["state"], A @ x0 + B @ u + c, atol=1e-9)
 
 
 def hand_built(task: Task, final_positions, tested_actions) -> Trajectories:

@@ -19,12 +19,12 @@ TARGETS = {
 SUMMARY = ("em.newton_hessian", "em.newton_hessian_interpreted", "em.loglik_compiled", "em.iteration_newton",
            "em.iteration_paper", "mstep.ipopt", "mstep.scipy_fd", "estep.symbolic_sx", "estep.numpy", "estep.pykalman",
            "build.mstep", "build.filter_hessian", "build.filter_hessian_cached", "build.smoother_warm", "pipeline.fit",
-           "pipeline.policy", "pipeline.reproduce_quick")
+           "pipeline.env_steps", "pipeline.policy", "pipeline.reproduce_quick")
 """The figures of the summary table (the README's), in its order."""
 
 
 def _value(fig: dict) -> str:
-    if fig["key"] == "pipeline.env_steps":
+    if fig["key"].startswith("pipeline.env_steps"):
         return f"{fig['seconds']:,.0f} /s"
     return fmt_seconds(fig["seconds"])
 

@@ -37,7 +37,7 @@ from ..dynamics.identification import _solver as identification_solver, naive_fi
 from ..dynamics.likelihood import pack_identification_data, pack_theta, theta_lower_bounds
 from ..em import EMSettings, mstep_solver
 from ..em.mstep import MStepSolver
-from ..compiled_kernels import kernel_report
+from ..envs import PointMass
 from ..inference import closed_loop, expected_loglik, expected_moments, kalman_filter, kalman_smoother
 from ..inference.filter_hessian import FilterHessian
 from ..inference.graphs import SymbolicInference
@@ -224,9 +224,7 @@ def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
     args = si.inputs(prob.controller, pm, Y, m1, P1)
     t_b, _ = once(lambda: si.loglik_hess_mean)
     t_ad, *_ = measure(lambda: si.loglik_hess_mean(*args), max(3, repeat // 2), min_time=0.0)
-    kernels = kernel_report()["kernels"]
-    compiled_here = all(v in ("compiled", "loaded") for k, v in kernels.items() if k.startswith(("seq_", "cov_")))
-    how = "compiled kernels" if compiled_here else "kernels interpreted (no compiler)"
+    how = "compiled kernels" if fh.kernels_compiled else "kernels interpreted (no compiler)"
     out += [Figure("em.newton_hessian", f"Newton Hessian [{index.size}²], second-order adjoint, {how}", t_fh,
                    repeat, 1, f"{t_vm / t_fh:.1f}× the interpreted kernels, {t_ad / t_fh:.0f}× faster than casadi's"),
             Figure("em.newton_hessian_interpreted", "Newton Hessian, second-order adjoint, kernels interpreted", t_vm,
@@ -236,6 +234,7 @@ def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
     # the likelihood alone, as the Newton step's candidates need it: one compiled pass against NumPy's filter
     t_ll, *_ = measure(lambda: fh.loglik(prob.controller, pm, Y, m1, P1), repeat)
     t_np, *_ = measure(lambda: kalman_filter(closed_loop(pm, prob.controller), Y, m1, P1), repeat)
+    how = "compiled kernels" if fh.kernels_compiled else "kernels interpreted (no compiler)"
     out += [Figure("em.loglik_compiled", f"L_θ(Y), one pass of the filter's {how}", t_ll, repeat, 1,
                    f"{t_np / t_ll:.1f}× NumPy's filter"),
             Figure("em.loglik_numpy", "L_θ(Y), NumPy's filter (closed loop built and checked)", t_np, repeat, 1)]
@@ -298,8 +297,16 @@ def pipeline_figures(repeat: int, study: bool, K: int = 30) -> list[Figure]:
     out.append(Figure("pipeline.fit", "dynamics fit (noise-aware, GMM prior, M = 20)", t_fit, max(3, repeat // 2), 1))
     n = 50
     t_roll, *_ = measure(lambda: sample_rollouts(prob.env, prob.controller, [0], n, seed=1), 3, min_time=0.0)
-    out.append(Figure("pipeline.env_steps", "environment steps per second", n * K / t_roll, 3, 1,
-                      f"{n} rollouts of {K} steps in {t_roll:.2f} s (a rate, not seconds)"))
+    # the same rollouts one episode at a time through gymnasium's reset/step (a replaced reset_batch
+    # on the instance turns the lockstep path off, as for any environment without one)
+    single = PointMass(prob.env.task)
+    single.reset_batch = None
+    t_one, *_ = measure(lambda: sample_rollouts(single, prob.controller, [0], n, seed=1), 3, min_time=0.0)
+    out += [Figure("pipeline.env_steps", "environment steps per second, rollouts in lockstep", n * K / t_roll, 3, 1,
+                   f"{n} rollouts of {K} steps in {t_roll:.2f} s (a rate, not seconds); {t_one / t_roll:.1f}× one "
+                   "episode at a time"),
+            Figure("pipeline.env_steps_one_by_one", "environment steps per second, one episode at a time",
+                   n * K / t_one, 3, 1, "gymnasium's reset/step (a rate, not seconds)")]
     # one GPS iteration's pairs: 2 conditions × 10 rollouts, labelled by their controllers
     trajs = [sample_rollouts(prob.env, prob.controller, [c], 10, seed=2 + c) for c in (0, 1)]
     targets = targets_from_controllers(Trajectories.concatenate(trajs), [prob.controller, prob.controller])

@@ -297,6 +297,13 @@ def em_fit(observations, actions, R, init: IdentifiedModel, max_iterations=3000,
 
 # -- IPOPT -------------------------------------------------------------------------------------
 
+MU_INIT = 1e-4
+"""IPOPT's initial barrier parameter (its default 0.1). Every fit after a loop's first starts from the
+previous iteration's model, near the optimum, where the default barrier first pushes the iterate away
+from it: on four successive warm-started point-mass fits (K = 30, 10 to 40 rollouts) 1e-4 took 36, 29,
+22, 16 IPOPT iterations against 47, 31, 24, 78, at log-likelihoods equal to 1e-10 relative (1e-3 and
+1e-6 gave the same)."""
+
 
 @lru_cache(maxsize=8)
 def _solver(nx: int, nu: int, K: int, N: int, measurement_variance: tuple, max_iterations: int, tolerance: float,
@@ -321,7 +328,7 @@ def _solver(nx: int, nu: int, K: int, N: int, measurement_variance: tuple, max_i
     opts = {
         "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
         "ipopt.max_iter": int(max_iterations), "ipopt.tol": float(tolerance),
-        "ipopt.hessian_approximation": "exact",
+        "ipopt.hessian_approximation": "exact", "ipopt.mu_init": MU_INIT,
     }
     if hessian == "adjoint":
         opts["hess_lag"] = IdentificationHessLag(nx, nu, K, N, measurement_variance)

@@ -27,6 +27,9 @@ from .success_test import SuccessTest, tested_state_and_action
 from ..rollouts import Policy, Trajectories, sample_rollouts
 from ..errors import UsageError, check_nonnegative
 
+TEST_ROLLOUTS = 10
+"""Rollouts per test distribution (the paper's 10 each: 100 test experiments over its 10 starts)."""
+
 _TEST_SET_KEYS = ("conditions", "source", "spread", "seed", "held_out")
 _EVALUATION_KEYS = ("cost_to_go", "final_position", "final_distance", "success", "action_variance",
                     "distribution", "test_set", "seed")
@@ -356,7 +359,7 @@ def _policies_per_distribution(policy, n_dists: int) -> list:
 
 
 def evaluate_policy(task: Task, policy: Policy | Sequence[Policy] | Mapping[int, Policy], test_set: TestSet,
-                    n_rollouts: int = 10, seed: int | None = 0) -> Evaluation:
+                    n_rollouts: int = TEST_ROLLOUTS, seed: int | None = 0) -> Evaluation:
     """Return the evaluation of ``policy`` on the true noisy system from every test distribution (SPEC §10).
 
     Parameters
@@ -387,7 +390,7 @@ def evaluate_policy(task: Task, policy: Policy | Sequence[Policy] | Mapping[int,
     return Evaluation.from_trajectories(traj, system_of(test_task).success_test(), test_set=test_set, seed=seed)
 
 
-def reference_evaluations(task: Task, test_set: TestSet, n_rollouts: int = 10, seed: int | None = 0,
+def reference_evaluations(task: Task, test_set: TestSet, n_rollouts: int = TEST_ROLLOUTS, seed: int | None = 0,
                           action_variance: float = 1e-4) -> dict[str, Evaluation]:
     """Return ``{"oracle": …, "lqr": …}``: the exact-model yardsticks evaluated on the test set (SPEC §10).
 

@@ -23,6 +23,7 @@ Gauss–Legendre rule in ``ρ`` on each ray's interval.
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg import cho_solve
 
 from ..controllers import LinearGaussianController
 from ..errors import NumericalError, UsageError, finite_array
@@ -111,12 +112,14 @@ def _eigenvalues_floored(C: np.ndarray, floor: float, lam=None, V=None) -> np.nd
 
 
 def _floored_position_covariance(Cpp: np.ndarray) -> np.ndarray:
-    """Return a singular tested-position covariance floored at ``DEGENERATE_FLOOR`` of its scale.
+    """Return the tested-position covariance with its eigenvalues floored at ``DEGENERATE_FLOOR`` of its scale.
 
     The position is (nearly) confined to a line when one direction of the state dominates, as in a
-    diverging controller's rollouts (entries of 1e60 whose smaller eigenvalue is rounding, of either
-    sign): the floor gives the limit of the outer integral, as for the conditional covariance below.
-    A covariance whose negative eigenvalue is beyond rounding is not a covariance: NumericalError.
+    diverging controller's rollouts (entries of 1e60–1e83 whose smaller eigenvalue is rounding, of
+    either sign): the floor gives the limit of the outer integral, as for the conditional covariance
+    below. It is judged by the eigenvalue ratio, not by whether a Cholesky factorisation fails: one
+    can succeed by rounding on a matrix that is singular to working precision. A covariance whose
+    negative eigenvalue is beyond rounding is not a covariance: NumericalError.
     """
     Cpp = 0.5 * (Cpp + Cpp.T)
     lam, V = np.linalg.eigh(Cpp)
@@ -135,12 +138,9 @@ def ellipse_pair_probability(mean, cov, position_center, position_radii, action_
     o = np.concatenate([np.asarray(position_center, float), np.asarray(action_center, float)])
     m, C = (mean - o) / s, cov / np.outer(s, s)
     Cpp, Cpu, Cuu = C[:2, :2], C[:2, 2:], C[2:, 2:]
-    try:
-        Lp = np.linalg.cholesky(Cpp)
-    except np.linalg.LinAlgError:
-        Cpp = _floored_position_covariance(Cpp)
-        Lp = np.linalg.cholesky(Cpp)
-    gain = np.linalg.solve(Cpp, Cpu).T  # E[u | p] = m_u + gain (p − m_p)
+    Cpp = _floored_position_covariance(Cpp)
+    Lp = np.linalg.cholesky(Cpp)
+    gain = cho_solve((Lp, True), Cpu).T  # E[u | p] = m_u + gain (p − m_p)
     cond = Cuu - gain @ Cpu
     cond = 0.5 * (cond + cond.T)
     # A tested action that is (nearly) a function of the position (a controller whose action spread

@@ -45,8 +45,8 @@ at construction; ``"never"`` keeps casadi's virtual machine."""
 
 COMPILE_AFTER = 100
 """Calls after which a deferred instance compiles its kernels: about seven EM iterations (five Hessians
-and ten likelihoods each), so a learning run repays the compiler's seconds (about 30 s for the point
-mass's shape, once per machine) and a short fit or a test's one-off shape never compiles (with 20,
+and ten likelihoods each), so a learning run repays the compiler's seconds (about 40 s for a shape of
+4 states and 2 actions, once per machine) and a short fit or a test's one-off shape never compiles (with 20,
 a cold test suite compiled the kernels of 7 shapes)."""
 
 _BLOCK_ROWS = 256
@@ -106,6 +106,11 @@ class FilterHessian:
         self._kernel = kernel
         self._maps: dict = {}
         self._loglik_passes: dict = {}
+
+    @property
+    def kernels_compiled(self) -> bool:
+        """Whether every kernel this instance has built runs as compiled C (not casadi's virtual machine)."""
+        return all(getattr(self, attr) is not fn for attr, fn in self._sources.items())
 
     def _count_call(self) -> None:
         """Compile the kernels not in the cache once this instance has been called often enough."""

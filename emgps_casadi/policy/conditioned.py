@@ -14,6 +14,7 @@ from typing import Mapping
 import numpy as np
 
 from ..errors import UsageError, finite_array
+from ..rollouts import batch_actions
 from .targets import PolicyTargets
 
 
@@ -62,6 +63,10 @@ class ConditionedPolicy:
 
     def __call__(self, k: int, obs, rng: np.random.Generator) -> np.ndarray:
         return self.policy(k, self._inputs(obs), rng)
+
+    def act_batch(self, k: int, obs, rngs) -> np.ndarray:
+        """The policy's actions for each row of ``obs [n, nx]`` (see :func:`~emgps_casadi.rollouts.batch_actions`)."""
+        return batch_actions(self.policy, k, self._inputs(obs), rngs)
 
 
 def for_condition(policy, extra):

@@ -299,6 +299,14 @@ class GaussianMLPPolicy:
         mu = self.mean(obs, k)
         return mu + rng.standard_normal(mu.shape) * np.sqrt(self.variance.numpy()[k])
 
+    def act_batch(self, k: int, obs: np.ndarray, rngs) -> np.ndarray:
+        """Return :meth:`act` for each row of ``obs [n, nx]``, row ``i``'s noise drawn with ``rngs[i]``."""
+        if not 0 <= k < self.horizon:
+            raise UsageError(f"k must lie in [0, {self.horizon}), got {k}")
+        mu = self.mean(obs, k)
+        eta = np.stack([rng.standard_normal(mu.shape[-1]) for rng in rngs])
+        return mu + eta * np.sqrt(self.variance.numpy()[k])
+
     def __call__(self, k: int, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return self.act(k, obs, rng)
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from .variants import VARIANTS, variant
 from ..errors import UsageError
 from ..evaluation.fresh_rollouts import EVALUATION_ROLLOUTS
+from ..evaluation.protocol import TEST_ROLLOUTS
 from ..settings import Settings
 
 
@@ -31,7 +32,7 @@ class StudyConfig(Settings):
     """Fresh rollouts per condition of the per-iteration learning curves."""
     n_dists: int = 10
     """Test initial-state distributions (the paper's 10 starts)."""
-    n_rollouts: int = 10
+    n_rollouts: int = TEST_ROLLOUTS
     """Rollouts per test distribution (the paper's 10 each: 100 test experiments)."""
     test_seed: int = 1000
     """Seed of the test set and of its rollouts: the same for every variant and training seed."""

@@ -109,6 +109,7 @@ def aggregate(results: dict, references: dict, config: StudyConfig, attempts: di
                         "ci95": _confidence_interval(counts, n)},
             "success_rate": float(np.mean(counts) / n),
             "cost_median": float(med), "cost_q1": float(q1), "cost_q3": float(q3),
+            "cost_median_per_seed": [float(np.median(e.cost_to_go)) for e in evs],
             "cost_mean": float(costs.mean()),
             "action_var": float(np.mean([e.summary()["action_var"] for e in evs])),
             "final_distance_mean": float(np.mean([e.final_distance.mean() for e in evs])),
@@ -124,6 +125,8 @@ def aggregate(results: dict, references: dict, config: StudyConfig, attempts: di
             "attempts": tries,
             "measures": variant(name).measures,
         }
+        if all("tested_gain" in c for c in cells):  # cells of an older run lack it
+            row["tested_gain_per_seed"] = {str(c["seed"]): c["tested_gain"] for c in cells}
         if variant(name).is_emgps:
             row["loglik"] = {str(c["seed"]): c["loglik"] for c in cells}
             row["theorem1"] = {str(c["seed"]): c["theorem1"] for c in cells}
