@@ -37,12 +37,12 @@ from ..dynamics.identification import _solver as identification_solver, naive_fi
 from ..dynamics.likelihood import pack_identification_data, pack_theta, theta_lower_bounds
 from ..em import EMSettings, mstep_solver
 from ..em.mstep import MStepSolver
-from ..envs import PointMass
 from ..inference import closed_loop, expected_loglik, expected_moments, kalman_filter, kalman_smoother
 from ..inference.filter_hessian import FilterHessian
 from ..inference.graphs import SymbolicInference
 from ..policy import PolicyLearner, PolicySettings, targets_from_controllers
 from ..rollouts import Trajectories, sample_rollouts
+from ..tasks import system_of
 from ..evaluation.yardsticks import _OracleNLP
 from ..files import git_revision
 from .problems import em_problem
@@ -299,7 +299,7 @@ def pipeline_figures(repeat: int, study: bool, K: int = 30) -> list[Figure]:
     t_roll, *_ = measure(lambda: sample_rollouts(prob.env, prob.controller, [0], n, seed=1), 3, min_time=0.0)
     # the same rollouts one episode at a time through gymnasium's reset/step (a replaced reset_batch
     # on the instance turns the lockstep path off, as for any environment without one)
-    single = PointMass(prob.env.task)
+    single = system_of(prob.task).make_env().unwrapped
     single.reset_batch = None
     t_one, *_ = measure(lambda: sample_rollouts(single, prob.controller, [0], n, seed=1), 3, min_time=0.0)
     out += [Figure("pipeline.env_steps", "environment steps per second, rollouts in lockstep", n * K / t_roll, 3, 1,
