@@ -57,13 +57,7 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
-KNOWN_STALE = {
-    doc: ("the rollouts in lockstep, IPOPT's barrier start in the identification and the exact success "
-          "probability's floor changed code every one of them depends on: all are re-run together, at one revision")
-    for doc in ("docs/em_optimum.md", "docs/em_process_noise_prior.md", "docs/em_observation_modes.md",
-                "docs/gps_baselines.md", "docs/performance/bench.md", "docs/reacher_em.md", "docs/reacher_ring.md",
-                "docs/reacher_study/report.md", "docs/study/report.md", "docs/success_ridge.md", "docs/tested_action.md")
-}
+KNOWN_STALE: dict[str, str] = {}
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
 
