@@ -66,7 +66,7 @@ def test_aggregates_are_recomputed_from_the_cells(tiny_study):
     assert row["cost_median"] == pytest.approx(float(np.median(cell["policy"]["cost_to_go"])))
     assert row["final_distance_mean"] == pytest.approx(float(np.mean(ev.final_distance)))
     assert row["cost_median_per_seed"] == [pytest.approx(float(np.median(cell["policy"]["cost_to_go"])))]
-    # the tested step's gains are the saved local controllers' (step K−2, 0-based)
+    # the tested step's gains are the saved local controllers' (the point mass's test reads u_{K−1}: 0-based K−2)
     saved = load_controllers(cell_folder(out, "EM-GPS:MD", 0) / "controllers.npz")
     gains = summary["variants"]["EM-GPS:MD"]["tested_gain_per_seed"]["0"]
     for c, ctl in enumerate(saved):

@@ -105,10 +105,11 @@ def run_cell(task: Task, name: str, seed: int, config: StudyConfig, out: Path) -
     local = evaluate_policy(task, [res.controllers[c] for c in local_set.source], local_set, config.n_rollouts,
                             seed=config.test_seed)
     ev.trajectories.save(folder / "test_rollouts.npz")
-    # the local controllers' feedback F_{K−1} (0-based step K−2) on the tested action u_{K−1): on the
-    # point mass its position block decides the success test's action ellipse (docs/success_ridge.md)
-    K = task.horizon
-    extra["tested_gain"] = {str(c): ctl.F[K - 2].tolist() for c, ctl in enumerate(res.controllers)}
+    # the local controllers' feedback at the step whose action the task's success test reads: what
+    # decides the test's action check near the optimum (docs/success_ridge.md)
+    tested = system_of(task).tested_action()
+    if tested is not None:
+        extra["tested_gain"] = {str(c): ctl.F[tested.step].tolist() for c, ctl in enumerate(res.controllers)}
     result = {"variant": name, "seed": seed, "policy": ev.to_dict(), "local": local.summary(),
               "learning_curve": curve, "learning_samples": rollouts_used, "train_seconds": seconds, **extra}
     write_json(done, result)

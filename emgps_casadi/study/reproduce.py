@@ -125,7 +125,7 @@ def aggregate(results: dict, references: dict, config: StudyConfig, attempts: di
             "attempts": tries,
             "measures": variant(name).measures,
         }
-        if all("tested_gain" in c for c in cells):  # cells of an older run lack it
+        if all("tested_gain" in c for c in cells):  # lacking in an older run's cells and where the test reads no action
             row["tested_gain_per_seed"] = {str(c["seed"]): c["tested_gain"] for c in cells}
         if variant(name).is_emgps:
             row["loglik"] = {str(c["seed"]): c["loglik"] for c in cells}
