@@ -57,11 +57,7 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
-KNOWN_STALE: dict[str, str] = {
-    doc: ("the study now takes the tested step from the task's success test (System.tested_action) instead "
-          "of its own K - 2, the same step on both tasks: the figures are unchanged, the re-run is pending")
-    for doc in ("docs/study/report.md", "docs/reacher_study/report.md")
-}
+KNOWN_STALE: dict[str, str] = {}
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
 
