@@ -1,10 +1,10 @@
-"""A global policy that sees its condition's target (SPEC §12): the pairs and the rollouts agree on its input."""
+"""A global policy that sees what its task gives it from each condition (SPEC §12): the pairs and the rollouts agree on its input."""
 
 import numpy as np
 import pytest
 
 from emgps_casadi import UsageError
-from emgps_casadi.policy import ConditionedPolicy, PolicyTargets, for_condition, with_condition_inputs
+from emgps_casadi.policy import AppendTarget, ConditionedPolicy, PolicyTargets, for_condition, with_condition_inputs
 
 
 def pairs(conditions):
@@ -21,11 +21,26 @@ def test_each_sample_gets_its_own_conditions_input():
     np.testing.assert_array_equal(same.states, pairs([0, 1]).states)
 
 
+def test_a_function_of_the_measurements_replaces_each_samples_state():
+    """A task's own input (Reacher's fingertip features): each condition's function on its own rows only."""
+    shift = {0: lambda x: np.concatenate([x, x[:, :1] - 100.0], axis=1),
+             1: lambda x: np.concatenate([x, x[:, :1] + 100.0], axis=1)}
+    p = with_condition_inputs(pairs([1, 0, 1]), shift)
+    x = pairs([1, 0, 1]).states
+    np.testing.assert_array_equal(p.states, np.column_stack([x, x[:, 0] + [100, -100, 100]]))
+    # the same function in the rollouts: ConditionedPolicy feeds it every measurement
+    inner = Recorder()
+    ConditionedPolicy(inner, shift[0])(0, np.array([[1.0, 2.0, 3.0]]), np.random.default_rng(0))
+    np.testing.assert_array_equal(inner.seen[-1], [[1, 2, 3, -99]])
+
+
 @pytest.mark.parametrize("inputs, match", [
     ({0: [1.0, 2.0]}, r"none given for condition\(s\) \[1\]"),
     ({0: [1.0, 2.0], 1: None}, "every condition needs an input of one size"),
     ({0: [1.0, 2.0], 1: [1.0]}, "every condition needs an input of one size"),
     ({0: [np.nan, 2.0], 1: [1.0, 2.0]}, "must be finite"),
+    ({0: AppendTarget([1.0]), 1: lambda x: x}, "every condition needs an input of one size"),
+    ({0: lambda x: x * np.nan, 1: lambda x: x}, r"condition 0's policy input"),
 ])
 def test_inconsistent_inputs_are_refused(inputs, match):
     with pytest.raises(UsageError, match=match):
@@ -58,3 +73,5 @@ def test_a_conditioned_policy_appends_the_target_to_every_measurement():
     assert inner.seen[-1].shape == (4, 5) and np.all(inner.seen[-1][:, 3:] == [7, 8])
     assert policy.cov is inner.cov
     assert for_condition(inner, None) is inner
+    with pytest.raises(UsageError, match="needs a policy input"):
+        ConditionedPolicy(inner, None)

@@ -3,6 +3,7 @@ conditions and counters, the cost's expansion, and the simulator's derivatives."
 
 import dataclasses
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import mujoco
@@ -77,6 +78,34 @@ def test_fingertip_matches_mujoco_xpos():
         assert tip[2] == pytest.approx(reacher_geometry().height)
     qs = rng.uniform(-3, 3, size=(5, 3, 2))
     assert fingertip(qs).shape == (5, 3, 2)
+
+
+def test_policy_input_is_the_fingertip_relative_to_the_target_and_its_velocity_from_mujoco():
+    """Reacher's policy input against MuJoCo's own kinematics: the fingertip body's xpos minus the
+    target, and its linear velocity from the body's Jacobian (``mj_jacBody``) times q̇."""
+    from emgps_casadi.config import load_task
+    from emgps_casadi.tasks import system_of
+
+    system = system_of(load_task(Path(__file__).resolve().parents[1] / "models" / "reacher_ring.toml"))
+    m, rng = reacher_model(), np.random.default_rng(3)
+    for c in system.conditions:
+        target = np.asarray(system.task.conditions[c].target)
+        inp = system.policy_input(c)
+        X = np.column_stack([rng.uniform(-7, 7, 6), rng.uniform(-3, 3, 6), rng.normal(size=(6, 2))])
+        features = inp(X)
+        assert features.shape == (6, 8)
+        np.testing.assert_array_equal(features[:, :4], X)
+        for x, f in zip(X, features):
+            d = mujoco.MjData(m)
+            d.qpos[:2], d.qvel[:2] = x[:2], x[2:]
+            mujoco.mj_forward(m, d)
+            jacp = np.zeros((3, m.nv))
+            mujoco.mj_jacBody(m, d, jacp, None, m.body("fingertip").id)
+            np.testing.assert_allclose(f[4:6], d.body("fingertip").xpos[:2] - target, rtol=0, atol=1e-14)
+            np.testing.assert_allclose(f[6:], (jacp @ d.qvel)[:2], rtol=0, atol=1e-13)
+        np.testing.assert_allclose(inp(X[0]), features[0], rtol=0, atol=0)  # one measurement as a batch's row
+    with pytest.raises(UsageError, match=r"expected measured states \[..., 4\]"):
+        system.policy_input(0)(np.zeros((3, 6)))
 
 
 def test_fingertip_refuses_bad_input():

@@ -176,7 +176,8 @@ def test_reproduce_takes_a_task_file():
     quick = StudyConfig.for_task(task, quick=True)
     assert quick.variants == ("GPS:MD", "EM-GPS:MD") and quick.baseline_iterations == 1
     full = StudyConfig.for_task(task)
-    assert len(full.variants) == 6 and full.em_iterations == 6
+    assert len(full.variants) == 6 and full.em_iterations == 6 and full.seeds == (0, 1, 2)
+    assert StudyConfig.for_task(Task()).seeds == tuple(range(10))  # the point mass's study: ten seeds
     assert StudyConfig.for_task(Task(), quick=True) == StudyConfig.quick()
     with pytest.raises(SystemExit):
         main(["reproduce", "--task"])

@@ -152,7 +152,8 @@ def _reproduce_flags(p) -> None:
                    help="a small demo study (StudyConfig.quick: 1 seed, GPS:MD and EM-GPS:MD from it, a small test "
                         "set; a task's system may have its own)")
     p.add_argument("--task", default=None, help="task file (default models/pointmass.toml; e.g. models/reacher.toml)")
-    p.add_argument("--seeds", type=int, default=None, help="number of training seeds (default 3; quick: 1)")
+    p.add_argument("--seeds", type=int, default=None,
+                   help="number of training seeds (default: the system's, 10 on the point mass, 3 on the Reacher; quick: 1)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: the cores, at most 4)")
     p.add_argument("--out", default=None, help="output folder (default results/reproduce[-quick])")
     p.add_argument("--quiet", action="store_true", help="no line per finished cell")

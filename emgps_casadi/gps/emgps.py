@@ -118,7 +118,7 @@ def run_emgps(
     conditions = run_folder.check_conditions(conditions, len(task.conditions))
     dyn = DynamicsSettings.for_task(task, method=s.dynamics_method)
     system = system_of(task)
-    inputs = {c: system.target(c) for c in conditions}  # what the policy sees beside x̃ (SPEC §12)
+    inputs = {c: system.policy_input(c) for c in conditions}  # what the policy sees from each (SPEC §12)
     em_settings = s.em.with_task_defaults(task).replace(seed=s.seed)
     optimizer = EMTrajectoryOptimizer(system.cost(conditions[0]), em_settings, cost_channel=dyn.cost_channel,
                                       tested_action=system.tested_action())

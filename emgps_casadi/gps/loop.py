@@ -131,7 +131,7 @@ class GPSStep:
         self.buffer_length = dyn.buffer_length
         system = system_of(task)
         self.costs = {c: system.cost(c) for c in conditions}  # each condition's (its own target, SPEC §12)
-        self.inputs = {c: system.target(c) for c in conditions}  # what the policy sees beside x̃ (SPEC §12)
+        self.inputs = {c: system.policy_input(c) for c in conditions}  # what the policy sees from each (SPEC §12)
         self.records: list[GPSRecord] = []
         self.policy_fits: list[dict] = []
         self.config = as_saved({"algorithm": s.algorithm, "settings": s.to_dict(),

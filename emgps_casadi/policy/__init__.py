@@ -6,13 +6,13 @@
 - :class:`PolicySettings` and :data:`SCHEDULES` — its hyper-parameters and named training schedules
   (:mod:`.settings`, :mod:`.schedules`);
 - :func:`targets_from_controllers` — the training pairs from rollouts of the local controllers;
-  :func:`with_condition_inputs` and :class:`ConditionedPolicy` — a policy that sees its
-  condition's target too (SPEC §12);
+  :func:`with_condition_inputs` and :class:`ConditionedPolicy` — a policy that sees what its task
+  gives it from each condition (its target, as :class:`AppendTarget` or a task's own features; SPEC §12);
 - :func:`policy_covariance` — ``Σ^L_k`` by eq. 22 (SPEC §9);
 - :func:`theorem1_bound` — both sides of paper Theorem 1.
 """
 
-from .conditioned import ConditionedPolicy, for_condition, with_condition_inputs
+from .conditioned import AppendTarget, ConditionedPolicy, PolicyInput, as_policy_input, for_condition, with_condition_inputs
 from .covariance import COVARIANCE_RULES, policy_covariance, policy_variance_from_precisions
 from .learner import FitRecord, PolicyLearner
 from .loss import precision_weighted_loss
@@ -23,15 +23,18 @@ from .targets import PolicyTargets, targets_from_controllers
 from .theorem import Theorem1Bound, theorem1_bound
 
 __all__ = [
+    "AppendTarget",
     "COVARIANCE_RULES",
     "ConditionedPolicy",
     "FitRecord",
     "GaussianMLPPolicy",
     "PolicyLearner",
+    "PolicyInput",
     "PolicySettings",
     "PolicyTargets",
     "SCHEDULES",
     "Theorem1Bound",
+    "as_policy_input",
     "for_condition",
     "with_condition_inputs",
     "TrainingSchedule",

@@ -96,9 +96,9 @@ def run_cell(task: Task, name: str, seed: int, config: StudyConfig, out: Path) -
     # training starts on the same test experiments (each test start uses its source condition's)
     test_set = TestSet.from_dict(json.loads((Path(out) / "test_set.json").read_text()))
     policy = GaussianMLPPolicy.load(folder / "policy.pt")
-    # the policy sees each test distribution's target where the task has targets (SPEC §12)
+    # the policy sees each test distribution's input, its target where the task has targets (SPEC §12)
     seen = system_of(test_set.task(task))
-    ev = evaluate_policy(task, [for_condition(policy, seen.target(j)) for j in range(test_set.n_dists)], test_set,
+    ev = evaluate_policy(task, [for_condition(policy, seen.policy_input(j)) for j in range(test_set.n_dists)], test_set,
                          config.n_rollouts, seed=config.test_seed)
     # a local controller is made for one training condition: on held-out targets it is judged on those
     local_set = training_test_set(task) if test_set.held_out else test_set

@@ -17,8 +17,10 @@ class StudyConfig(Settings):
 
     KIND = "study setting"
 
-    seeds: tuple[int, ...] = (0, 1, 2)
-    """Training seeds; every variant runs on each (the EM-GPS rows from that seed's baseline)."""
+    seeds: tuple[int, ...] = tuple(range(10))
+    """Training seeds; every variant runs on each (the EM-GPS rows from that seed's baseline). Ten: the
+    point-mass rows vary far more from seed to seed than within one, and three seeds' intervals
+    do not separate the variants (``docs/study/report.md``, ten seeds, does)."""
     variants: tuple[str, ...] = tuple(v.name for v in VARIANTS)
     baseline_iterations: int = 10
     """Iterations of the GPS baselines (the task file's ``iterations``; GPS point-mass examples: 10)."""

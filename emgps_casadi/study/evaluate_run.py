@@ -53,8 +53,8 @@ def evaluate_run(run_dir: str | Path, *, n_dists: int, n_rollouts: int, test_see
         task = task.replace(noise__variance=noise)
     policy = GaussianMLPPolicy.load(run / "policy.pt")
     test_set = make_test_set(task, n_dists, test_spread, test_seed)
-    seen = system_of(test_set.task(task))  # the policy sees each test target where the task has targets
-    ev = evaluate_policy(task, [for_condition(policy, seen.target(j)) for j in range(test_set.n_dists)], test_set,
+    seen = system_of(test_set.task(task))  # the policy sees each test distribution's input (SPEC §12)
+    ev = evaluate_policy(task, [for_condition(policy, seen.policy_input(j)) for j in range(test_set.n_dists)], test_set,
                          n_rollouts, seed=test_seed)
     refs = reference_evaluations(task, test_set, n_rollouts, seed=test_seed)
     result = {"run": str(run), "algorithm": hist.get("algorithm"), "measurement_variance": task.noise.variance,

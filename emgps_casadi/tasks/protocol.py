@@ -77,9 +77,24 @@ class System(ABC):
         (:class:`~emgps_casadi.costs.QuadraticCost`, :class:`~emgps_casadi.casadi_cost.CasadiCost`)."""
 
     def target(self, condition: int) -> np.ndarray | None:
-        """Return the target of ``condition`` where the task has one (the global policy sees it), else ``None``."""
+        """Return the target of ``condition`` where the task has one (its cost and :meth:`policy_input` use it), else ``None``."""
         t = self.task.conditions[condition].target
         return None if t is None else np.asarray(t, dtype=float)
+
+    def policy_input(self, condition: int):
+        """Return what the global policy sees from ``condition``: a function of the measurements
+        ``[..., nx] -> [..., n_in]`` (:data:`~emgps_casadi.policy.PolicyInput`), or ``None`` for ``x̃`` alone.
+
+        By default ``[x̃; t_c]`` (:class:`~emgps_casadi.policy.AppendTarget`) where the conditions have
+        targets, ``None`` where they have none (SPEC §12). A task may give target-relative features
+        instead (Reacher: the fingertip relative to the target, as GPS's end-effector points).
+        """
+        t = self.target(condition)
+        if t is None:
+            return None
+        from ..policy.conditioned import AppendTarget
+
+        return AppendTarget(t)
 
     def reference_costs(self, condition: int) -> dict | None:
         """Return the yardsticks' expected costs from ``condition``, ``{"oracle": …, "lqr": …}`` (SPEC §10, §12), or ``None``.

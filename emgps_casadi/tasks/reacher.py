@@ -20,7 +20,8 @@ import functools
 import numpy as np
 
 from ..controllers import LinearGaussianController
-from ..envs.reacher import Reacher, ReacherCondition, ReacherCost, ReacherSuccessTest, reacher_geometry
+from ..envs.reacher import (Reacher, ReacherCondition, ReacherCost, ReacherGeometry, ReacherSuccessTest, fingertip,
+                            fingertip_velocity, reacher_geometry)
 from ..errors import UsageError
 from .protocol import System, register_system
 
@@ -28,6 +29,32 @@ PD_GAINS = (1.0, 0.1)
 """``(k_p, k_d)`` of the drift start, the yardsticks' PD start (about critically damped at gear 200)."""
 YARDSTICK_ROLLOUTS = 200
 """Monte-Carlo rollouts per yardstick and condition."""
+
+
+class FingertipInput:
+    """Reacher's policy input ``[x̃; p(q̃) − t; ṗ(x̃)]``: the measured state, the fingertip relative to the
+    target and the fingertip's velocity, both from the measured state (SPEC §12).
+
+    GPS's arm policies see the joint state, the end-effector points relative to the target and
+    their velocities (``END_EFFECTOR_POINTS``, ``END_EFFECTOR_POINT_VELOCITIES``); the Reacher has
+    one such point, the fingertip. Measured on ``models/reacher_ring.toml`` (3 seeds, GPS:MD and
+    EM-GPS:MD, ``examples/reacher_ring.py``): against ``[x̃; t]`` both policies reach the held-out
+    targets far more often (``docs/reacher_ring.md``).
+    """
+
+    def __init__(self, target, geometry: ReacherGeometry):
+        self.target = np.asarray(target, dtype=float).reshape(2)
+        self.geometry = geometry
+
+    def __call__(self, obs) -> np.ndarray:
+        x = np.asarray(obs, dtype=float)
+        if x.shape[-1:] != (4,):
+            raise UsageError(f"Reacher's policy input: expected measured states [..., 4], got shape {x.shape}")
+        return np.concatenate([x, fingertip(x, self.geometry) - self.target, fingertip_velocity(x, self.geometry)],
+                              axis=-1)
+
+    def __repr__(self) -> str:
+        return f"FingertipInput(target={self.target.tolist()})"
 
 
 @register_system
@@ -42,9 +69,11 @@ class ReacherSystem(System):
     scaled to costs ~1e3 times smaller than the point mass's."""
     gps_defaults = {"initialisation": "drift", "initial_variance": 0.1}
     """GPS starts from the PD controller with torque noise of std 0.32 (GPS's 5 would saturate the ±1 torques)."""
-    study_defaults = {"variants": ("GPS:PI", "GPS:iLQG", "GPS:MD", "EM-GPS:PI", "EM-GPS:iLQG", "EM-GPS:MD"),
+    study_defaults = {"seeds": (0, 1, 2),
+                      "variants": ("GPS:PI", "GPS:iLQG", "GPS:MD", "EM-GPS:PI", "EM-GPS:iLQG", "EM-GPS:MD"),
                       "baseline_iterations": 6, "em_iterations": 6, "evaluation_rollouts": 20}
-    """The paper's six rows (the departure rows are the point mass's); 6 + 6 iterations, about an hour on 2 cores."""
+    """The paper's six rows (the departure rows are the point mass's), 6 + 6 iterations, on three seeds
+    (``docs/reacher_study/report.md``: 12 min on 2 cores beside another run; ten would take about 40)."""
     quick_study = {"variants": ("GPS:MD", "EM-GPS:MD"), "baseline_iterations": 1, "em_iterations": 1,
                    "baseline_rollouts": 5, "em_rollouts": 5, "evaluation_rollouts": 4, "n_rollouts": 3}
     """One baseline and EM-GPS from it, one iteration each (about 90 s): the pipeline working, not a result."""
@@ -84,6 +113,10 @@ class ReacherSystem(System):
     def cost(self, condition: int):
         """The condition's cost with its target bound (:meth:`ReacherCost.for_target`), expanded with the task's Hessian."""
         return self._cost.for_target(self._conditions[condition].target, self.task.cost.hessian)
+
+    def policy_input(self, condition: int) -> FingertipInput:
+        """The global policy's input from ``condition``: :class:`FingertipInput` with its target."""
+        return FingertipInput(self._conditions[condition].target, self.geometry)
 
     def success_test(self) -> ReacherSuccessTest:
         return ReacherSuccessTest([c.target for c in self._conditions], geometry=self.geometry)

@@ -173,6 +173,23 @@ def fingertip(x, geometry: ReacherGeometry | None = None) -> np.ndarray:
     return np.stack([px, py], axis=-1)
 
 
+def fingertip_velocity(x, geometry: ReacherGeometry | None = None) -> np.ndarray:
+    """Return the fingertip's world velocity ``ṗ = J(q) q̇`` for states ``x = [..., q1, q2, q̇1, q̇2]``.
+
+    With ``R'(a) r = R(a + π/2) r``: ``ṗ = R'(q1) r1 q̇1 + R'(q1 + q2) r2 (q̇1 + q̇2)``.
+    """
+    g = reacher_geometry() if geometry is None else geometry
+    x = finite_array("fingertip_velocity(x)", x)
+    if x.ndim == 0 or x.shape[-1] != 4:
+        raise UsageError(f"fingertip_velocity: expected states [..., 4], got shape {x.shape}")
+    a1, a12 = x[..., 0], x[..., 0] + x[..., 1]
+    w1, w12 = x[..., 2], x[..., 2] + x[..., 3]
+    (r1x, r1y), (r2x, r2y) = g.r1, g.r2
+    vx = -(np.sin(a1) * r1x + np.cos(a1) * r1y) * w1 - (np.sin(a12) * r2x + np.cos(a12) * r2y) * w12
+    vy = (np.cos(a1) * r1x - np.sin(a1) * r1y) * w1 + (np.cos(a12) * r2x - np.sin(a12) * r2y) * w12
+    return np.stack([vx, vy], axis=-1)
+
+
 def fingertip_expr(x, geometry: ReacherGeometry):
     """The fingertip as a CasADi expression of a state (or angle) vector ``x``."""
     a1, a12 = x[0], x[0] + x[1]
