@@ -38,8 +38,9 @@ class FingertipInput:
     GPS's arm policies see the joint state, the end-effector points relative to the target and
     their velocities (``END_EFFECTOR_POINTS``, ``END_EFFECTOR_POINT_VELOCITIES``); the Reacher has
     one such point, the fingertip. Measured on ``models/reacher_ring.toml`` (3 seeds, GPS:MD and
-    EM-GPS:MD, ``examples/reacher_ring.py``): against ``[x̃; t]`` both policies reach the held-out
-    targets far more often (``docs/reacher_ring.md``).
+    EM-GPS:MD, ``examples/reacher_ring.py``, ``docs/reacher_ring.md``): against ``[x̃; t]``, on the
+    held-out targets GPS:MD's policy succeeds more often and EM-GPS:MD's about twice as often,
+    EM-GPS:MD's cost median now below GPS:MD's on every seed.
     """
 
     def __init__(self, target, geometry: ReacherGeometry):
