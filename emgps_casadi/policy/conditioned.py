@@ -4,7 +4,7 @@ GPS's arm policies see the target through the end-effector points: their input h
 state, the end-effector points relative to the target and the points' velocities, so one network
 serves targets it was not trained on. Here the task says what its policy sees from each
 condition (:meth:`emgps_casadi.tasks.System.policy_input`): a function of the measurement ``x̃``,
-``[x̃; t_c]`` by default for conditions with targets (:class:`AppendTarget`), Reacher's
+``[x̃; t_c]`` by default for conditions with targets (:class:`~emgps_casadi.tasks.policy_input.AppendTarget`), Reacher's
 ``[x̃; p(q̃) − t_c; ṗ(x̃)]`` (:class:`emgps_casadi.tasks.reacher.FingertipInput`). The training pairs'
 states go through each sample's condition's function (:func:`with_condition_inputs`), and the
 policy rolled out from condition ``c`` acts on its function of every measurement
@@ -14,30 +14,14 @@ measured state alone (``None``).
 
 from __future__ import annotations
 
-from typing import Callable, Mapping
+from typing import Mapping
 
 import numpy as np
 
 from ..errors import UsageError, finite_array
 from ..rollouts import batch_actions
+from ..tasks.policy_input import AppendTarget, PolicyInput
 from .targets import PolicyTargets
-
-PolicyInput = Callable[[np.ndarray], np.ndarray]
-"""What a policy sees from one condition: measurements ``[..., nx]`` to inputs ``[..., n_in]``."""
-
-
-class AppendTarget:
-    """The policy input ``[x̃; t]``: the measurement with the condition's target (or any fixed vector) appended."""
-
-    def __init__(self, target):
-        self.target = finite_array("condition input", target).reshape(-1)
-
-    def __call__(self, obs) -> np.ndarray:
-        x = np.asarray(obs, dtype=float)
-        return np.concatenate([x, np.broadcast_to(self.target, x.shape[:-1] + self.target.shape)], axis=-1)
-
-    def __repr__(self) -> str:
-        return f"AppendTarget({self.target.tolist()})"
 
 
 def as_policy_input(value) -> PolicyInput | None:

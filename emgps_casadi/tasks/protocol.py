@@ -21,6 +21,7 @@ import numpy as np
 from ..config import TaskSchema, register_task_schema, task_schema
 from ..controllers import LinearGaussianController
 from ..errors import UsageError, check_positive
+from .policy_input import AppendTarget
 
 INITIAL_CONTROLLERS = ("zero", "drift", "lqr")
 """The starting controllers every system offers by name: ``"zero"`` (zero mean, GPS's ``init_pd``
@@ -83,18 +84,14 @@ class System(ABC):
 
     def policy_input(self, condition: int):
         """Return what the global policy sees from ``condition``: a function of the measurements
-        ``[..., nx] -> [..., n_in]`` (:data:`~emgps_casadi.policy.PolicyInput`), or ``None`` for ``x̃`` alone.
+        ``[..., nx] -> [..., n_in]`` (:class:`~.policy_input.PolicyInput`), or ``None`` for ``x̃`` alone.
 
-        By default ``[x̃; t_c]`` (:class:`~emgps_casadi.policy.AppendTarget`) where the conditions have
+        By default ``[x̃; t_c]`` (:class:`~.policy_input.AppendTarget`) where the conditions have
         targets, ``None`` where they have none (SPEC §12). A task may give target-relative features
         instead (Reacher: the fingertip relative to the target, as GPS's end-effector points).
         """
         t = self.target(condition)
-        if t is None:
-            return None
-        from ..policy.conditioned import AppendTarget
-
-        return AppendTarget(t)
+        return None if t is None else AppendTarget(t)
 
     def reference_costs(self, condition: int) -> dict | None:
         """Return the yardsticks' expected costs from ``condition``, ``{"oracle": …, "lqr": …}`` (SPEC §10, §12), or ``None``.
