@@ -61,16 +61,13 @@ _MOVED = ("re-run at 0be2c3f; since then only AppendTarget moved from policy/con
           "tasks/policy_input.py (the task protocol imported it from a stage above), nothing that runs "
           "changed; to re-run")
 KNOWN_STALE: dict[str, str] = {
-    "docs/em_observation_modes.md": _MOVED,
     "docs/em_optimum.md": _MOVED,
-    "docs/em_process_noise_prior.md": _MOVED,
     "docs/gps_baselines.md": _MOVED,
     "docs/performance/bench.md": _MOVED,
     "docs/reacher_em.md": _MOVED,
     "docs/reacher_ring.md": _MOVED,
     "docs/reacher_study/report.md": _MOVED,
     "docs/study/report.md": _MOVED,
-    "docs/tested_action.md": _MOVED,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
