@@ -61,7 +61,6 @@ _MOVED = ("re-run at 0be2c3f; since then only AppendTarget moved from policy/con
           "tasks/policy_input.py (the task protocol imported it from a stage above), nothing that runs "
           "changed; to re-run")
 KNOWN_STALE: dict[str, str] = {
-    "docs/gps_baselines.md": _MOVED,
     "docs/reacher_ring.md": _MOVED,
     "docs/reacher_study/report.md": _MOVED,
     "docs/study/report.md": _MOVED,
