@@ -60,7 +60,11 @@ DOCS = {
 _MOVED = ("re-run at 0be2c3f; since then only AppendTarget moved from policy/conditioned.py into "
           "tasks/policy_input.py (the task protocol imported it from a stage above), nothing that runs "
           "changed; to re-run")
+_STUDY_ROWS = ("since its run only the Reacher's study_defaults changed in tasks/reacher.py (the study's rows "
+               "and its tested-action weight), which this script does not read; to re-run")
 KNOWN_STALE: dict[str, str] = {
+    "docs/reacher_em.md": _STUDY_ROWS,
+    "docs/reacher_yardsticks.md": _STUDY_ROWS,
     "docs/reacher_ring.md": _MOVED,
     "docs/reacher_study/report.md": _MOVED,
     "docs/study/report.md": _MOVED,

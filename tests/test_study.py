@@ -119,6 +119,26 @@ def test_config_checks():
         StudyConfig(variants=("GPS:XX",))
     with pytest.raises(ValueError, match="seeds"):
         StudyConfig(seeds=())
+    with pytest.raises(ValueError, match="^tested_action_weight: must be a positive"):
+        StudyConfig(tested_action_weight=0.0)
+
+
+def test_the_tested_action_row_takes_the_study_weight(tiny_study, tmp_path):
+    """The row *EM-GPS:MD/tested action* runs EM with the study's weight (each task's cost scale), the others without."""
+    import shutil
+
+    src, config, _ = tiny_study
+    out = tmp_path / "study"
+    shutil.copytree(src, out)
+    config = config.replace(variants=config.variants + ("EM-GPS:MD/tested action",), tested_action_weight=7.5)
+    with pytest.raises(ValueError, match="a different config.tested_action_weight"):  # cells ran at another
+        reproduce(out, config, task=tiny_task(), jobs=1)
+    config = config.replace(tested_action_weight=30.0)
+    rows = reproduce(out, config, task=tiny_task(), jobs=1)["variants"]
+    weights = {name: json.loads((cell_folder(out, name, 0) / "history.json").read_text())["settings"]["em"]
+               ["tested_action_weight"] for name in ("EM-GPS:MD", "EM-GPS:MD/tested action")}
+    assert weights == {"EM-GPS:MD": 0.0, "EM-GPS:MD/tested action": 30.0}
+    assert rows["EM-GPS:MD/tested action"]["measures"].endswith("(w = 30)")
 
 
 def test_emgps_from_a_saved_baseline_and_its_evaluation_by_the_cli(tiny_study, tmp_path, capsys):
@@ -176,8 +196,10 @@ def test_reproduce_takes_a_task_file():
     quick = StudyConfig.for_task(task, quick=True)
     assert quick.variants == ("GPS:MD", "EM-GPS:MD") and quick.baseline_iterations == 1
     full = StudyConfig.for_task(task)
-    assert len(full.variants) == 6 and full.em_iterations == 6 and full.seeds == (0, 1, 2)
-    assert StudyConfig.for_task(Task()).seeds == tuple(range(10))  # the point mass's study: ten seeds
+    assert full.variants[-1] == "EM-GPS:MD/tested action" and len(full.variants) == 7
+    assert full.em_iterations == 6 and full.seeds == (0, 1, 2) and full.tested_action_weight == 0.03
+    point_mass = StudyConfig.for_task(Task())
+    assert point_mass.seeds == tuple(range(10)) and point_mass.tested_action_weight == 30.0  # ten seeds, w = 30
     assert StudyConfig.for_task(Task(), quick=True) == StudyConfig.quick()
     with pytest.raises(SystemExit):
         main(["reproduce", "--task"])

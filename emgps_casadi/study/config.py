@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .variants import VARIANTS, variant
-from ..errors import UsageError
+from ..errors import UsageError, check_positive
 from ..evaluation.fresh_rollouts import EVALUATION_ROLLOUTS
 from ..evaluation.protocol import TEST_ROLLOUTS
 from ..settings import Settings
@@ -40,6 +40,11 @@ class StudyConfig(Settings):
     """Seed of the test set and of its rollouts: the same for every variant and training seed."""
     test_spread: float = 0.5
     """Standard deviation of the test starts' positions around the training starts (SPEC §10 [fill])."""
+    tested_action_weight: float = 30.0
+    """EM's penalty on the tested action in the row *EM-GPS:MD/tested action* (:attr:`EMSettings.tested_action_weight
+    <emgps_casadi.em.EMSettings.tested_action_weight>`: in the success test's own units, the cost of reaching its
+    edge). On the task's cost scale: 30 for the point mass (``docs/tested_action.md``); a system sets its own in
+    :attr:`~emgps_casadi.tasks.System.study_defaults`."""
 
     def __post_init__(self):
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
@@ -56,6 +61,7 @@ class StudyConfig(Settings):
         for name in ("evaluation_rollouts", "n_rollouts"):
             if getattr(self, name) < 2:
                 raise UsageError(f"{name}: must be at least 2, got {getattr(self, name)}")
+        check_positive("tested_action_weight", self.tested_action_weight)
         if self.test_spread < 0:
             raise UsageError(f"test_spread: must be non-negative, got {self.test_spread}")
 

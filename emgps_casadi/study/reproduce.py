@@ -123,7 +123,7 @@ def aggregate(results: dict, references: dict, config: StudyConfig, attempts: di
             "seeds": [c["seed"] for c in cells],
             "seeds_asked": len(config.seeds),
             "attempts": tries,
-            "measures": variant(name).measures,
+            "measures": variant(name).describe(config),
         }
         if all("tested_gain" in c for c in cells):  # lacking in an older run's cells and where the test reads no action
             row["tested_gain_per_seed"] = {str(c["seed"]): c["tested_gain"] for c in cells}

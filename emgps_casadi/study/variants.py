@@ -23,10 +23,15 @@ class Variant:
     iteration, :meth:`EMSettings.paper`)."""
     step_input: bool = False
     """EM-GPS: the global policy also sees ``k / K``."""
-    tested_action_weight: float = 0.0
-    """EM-GPS: EM's penalty on the tested action's spread (:attr:`~emgps_casadi.em.EMSettings.tested_action_weight`)."""
+    penalises_tested_action: bool = False
+    """EM-GPS: EM penalises the tested action's spread (:attr:`~emgps_casadi.em.EMSettings.tested_action_weight`),
+    with the study's :attr:`~emgps_casadi.study.StudyConfig.tested_action_weight` (a weight is on its task's cost scale)."""
     measures: str = ""
-    """What the row is there to show (one line for the report)."""
+    """What the row is there to show (one line for the report; ``{field}`` names a study setting, see :meth:`describe`)."""
+
+    def describe(self, config) -> str:
+        """Return :attr:`measures` with the study settings it names filled in from ``config``."""
+        return self.measures.format(**config.to_dict())
 
     @property
     def is_emgps(self) -> bool:
@@ -51,8 +56,9 @@ VARIANTS: tuple[Variant, ...] = (
             measures="what the step rule adds: EM-GPS:MD with the paper's literal EM iteration"),
     Variant("EM-GPS:MD/step input", "emgps-md", start_from="GPS:MD", step_input=True,
             measures="what a time-varying policy keeps: EM-GPS:MD whose network also sees k/K"),
-    Variant("EM-GPS:MD/tested action", "emgps-md", start_from="GPS:MD", tested_action_weight=30.0,
-            measures="what success costs when asked for: EM-GPS:MD whose EM penalises the tested action (w = 30)"),
+    Variant("EM-GPS:MD/tested action", "emgps-md", start_from="GPS:MD", penalises_tested_action=True,
+            measures="what success costs when asked for: EM-GPS:MD whose EM penalises the tested action "
+                     "(w = {tested_action_weight:g})"),
 )
 """Every row, baselines first (EM-GPS rows need their baseline's controllers)."""
 

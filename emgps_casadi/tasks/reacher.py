@@ -71,10 +71,16 @@ class ReacherSystem(System):
     gps_defaults = {"initialisation": "drift", "initial_variance": 0.1}
     """GPS starts from the PD controller with torque noise of std 0.32 (GPS's 5 would saturate the ±1 torques)."""
     study_defaults = {"seeds": (0, 1, 2),
-                      "variants": ("GPS:PI", "GPS:iLQG", "GPS:MD", "EM-GPS:PI", "EM-GPS:iLQG", "EM-GPS:MD"),
-                      "baseline_iterations": 6, "em_iterations": 6, "evaluation_rollouts": 20}
-    """The paper's six rows (the departure rows are the point mass's), 6 + 6 iterations, on three seeds
-    (``docs/reacher_study/report.md``: 12 min on 2 cores beside another run; ten would take about 40)."""
+                      "variants": ("GPS:PI", "GPS:iLQG", "GPS:MD", "EM-GPS:PI", "EM-GPS:iLQG", "EM-GPS:MD",
+                                   "EM-GPS:MD/tested action"),
+                      "baseline_iterations": 6, "em_iterations": 6, "evaluation_rollouts": 20,
+                      "tested_action_weight": 0.03}
+    """The paper's six rows and the tested-action row (the other departure rows are the point mass's),
+    6 + 6 iterations, on three seeds (``docs/reacher_study/report.md``: 12 min for the six rows on 2
+    cores beside another run; ten seeds would take about 40). The tested-action weight is the point
+    mass's 30 on the Reacher's costs, ~1e3 times smaller: EM from the PD start on both training
+    targets of ``models/reacher.toml`` (seed 0, 8 iterations, 50 fresh rollouts each) passed 92 % and
+    92 % without it, 100 % and 100 % at 0.01, 0.03 and 0.1, its cost within 0.6 % either way."""
     quick_study = {"variants": ("GPS:MD", "EM-GPS:MD"), "baseline_iterations": 1, "em_iterations": 1,
                    "baseline_rollouts": 5, "em_rollouts": 5, "evaluation_rollouts": 4, "n_rollouts": 3}
     """One baseline and EM-GPS from it, one iteration each (about 90 s): the pipeline working, not a result."""
