@@ -65,7 +65,8 @@ _STUDY_ROWS = ("since its run only the Reacher's study_defaults changed in tasks
 KNOWN_STALE: dict[str, str] = {
     "docs/reacher_em.md": _STUDY_ROWS,
     "docs/reacher_yardsticks.md": _STUDY_ROWS,
-    "docs/reacher_ring.md": _MOVED,
+    "docs/reacher_ring.md": "its script now runs every row of the Reacher's study on the ring task (it ran "
+                            "GPS:MD and EM-GPS:MD); to re-run",
     "docs/reacher_study/report.md": _MOVED,
     "docs/study/report.md": _MOVED,
 }

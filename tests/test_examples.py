@@ -126,4 +126,7 @@ def test_reacher_ring_quick(tmp_path):
     for name in ("GPS:MD", "EM-GPS:MD"):  # every held-out target judged, and the counts add up
         assert [t["n"] for t in rows[name]["targets"]] == [3, 3, 3]
         assert sum(t["success"] for t in rows[name]["targets"]) == rows[name]["success"]
-    assert results["git_revision"] in (tmp_path / "reacher_ring.md").read_text()
+        m = rows[name]["misses"]  # every failed rollout has a cause, and only one
+        assert m["distance_only"] + m["action_only"] + m["both"] == m["failed"] == 9 - rows[name]["success"]
+    doc = (tmp_path / "reacher_ring.md").read_text()
+    assert results["git_revision"] in doc and "| EM-GPS:MD |" in doc and "EM-GPS:MD against GPS:MD" in doc
