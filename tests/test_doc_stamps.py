@@ -67,7 +67,6 @@ KNOWN_STALE: dict[str, str] = {
     "docs/reacher_yardsticks.md": _STUDY_ROWS,
     "docs/reacher_ring.md": "its script now runs every row of the Reacher's study on the ring task (it ran "
                             "GPS:MD and EM-GPS:MD); to re-run",
-    "docs/reacher_study/report.md": _MOVED,
     "docs/study/report.md": _MOVED,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
