@@ -68,6 +68,9 @@ KNOWN_STALE: dict[str, str] = {
     "docs/reacher_ring.md": "its script now runs every row of the Reacher's study on the ring task (it ran "
                             "GPS:MD and EM-GPS:MD); to re-run",
     "docs/study/report.md": _MOVED,
+    "docs/reacher_study/report.md": "re-run at a8ebdfa; since then the study gained the row EM-GPS:MD/step "
+                                    "input+tested action, now one of the Reacher's rows with EM-GPS:MD/step input; "
+                                    "to re-run",
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 

@@ -41,10 +41,10 @@ class StudyConfig(Settings):
     test_spread: float = 0.5
     """Standard deviation of the test starts' positions around the training starts (SPEC §10 [fill])."""
     tested_action_weight: float = 30.0
-    """EM's penalty on the tested action in the row *EM-GPS:MD/tested action* (:attr:`EMSettings.tested_action_weight
-    <emgps_casadi.em.EMSettings.tested_action_weight>`: in the success test's own units, the cost of reaching its
-    edge). On the task's cost scale: 30 for the point mass (``docs/tested_action.md``); a system sets its own in
-    :attr:`~emgps_casadi.tasks.System.study_defaults`."""
+    """EM's penalty on the tested action in the rows that ask for it (*EM-GPS:MD/tested action* and
+    *…/step input+tested action*; :attr:`EMSettings.tested_action_weight <emgps_casadi.em.EMSettings.tested_action_weight>`:
+    in the success test's own units, the cost of reaching its edge). On the task's cost scale: 30 for the point mass
+    (``docs/tested_action.md``); a system sets its own in :attr:`~emgps_casadi.tasks.System.study_defaults`."""
 
     def __post_init__(self):
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))

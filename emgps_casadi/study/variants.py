@@ -59,6 +59,9 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("EM-GPS:MD/tested action", "emgps-md", start_from="GPS:MD", penalises_tested_action=True,
             measures="what success costs when asked for: EM-GPS:MD whose EM penalises the tested action "
                      "(w = {tested_action_weight:g})"),
+    Variant("EM-GPS:MD/step input+tested action", "emgps-md", start_from="GPS:MD", step_input=True,
+            penalises_tested_action=True,
+            measures="whether a time-varying policy keeps the success EM is asked for: both departures above"),
 )
 """Every row, baselines first (EM-GPS rows need their baseline's controllers)."""
 
