@@ -3,9 +3,10 @@
 ``models/reacher_ring.toml`` trains on six targets around the three held-out ones of
 ``models/reacher.toml`` (whose two training targets are too few for any policy to generalise).
 The script runs the Reacher's study rows (``emgps reproduce --task models/reacher_ring.toml``:
-the three GPS baselines, EM-GPS from each, and EM-GPS:MD with the tested-action penalty) on the
-given seeds, judges each global policy on the held-out targets beside the noise-aware iLQG and
-noise-blind iLQR yardsticks, and writes ``OUT/`` (the study folder, resumable: a finished
+the three GPS baselines, EM-GPS from each, and the departure rows of the Reacher's
+``study_defaults``: the tested-action penalty, the step input, both) on the given seeds,
+judges each global policy on the held-out targets beside the noise-aware iLQG and noise-blind
+iLQR yardsticks, and writes ``OUT/`` (the study folder, resumable: a finished
 ``emgps reproduce`` folder of the same settings is read, not re-run) and, with ``--doc DIR``,
 ``DIR/reacher_ring.md``: the study's table, then per seed and held-out target each policy's
 success and cost, and why the misses missed (the fingertip outside its radius, the tested torque
