@@ -60,17 +60,8 @@ DOCS = {
 _MOVED = ("re-run at 0be2c3f; since then only AppendTarget moved from policy/conditioned.py into "
           "tasks/policy_input.py (the task protocol imported it from a stage above), nothing that runs "
           "changed; to re-run")
-_STUDY_ROWS = ("since its run only the Reacher's study_defaults changed in tasks/reacher.py (the study's rows "
-               "and its tested-action weight), which this script does not read; to re-run")
 KNOWN_STALE: dict[str, str] = {
-    "docs/reacher_em.md": _STUDY_ROWS,
-    "docs/reacher_yardsticks.md": _STUDY_ROWS,
-    "docs/reacher_ring.md": "its script now runs every row of the Reacher's study on the ring task (it ran "
-                            "GPS:MD and EM-GPS:MD); to re-run",
     "docs/study/report.md": _MOVED,
-    "docs/reacher_study/report.md": "re-run at a8ebdfa; since then the study gained the row EM-GPS:MD/step "
-                                    "input+tested action, now one of the Reacher's rows with EM-GPS:MD/step input; "
-                                    "to re-run",
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
