@@ -196,7 +196,8 @@ def test_reproduce_takes_a_task_file():
     quick = StudyConfig.for_task(task, quick=True)
     assert quick.variants == ("GPS:MD", "EM-GPS:MD") and quick.baseline_iterations == 1
     full = StudyConfig.for_task(task)
-    assert full.variants[6:] == ("EM-GPS:MD/tested action", "EM-GPS:MD/step input", "EM-GPS:MD/step input+tested action")
+    assert full.variants[6:9] == ("EM-GPS:MD/tested action", "EM-GPS:MD/step input", "EM-GPS:MD/step input+tested action")
+    assert full.variants[9:] == ("EM-GPS:PI/step input+tested action", "EM-GPS:iLQG/step input+tested action")
     assert full.em_iterations == 6 and full.seeds == (0, 1, 2) and full.tested_action_weight == 0.03
     point_mass = StudyConfig.for_task(Task())
     assert point_mass.seeds == tuple(range(10)) and point_mass.tested_action_weight == 30.0  # ten seeds, w = 30

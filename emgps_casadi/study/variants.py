@@ -62,6 +62,10 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("EM-GPS:MD/step input+tested action", "emgps-md", start_from="GPS:MD", step_input=True,
             penalises_tested_action=True,
             measures="whether a time-varying policy keeps the success EM is asked for: both departures above"),
+    Variant("EM-GPS:PI/step input+tested action", "emgps-pi", start_from="GPS:PI", step_input=True,
+            penalises_tested_action=True, measures="the same two departures from GPS:PI"),
+    Variant("EM-GPS:iLQG/step input+tested action", "emgps-ilqg", start_from="GPS:iLQG", step_input=True,
+            penalises_tested_action=True, measures="the same two departures from GPS:iLQG"),
 )
 """Every row, baselines first (EM-GPS rows need their baseline's controllers)."""
 

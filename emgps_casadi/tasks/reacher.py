@@ -73,13 +73,15 @@ class ReacherSystem(System):
     study_defaults = {"seeds": (0, 1, 2),
                       "variants": ("GPS:PI", "GPS:iLQG", "GPS:MD", "EM-GPS:PI", "EM-GPS:iLQG", "EM-GPS:MD",
                                    "EM-GPS:MD/tested action", "EM-GPS:MD/step input",
-                                   "EM-GPS:MD/step input+tested action"),
+                                   "EM-GPS:MD/step input+tested action", "EM-GPS:PI/step input+tested action",
+                                   "EM-GPS:iLQG/step input+tested action"),
                       "baseline_iterations": 6, "em_iterations": 6, "evaluation_rollouts": 20,
                       "tested_action_weight": 0.03}
     """The paper's six rows and the departure rows about the policy and the test (those about the
-    identification and the step rule are the point mass's), 6 + 6 iterations, on three seeds
-    (``docs/reacher_study/report.md``: about 1 min per cell on 2 cores, ~13 min for a seed of the
-    ring task's nine rows; see ``docs/reacher_ring.md``). The tested-action weight is the point
+    identification and the step rule are the point mass's; step input and tested action together
+    from every baseline), 6 + 6 iterations, on three seeds (the table's *train min*: under a minute
+    per cell on 2 cores, one to two on the ring task's six targets; ``docs/reacher_study/report.md``,
+    ``docs/reacher_ring.md``). The tested-action weight is the point
     mass's 30 on the Reacher's costs, ~1e3 times smaller: EM from the PD start on both training
     targets of ``models/reacher.toml`` (seed 0, 8 iterations, 50 fresh rollouts each) passed 92 % and
     92 % without it, 100 % and 100 % at 0.01, 0.03 and 0.1, its cost within 0.6 % either way."""
