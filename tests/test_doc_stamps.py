@@ -57,17 +57,10 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
-_MOVED = ("re-run at 0be2c3f; since then only AppendTarget moved from policy/conditioned.py into "
-          "tasks/policy_input.py (the task protocol imported it from a stage above), nothing that runs "
-          "changed; to re-run")
 _TWO_ROWS = ("the study gained the rows EM-GPS:PI/step input+tested action and EM-GPS:iLQG/step input+tested "
              "action, in the Reacher's study_defaults too; to re-run")
 KNOWN_STALE: dict[str, str] = {
-    "docs/study/report.md": _MOVED,
-    "docs/reacher_study/report.md": _TWO_ROWS,
-    "docs/reacher_ring.md": _TWO_ROWS,
-    "docs/reacher_em.md": _TWO_ROWS + " (the script does not read study_defaults)",
-    "docs/reacher_yardsticks.md": _TWO_ROWS + " (the script does not read study_defaults)",
+    "docs/study/report.md": _TWO_ROWS,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
