@@ -57,10 +57,7 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
-_TWO_ROWS = ("the study gained the rows EM-GPS:PI/step input+tested action and EM-GPS:iLQG/step input+tested "
-             "action, in the Reacher's study_defaults too; to re-run")
 KNOWN_STALE: dict[str, str] = {
-    "docs/study/report.md": _TWO_ROWS,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
