@@ -203,12 +203,13 @@ def test_md_gps_learns_the_noise_free_point_mass_on_every_seed(noise_free_optimu
                            rollouts_per_condition=10, evaluation_rollouts=20, seed=seed)
     # how fast it closes in turns on the machine's rounding: after 10 iterations seed 0 was under
     # 1.75x the optimum on the machines before and at 2.02x (final distance 1.8) on an AMD EPYC with
-    # OpenBLAS's Haswell kernel; after 14 there 1.59x (0.32), seeds 1-4 1.06-1.11x; the zero start ~23x
+    # OpenBLAS's Haswell kernel; after 14 at most 1.59x (0.32) there and 1.35x under Sandybridge's
+    # kernel, over seeds 0-4; the zero start is ~23x
     res = run_gps(task, settings, iterations=14, conditions=[0])
     costs = [r.policy["true_cost"] for r in res.records if r.policy]
     assert res.records[0].controller["true_cost"] > 10 * optimum
     assert all(b < 2.0 * a for a, b in zip(costs, costs[1:])), costs  # no divergent iteration
-    assert costs[-1] < 2.0 * optimum, (costs, optimum)
+    assert costs[-1] < 1.75 * optimum, (costs, optimum)
     assert res.records[-1].policy["final_distance"] < 1.0
 
 
