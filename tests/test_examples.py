@@ -136,7 +136,7 @@ def test_point_mass_step_guard_quick(tmp_path):
     study = load("point_mass_step_guard")
     assert study.main(["--quick", "--out", str(tmp_path), "--doc", str(tmp_path)]) == 0
     results = json.loads((tmp_path / "results.json").read_text())
-    for run, guard in (("plain", False), ("guarded", True)):
+    for run, guard in (("unguarded", False), ("guarded", True)):
         for name in study.ROWS:  # the two runs differ in the guard, and only there
             cell = study.cell_folder(tmp_path / run, name, 0)
             settings = json.loads((cell / "history.json").read_text())["settings"]["em"]
@@ -144,6 +144,6 @@ def test_point_mass_step_guard_quick(tmp_path):
             events = [e for r in json.loads((cell / "history.json").read_text())["em_records"] for e in r["events"]]
             assert results["rows"][run][name]["reverts"] == [sum(e.startswith("step-reverted") for e in events)]
     for name in study.BASELINES:  # shared, not re-run
-        assert results["rows"]["plain"][name] == results["rows"]["guarded"][name]
+        assert results["rows"]["unguarded"][name] == results["rows"]["guarded"][name]
     doc = (tmp_path / "point_mass_step_guard.md").read_text()
     assert results["git_revision"] in doc and "| EM-GPS:PI/step input+tested action | guarded |" in doc

@@ -158,9 +158,12 @@ class EMSettings(Settings):
     keep a step only if the controller's true cost on fresh rollouts did not rise by more than two
     standard errors of the difference; otherwise go back to the controller before it and take half
     the step from there (``F, e`` interpolated towards the EM solution), doubling the fraction
-    again, up to a full step, after each kept one. Off for the point mass, whose fitted model is
-    exact in the large (results unchanged); on for the Reacher, where a full step of the local
-    model overshoots (measured: 0.070 → 0.173 at iteration 6 of condition 0 without it)."""
+    again, up to a full step, after each kept one. Off by default; on for both built-in systems
+    through their ``em_defaults``: the Reacher, where a full step of the local model overshoots
+    (measured: 0.070 → 0.173 at iteration 6 of condition 0 without it), and the point mass, whose
+    model holds only inside the action bounds (``docs/point_mass_step_guard.md``). A run with the
+    guard evaluates every iteration on the same random numbers, so its per-iteration evaluations
+    differ from an unguarded run's even where it never reverts; its controllers do not."""
 
     seed: int | None = 0
     """Seed of the sampling in :meth:`run` and of the ``simulated`` mode."""

@@ -14,6 +14,13 @@ class PointMassSystem(System):
 
     name = "pointmass"
     nx, nu = 4, 2
+    em_defaults = {"revert_on_rise": True}
+    """EM's step guard (:attr:`EMSettings.revert_on_rise`), as on the Reacher: the point mass is linear only
+    inside its action bounds, and a step that asks for more (from a far-off start, or with the
+    tested-action penalty) has its actions clipped, its next fit absorbs them as process noise, and
+    EM can go on from a model that no longer holds. Measured on the study's rows from GPS:PI and
+    GPS:MD, ten seeds (``docs/point_mass_step_guard.md``): from GPS:MD it never reverts (the runs are
+    identical), from GPS:PI it keeps one condition of most seeds from diverging."""
 
     def make_env(self):
         return envs.PointMass(self.task)
