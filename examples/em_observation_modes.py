@@ -94,7 +94,8 @@ def render(data: dict) -> str:
              "feedback, a feed-forward that drifts to the target by the last step, `Σ_k = 0.5·I`.", "",
              f"Task `{data['task']}`, ϖ = {data['measurement_variance']}, K = {data['horizon']}, S = {data['rollouts']} "
              f"rollouts per condition and iteration, {last} iterations, step rule `{data['step_rule']}`, covariance "
-             f"update `{settings['covariance_update']}`, cost_weight λ−1 = {settings['cost_weight']}, seed "
+             f"update `{settings['covariance_update']}`, cost_weight λ−1 = {settings['cost_weight']}, EM's step guard "
+             f"(`revert_on_rise`) {'on' if settings.get('revert_on_rise') else 'off'}, seed "
              f"{data['seed']}; the true cost-to-go is the mean over {data['evaluation_rollouts']} fresh rollouts per "
              "condition (± standard error), success the paper's test (SPEC §10) on the same rollouts.", "",
              f"Yardsticks (exact model, expected cost, mean over conditions {conditions}): optimum {optimum:.1f}, "
@@ -156,7 +157,7 @@ def main(argv=None) -> int:
             mode=mode, rollouts_per_condition=args.rollouts, **extra,
             evaluation_rollouts=args.eval_rollouts, inner_iterations=args.inner_iterations, seed=args.seed,
             cost_weight=args.cost_weight, latent=args.latent, noise_aware=args.noise_aware,
-        )
+        ).with_task_defaults(task)  # the system's own EM settings (the point mass's step guard), as `emgps em` runs
         opt = EMTrajectoryOptimizer(env.cost, settings)
         t0 = time.perf_counter()
         _, records = opt.run(env, ctl0, args.iterations, conditions=conditions, out_dir=out / mode, progress=True)

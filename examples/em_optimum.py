@@ -103,7 +103,8 @@ def run_cell(task_path: str, coordinates: str, start: str, seed: int, iterations
     from threadpoolctl import threadpool_limits
 
     task = load_task(task_path)
-    settings = EMSettings(seed=seed, evaluation_rollouts=eval_rollouts, newton_coordinates=coordinates)
+    # the system's own EM settings (the point mass's step guard), as `emgps em` runs
+    settings = EMSettings(seed=seed, evaluation_rollouts=eval_rollouts, newton_coordinates=coordinates).with_task_defaults(task)
     opt = EMTrajectoryOptimizer(task.make_cost(), settings)
     ctl0 = [starts(task, c)[start] for c in conditions]
     t0 = time.perf_counter()
@@ -310,7 +311,7 @@ def main(argv=None) -> int:
     runs = real_loop_part(args.task, iterations, seeds, out, conditions, n_eval, dynamics, coordinates, args.jobs)
     ref_success = reference_success(task, conditions, n_success)
     data = {"exact_model": exact, "true_system": runs, "iterations": iterations, "reference_success": ref_success,
-            "dynamics": dynamics.to_dict(),
+            "dynamics": dynamics.to_dict(), "step_guard": EMSettings().with_task_defaults(task).revert_on_rise,
             "summary": summary(runs, iterations), "git_revision": git_revision(),
             "date": datetime.date.today().isoformat(), "seconds": time.perf_counter() - t0}
     write_json(out / "results.json", data)
@@ -341,7 +342,9 @@ def document(data: dict) -> str:
             "the exact-model optimum `F*`. Coordinates: `EMSettings.newton_coordinates`. Prior on the fitted "
             "process noise: strength "
             f"{data.get('dynamics', {}).get('process_noise_prior_strength', 0.0):g} "
-            "(`DynamicsSettings.process_noise_prior_strength`; 0: the maximum-likelihood fit).", ""]
+            "(`DynamicsSettings.process_noise_prior_strength`; 0: the maximum-likelihood fit). EM's step guard "
+            f"(`EMSettings.revert_on_rise`, the system's default) {'on' if data.get('step_guard') else 'off'} on the true "
+            "system.", ""]
     return "\n".join(head) + "\n" + tables(data["exact_model"], data["true_system"], its, data["reference_success"])
 
 

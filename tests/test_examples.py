@@ -26,6 +26,8 @@ def test_em_observation_modes_quick(tmp_path):
         assert its == [0, 1, 2], mode
     table = (tmp_path / "em_observation_modes.md").read_text()
     assert "### mode `quadratic`" in table and "| 2 |" in table
+    assert "step guard (`revert_on_rise`) on" in table
+    assert all(res["settings"]["revert_on_rise"] for res in results["modes"].values())
     assert f"revision `{results['git_revision']}`" in table
     # the first → last line is computed from the records
     last = np.mean([r["true_cost"] for r in results["modes"]["data"]["records"] if r["iteration"] == 2])
@@ -52,6 +54,10 @@ def test_em_optimum_quick(tmp_path):
     text = (tmp_path / "em_optimum.md").read_text()
     assert "## EM on the true system" in text and "## Summary" in text
     assert (tmp_path / "em_optimum.png").stat().st_size > 10_000
+    # the real loop runs with the point mass's own EM settings, its step guard among them, and says so
+    assert results["step_guard"] is True and "(`EMSettings.revert_on_rise`, the system's default) on" in text
+    history = json.loads(next(tmp_path.rglob("history.json")).read_text())
+    assert history["settings"]["revert_on_rise"] is True
 
 
 def test_gps_baselines_quick(tmp_path):
