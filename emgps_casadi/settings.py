@@ -73,7 +73,10 @@ def _tuples(value):
 
 
 def _settings_class(cls, field: dataclasses.Field):
-    """The settings class of a nested field (``GPSSettings.policy``), from its default."""
+    """The settings class of a nested field (``GPSSettings.policy``), from its metadata's
+    ``"settings"`` (a field whose default is ``None``) or its default."""
+    if "settings" in field.metadata:
+        return field.metadata["settings"]
     if field.default_factory is not dataclasses.MISSING:
         default = field.default_factory()
     elif field.default is not dataclasses.MISSING:

@@ -151,13 +151,13 @@ def main(argv=None) -> int:
     ctl0 = drift_controller(task, variance=0.5)
     results = {}
     for mode in args.modes:
-        preset = EMSettings.paper if args.step_rule == "paper" else EMSettings
         extra = {} if args.covariance_update is None else {"covariance_update": args.covariance_update}
-        settings = preset(
-            mode=mode, rollouts_per_condition=args.rollouts, **extra,
+        # the system's own EM settings (the point mass's step guard), as `emgps em` runs
+        settings = EMSettings.for_task(
+            task, paper=args.step_rule == "paper", mode=mode, rollouts_per_condition=args.rollouts, **extra,
             evaluation_rollouts=args.eval_rollouts, inner_iterations=args.inner_iterations, seed=args.seed,
             cost_weight=args.cost_weight, latent=args.latent, noise_aware=args.noise_aware,
-        ).with_task_defaults(task)  # the system's own EM settings (the point mass's step guard), as `emgps em` runs
+        )
         opt = EMTrajectoryOptimizer(env.cost, settings)
         t0 = time.perf_counter()
         _, records = opt.run(env, ctl0, args.iterations, conditions=conditions, out_dir=out / mode, progress=True)

@@ -104,7 +104,7 @@ def run_cell(task_path: str, coordinates: str, start: str, seed: int, iterations
 
     task = load_task(task_path)
     # the system's own EM settings (the point mass's step guard), as `emgps em` runs
-    settings = EMSettings(seed=seed, evaluation_rollouts=eval_rollouts, newton_coordinates=coordinates).with_task_defaults(task)
+    settings = EMSettings.for_task(task, seed=seed, evaluation_rollouts=eval_rollouts, newton_coordinates=coordinates)
     opt = EMTrajectoryOptimizer(task.make_cost(), settings)
     ctl0 = [starts(task, c)[start] for c in conditions]
     t0 = time.perf_counter()
@@ -311,7 +311,7 @@ def main(argv=None) -> int:
     runs = real_loop_part(args.task, iterations, seeds, out, conditions, n_eval, dynamics, coordinates, args.jobs)
     ref_success = reference_success(task, conditions, n_success)
     data = {"exact_model": exact, "true_system": runs, "iterations": iterations, "reference_success": ref_success,
-            "dynamics": dynamics.to_dict(), "step_guard": EMSettings().with_task_defaults(task).revert_on_rise,
+            "dynamics": dynamics.to_dict(), "step_guard": EMSettings.for_task(task).revert_on_rise,
             "summary": summary(runs, iterations), "git_revision": git_revision(),
             "date": datetime.date.today().isoformat(), "seconds": time.perf_counter() - t0}
     write_json(out / "results.json", data)

@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from emgps_casadi.config import Task
 from emgps_casadi.dynamics import DynamicsSettings
 from emgps_casadi.em import EMSettings
 from emgps_casadi.errors import UsageError
@@ -19,6 +20,7 @@ CHANGED = [
     GPSSettings(algorithm="gps-ilqg", pilqr_kl_step=(0.1, 0.2), policy=PolicySettings(hidden_sizes=(8, 8))),
     PolicySettings(hidden_sizes=(16,), weight_decay=1e-3),
     EMGPSSettings(em=EMSettings(cost_weight=0.2), policy=PolicySettings(hidden_sizes=(4, 4)), seed=3),
+    EMGPSSettings(policy=PolicySettings(hidden_sizes=(4, 4))),  # em=None: the task's own
     StudyConfig(seeds=(4, 5), variants=("GPS:MD", "EM-GPS:MD"), em_iterations=3),
 ]
 
@@ -63,3 +65,14 @@ def test_nested_settings_come_back_as_their_class_and_replace_validates():
     assert isinstance(s.policy, PolicySettings) and s.policy.hidden_sizes == (8,)
     with pytest.raises(UsageError, match="cost_weight"):
         EMSettings().replace(cost_weight=-1.0)
+
+
+def test_a_task_default_gives_way_to_an_explicit_value_also_one_equal_to_the_package_default():
+    """The point mass turns EM's step guard on; asking for it off (the package default) turns it off."""
+    task = Task()
+    assert EMSettings().revert_on_rise is False and EMSettings.for_task(task).revert_on_rise is True
+    assert EMSettings.for_task(task, revert_on_rise=False).revert_on_rise is False
+    # the paper's iteration keeps its own fields over the system's, and an explicit value over both
+    paper = EMSettings.for_task(task, paper=True, cost_weight=0.01)
+    assert (paper.step_rule, paper.noise_aware, paper.cost_weight, paper.revert_on_rise) == ("paper", False, 0.01, True)
+    assert EMSettings.for_task(task, paper=True) == EMSettings.paper(revert_on_rise=True)

@@ -90,8 +90,7 @@ def run_em_task(task: str | Path | Task, out: str | Path, *, iterations: int | N
     variance = system.initial_variance if variance is None else variance
     check_positive("variance", variance)  # the system's default is a number: None cannot reach here
     conditions = chosen_conditions(condition, len(task.conditions))
-    preset = EMSettings.paper if settings.get("step_rule") == "paper" else EMSettings
-    em = preset(**{**system.em_defaults, **settings})
+    em = EMSettings.for_task(task, paper=settings.get("step_rule") == "paper", **settings)
     out = output_folder(out)
     env = system.make_env()
     each = range(len(task.conditions)) if conditions is None else conditions

@@ -37,6 +37,10 @@ into the closed loop) or ``"state-action"`` (actions latent too, soc-em-math-not
 closed-form M-step and more missing information)."""
 
 
+PAPER_ITERATION = {"step_rule": "paper", "covariance_update": "information", "cost_weight": 1.0, "noise_aware": False}
+"""The fields that make :meth:`EMSettings.paper` the paper's iteration (λ - 1 = 1, noise-blind)."""
+
+
 @dataclass(frozen=True)
 class EMSettings(Settings):
     """Settings of :class:`~emgps_casadi.em.EMTrajectoryOptimizer`.
@@ -169,19 +173,16 @@ class EMSettings(Settings):
     """Seed of the sampling in :meth:`run` and of the ``simulated`` mode."""
 
     @classmethod
-    def for_task(cls, task, **changes) -> "EMSettings":
-        """Return the defaults with the task's system's own (:attr:`~emgps_casadi.tasks.System.em_defaults`), then ``changes``."""
+    def for_task(cls, task, paper: bool = False, **changes) -> "EMSettings":
+        """Return the settings EM runs with on ``task``: the defaults, then the task's system's own
+        (:attr:`~emgps_casadi.tasks.System.em_defaults`), then the paper's iteration where
+        ``paper`` (:meth:`paper`: its fields are what makes it the paper's), then ``changes``.
+
+        A value in ``changes`` always wins, also one equal to the package's default
+        (``revert_on_rise=False`` turns the guard off on a system that turns it on)."""
         from ..tasks import system_class
 
-        return cls().replace(**{**system_class(task.system).em_defaults, **changes})
-
-    def with_task_defaults(self, task) -> "EMSettings":
-        """Return these settings with the task's system's defaults where these are the package's defaults."""
-        from ..tasks import system_class
-
-        base = EMSettings()
-        changes = {k: v for k, v in system_class(task.system).em_defaults.items() if getattr(self, k) == getattr(base, k)}
-        return self.replace(**changes)
+        return cls().replace(**{**system_class(task.system).em_defaults, **(PAPER_ITERATION if paper else {}), **changes})
 
     def __post_init__(self):
         for name, options in (("step_rule", STEP_RULES), ("mode", OBSERVATION_MODES), ("covariance_update", COVARIANCE_UPDATES), ("latent", LATENTS),
@@ -216,5 +217,4 @@ class EMSettings(Settings):
     def paper(cls, **changes) -> "EMSettings":
         """Return the paper's iteration as this toolbox first implemented it: full M-step over
         ``(F, e, Σ)``, the information update, ``λ - 1 = 1``, noise-blind closed loop."""
-        return cls(step_rule="paper", covariance_update="information", cost_weight=1.0,
-                   noise_aware=False).replace(**changes)
+        return cls().replace(**{**PAPER_ITERATION, **changes})

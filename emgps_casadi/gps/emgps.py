@@ -58,9 +58,11 @@ class EMGPSSettings(Settings):
 
     KIND = "EM-GPS setting"
 
-    em: EMSettings = field(default_factory=EMSettings)
-    """EM's settings (default: the Newton-accelerated step, SPEC §7b; :meth:`EMSettings.paper`
-    for the paper's iteration). Its ``seed`` is replaced by :attr:`seed`."""
+    em: EMSettings | None = field(default=None, metadata={"settings": EMSettings})
+    """EM's settings, used as given; ``None``: the task's system's own
+    (:meth:`EMSettings.for_task`: the Newton-accelerated step, SPEC §7b, with the system's
+    ``em_defaults``). :meth:`EMSettings.paper` for the paper's iteration. Its ``seed`` is replaced
+    by :attr:`seed`."""
     dynamics_method: str = "latent-ipopt"
     """EM's identification (SPEC §2.5: the true states latent)."""
     policy: PolicySettings = field(default_factory=_guided_policy)
@@ -69,8 +71,8 @@ class EMGPSSettings(Settings):
     seed: int = 0
 
     def __post_init__(self):
-        if not isinstance(self.em, EMSettings) or not isinstance(self.policy, PolicySettings):
-            raise UsageError("em and policy must be EMSettings and PolicySettings")
+        if not (self.em is None or isinstance(self.em, EMSettings)) or not isinstance(self.policy, PolicySettings):
+            raise UsageError("em and policy must be EMSettings (or None: the task's own) and PolicySettings")
         if isinstance(self.evaluation_rollouts, bool) or int(self.evaluation_rollouts) != self.evaluation_rollouts \
                 or self.evaluation_rollouts < 2:
             raise UsageError(f"evaluation_rollouts: expected an integer of at least 2, got {self.evaluation_rollouts!r}")
@@ -119,7 +121,8 @@ def run_emgps(
     dyn = DynamicsSettings.for_task(task, method=s.dynamics_method)
     system = system_of(task)
     inputs = {c: system.policy_input(c) for c in conditions}  # what the policy sees from each (SPEC §12)
-    em_settings = s.em.with_task_defaults(task).replace(seed=s.seed)
+    em_settings = (EMSettings.for_task(task) if s.em is None else s.em).replace(seed=s.seed)
+    s = s.replace(em=em_settings)  # the history records the EM settings that ran
     optimizer = EMTrajectoryOptimizer(system.cost(conditions[0]), em_settings, cost_channel=dyn.cost_channel,
                                       tested_action=system.tested_action())
     out = None if out_dir is None else Path(out_dir)

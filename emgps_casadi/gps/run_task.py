@@ -104,7 +104,7 @@ def run_gps_task(task: str | Path | Task, out: str | Path, algorithm: str, *, it
     else:
         baseline = EMGPS_ALGORITHMS[algorithm]
         sizes = {k: settings[k] for k in ("rollouts_per_condition", "evaluation_rollouts") if k in settings}
-        em = (EMSettings.paper if step_rule == "paper" else EMSettings)(**sizes)
+        em = EMSettings.for_task(task, paper=step_rule == "paper", **sizes)
         policy = dataclasses.replace(EMGPSSettings().policy, step_input=step_input)
         emgps = EMGPSSettings(em=em, policy=policy,
                               **{k: settings[k] for k in ("seed", "evaluation_rollouts") if k in settings})

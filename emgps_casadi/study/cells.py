@@ -67,9 +67,9 @@ def run_cell(task: Task, name: str, seed: int, config: StudyConfig, out: Path) -
         base_hist = finished_run(source, name, needs=("controllers.npz",), algorithm=EMGPS_ALGORITHMS[v.algorithm],
                                  what="baseline run")
         controllers0 = load_controllers(source / "controllers.npz")
-        em = EMSettings.paper if v.step_rule == "paper" else EMSettings
-        em = em(rollouts_per_condition=config.em_rollouts, evaluation_rollouts=config.evaluation_rollouts,
-                tested_action_weight=config.tested_action_weight if v.penalises_tested_action else 0.0).with_task_defaults(task)
+        em = EMSettings.for_task(task, paper=v.step_rule == "paper", rollouts_per_condition=config.em_rollouts,
+                                 evaluation_rollouts=config.evaluation_rollouts,
+                                 tested_action_weight=config.tested_action_weight if v.penalises_tested_action else 0.0)
         policy = dataclasses.replace(EMGPSSettings().policy, step_input=v.step_input)
         settings = EMGPSSettings(em=em, policy=policy, evaluation_rollouts=config.evaluation_rollouts, seed=seed)
         res = run_emgps(task, controllers0, settings, iterations=config.em_iterations, out_dir=folder)
