@@ -58,7 +58,16 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
+_SAME_REACHER_SETTINGS = (
+    "em/settings.py, gps/emgps.py, gps/run_task.py and study/cells.py changed how EM's settings are built for a "
+    "task (EMSettings.for_task replaced with_task_defaults, so an explicit value wins); every EMSettings the "
+    "Reacher's study cells build is the same as before, field for field (54: both Reacher task files and the point "
+    "mass, full and quick, every EM-GPS row, compared at c062838 and 4c68685), and reacher_em.py already used "
+    "for_task, whose result did not change: the runs are the same")
 KNOWN_STALE: dict[str, str] = {
+    "docs/reacher_em.md": _SAME_REACHER_SETTINGS,
+    "docs/reacher_ring.md": _SAME_REACHER_SETTINGS,
+    "docs/reacher_study/report.md": _SAME_REACHER_SETTINGS,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
@@ -84,13 +93,15 @@ def stamp(doc: str) -> str | None:
 
 
 def code_of(source: str) -> str:
-    """The module's syntax tree without docstrings: what runs, not what is said."""
+    """The module's syntax tree without docstrings (also an attribute's, the string after a field):
+    what runs, not what is said."""
     tree = ast.parse(source)
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
-        if isinstance(body, list) and body and isinstance(body[0], ast.Expr) \
-                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str):
-            node.body = body[1:] or [ast.Pass()]
+        if isinstance(body, list) and body:
+            kept = [s for s in body if not (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant)
+                                             and isinstance(s.value.value, str))]
+            node.body = kept or [ast.Pass()]
     return ast.dump(tree, annotate_fields=False)
 
 
@@ -146,3 +157,8 @@ def test_code_of_ignores_what_is_said_and_sees_what_runs():
     base = 'def f(x):\n    """Twice x."""\n    return 2 * x  # double\n'
     assert code_of(base) == code_of('def f(x):\n    """Two times x, said differently."""\n    return 2 * x\n')
     assert code_of(base) != code_of('def f(x):\n    """Twice x."""\n    return 3 * x\n')
+    # an attribute's docstring, the string after a field, is said too; the field's value runs
+    field = 'class S:\n    a: int = 1\n    """The a."""\n    b: int = 2\n'
+    assert code_of(field) == code_of('class S:\n    a: int = 1\n    """The a, said again."""\n    b: int = 2\n')
+    assert code_of(field) == code_of('class S:\n    a: int = 1\n    b: int = 2\n')
+    assert code_of(field) != code_of('class S:\n    a: int = 1\n    """The a."""\n    b: int = 3\n')
