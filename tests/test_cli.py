@@ -414,3 +414,19 @@ def test_the_entry_points_name_their_own_arguments(tmp_path):
     with pytest.raises(UsageError, match=r"^initial_variance: must be a positive number"):
         run_gps_task(task, tmp_path / "gps", "emgps-md", settings={"initial_variance": 0.0})
     assert not (tmp_path / "em").exists() and not (tmp_path / "gps").exists()
+
+
+def test_every_command_takes_its_task_as_task_or_with_the_task_flag(tmp_path, capsys):
+    """``emgps em models/reacher.toml`` and ``emgps em --task models/reacher.toml`` are the same command."""
+    task = str(ROOT / "models/pointmass.toml")
+    for how, args in (("positional", [task]), ("flag", ["--task", task])):
+        out = tmp_path / how
+        assert main(["rollout", *args, "--controller", "lqr", "--n", "2", "--out", str(out)]) == 0
+    assert np.array_equal(np.load(tmp_path / "positional" / "rollouts.npz")["states"],
+                          np.load(tmp_path / "flag" / "rollouts.npz")["states"])
+    capsys.readouterr()
+    assert main(["em", "--out", str(tmp_path / "none")]) == 2
+    assert "error: TASK: the task file is missing" in one_line_error(capsys)
+    assert main(["em", task, "--task", str(ROOT / "models/reacher.toml"), "--out", str(tmp_path / "two")]) == 2
+    assert "error: TASK: given twice" in one_line_error(capsys)
+    assert not (tmp_path / "none").exists() and not (tmp_path / "two").exists()

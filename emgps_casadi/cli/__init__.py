@@ -12,7 +12,7 @@ import sys
 
 from ..config import ConfigError
 from ..errors import UsageError
-from .parser import COMMANDS, EM_FLAGS, GPS_FLAGS, build_parser
+from .parser import COMMANDS, EM_FLAGS, GPS_FLAGS, build_parser, task_file
 
 __all__ = ["EM_FLAGS", "GPS_FLAGS", "build_parser", "main"]
 
@@ -64,6 +64,8 @@ def main(argv=None) -> int:
         return status
 
     try:
+        if hasattr(args, "task_flag"):  # TASK or --task (parser.task_file)
+            args.task = task_file(args)
         return args.func(args)
     except FloatingPointError as err:
         # a run-time failure, not bad input: the controller produced a non-finite action

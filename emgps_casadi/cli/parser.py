@@ -13,6 +13,7 @@ import argparse
 import sys
 
 from .. import __version__
+from ..errors import UsageError
 from ..field_docs import field_default, field_docs, field_help, first_sentence
 from .commands import cmd_bench, cmd_em, cmd_evaluate, cmd_reproduce, cmd_rollout, cmd_run, cmd_study
 
@@ -55,7 +56,31 @@ GPS_FLAGS = {**{field: flag for flag, field, *_ in GPS_SETTINGS}, "conditions": 
 """The same for ``emgps run``."""
 
 
-TASK_HELP = "task file, e.g. models/pointmass.toml"
+TASK_HELP = "task file, e.g. models/pointmass.toml or models/reacher.toml (or --task)"
+
+
+def _task_argument(p, default: str | None = None) -> None:
+    """Declare the task file as ``TASK`` or ``--task TASK``, alike on every command that runs a task.
+
+    ``default``: the file a command runs without one (``None``: the task is required). :func:`task_file`
+    reads the two after parsing."""
+    p.add_argument("task", nargs="?", default=None,
+                   help=TASK_HELP if default is None else f"{TASK_HELP}; default {default}")
+    p.add_argument("--task", dest="task_flag", default=None, metavar="TASK", help="the task file, as TASK")
+    p.set_defaults(task_default=default)
+
+
+def task_file(args) -> str | None:
+    """The task file of parsed ``args`` (from ``TASK`` or ``--task``), or ``None`` where the command has a default.
+
+    Raises :class:`UsageError` when neither is given to a command that needs one, or both name different files."""
+    positional, flag = args.task, args.task_flag
+    if positional is not None and flag is not None and positional != flag:
+        raise UsageError(f"TASK: given twice, as {positional!r} and as --task {flag!r}")
+    task = positional if positional is not None else flag
+    if task is None and args.task_default is None:
+        raise UsageError("TASK: the task file is missing (e.g. models/pointmass.toml, as TASK or --task)")
+    return task
 
 
 def _settings_flags(p, group: str, cls, table, default=None) -> None:
@@ -73,7 +98,7 @@ def _settings_flags(p, group: str, cls, table, default=None) -> None:
 def _rollout_flags(p) -> None:
     from ..tasks import INITIAL_CONTROLLERS
 
-    p.add_argument("task", help=TASK_HELP)
+    _task_argument(p)
     p.add_argument("--controller", choices=INITIAL_CONTROLLERS, default="lqr",
                    help="zero: zero-mean actions; lqr: finite-horizon LQR on the exact linear point mass (default)")
     p.add_argument("--n", type=int, default=10, help="rollouts per condition (default 10)")
@@ -87,7 +112,7 @@ def _em_flags(p) -> None:
     from ..dynamics.settings import DynamicsSettings
     from ..em.settings import EMSettings
 
-    p.add_argument("task", help=TASK_HELP)
+    _task_argument(p)
     newton, paper = EMSettings(), EMSettings.paper()
 
     def by_step_rule(name):  # the default under each step rule (the one of --step-rule itself: newton's)
@@ -111,7 +136,7 @@ def _run_flags(p) -> None:
     from ..gps.emgps import EMGPS_ALGORITHMS
     from ..gps.settings import ALGORITHM_DEFAULTS, ALGORITHMS, GPSSettings
 
-    p.add_argument("task", help=TASK_HELP)
+    _task_argument(p)
     p.add_argument("--algorithm", choices=ALGORITHMS + tuple(EMGPS_ALGORITHMS), required=True,
                    help="gps-pi: PI²-GPS; gps-ilqg: PILQR-GPS; gps-md: mirror-descent GPS; emgps-pi|ilqg|md: "
                         "EM-GPS from that baseline's local controllers (run first into DIR/baseline, or --from)")
@@ -151,7 +176,7 @@ def _reproduce_flags(p) -> None:
     p.add_argument("--quick", action="store_true",
                    help="a small demo study (StudyConfig.quick: 1 seed, GPS:MD and EM-GPS:MD from it, a small test "
                         "set; a task's system may have its own)")
-    p.add_argument("--task", default=None, help="task file (default models/pointmass.toml; e.g. models/reacher.toml)")
+    _task_argument(p, default="models/pointmass.toml")
     p.add_argument("--seeds", type=int, default=None,
                    help="number of training seeds (default: the system's, 10 on the point mass, 3 on the Reacher; quick: 1)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: the cores, at most 4)")
