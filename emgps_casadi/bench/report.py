@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..files import write_json
+from ..platform_info import describe_blas
 from .timing import fmt_seconds
 
 TARGETS = {
@@ -17,7 +18,8 @@ TARGETS = {
 """The performance targets the table shows beside the figures they apply to."""
 
 SUMMARY = ("em.newton_hessian", "em.newton_hessian_interpreted", "em.loglik_compiled", "em.iteration_newton",
-           "em.iteration_paper", "mstep.ipopt", "mstep.scipy_fd", "estep.symbolic_sx", "estep.numpy", "estep.pykalman",
+           "em.iteration_paper", "mstep.ipopt", "mstep.scipy_fd", "estep.symbolic_sx", "estep.symbolic_sx_compiled",
+           "estep.numpy", "estep.pykalman",
            "build.mstep", "build.filter_hessian", "build.filter_hessian_cached", "build.smoother_warm", "pipeline.fit",
            "pipeline.env_steps", "pipeline.policy", "pipeline.reproduce_quick")
 """The figures of the summary table (the README's), in its order."""
@@ -33,8 +35,11 @@ def markdown(results: dict) -> str:
     """Return the figures as markdown tables (one per section, then the scaling grid)."""
     m = results["machine"]
     stamp = (f" at revision `{results['git_revision']}` on {results['date']}" if results.get("git_revision") else "")
-    lines = [f"Measured by `emgps bench`{stamp} {'(quick mode) ' if results['quick'] else ''}on {m['cpus']} CPUs, "
+    cpu = f" ({m['processor']})" if m.get("processor") else ""  # older results files have neither
+    blas = f", BLAS {describe_blas(m['blas'])}" if "blas" in m else ""
+    lines = [f"Measured by `emgps bench`{stamp} {'(quick mode) ' if results['quick'] else ''}on {m['cpus']} CPUs{cpu}, "
              f"{m['machine']}, Python {m['python']}, " + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v)
+             + blas
              + (f"; casadi kernels {m['kernels']}" if m.get("kernels") else "") + f"; {results['seconds']:.0f} s in all.", ""]
     by_key = {f["key"]: f for figs in results["sections"].values() for f in figs}
     summary = [by_key[k] for k in SUMMARY if k in by_key]

@@ -5,12 +5,12 @@ Sections (each a list of :class:`~.timing.Figure`):
 - ``build``: the per-shape graphs, built in memory (the M-step NLP, the Newton Hessian's step
   derivatives, the identification NLP, the oracle NLP) and the symbolic smoother built and saved
   to, then loaded from, the disk cache (with its size);
-- ``estep``: the NumPy smoother (what EM runs), the symbolic smoother and pykalman on the same
-  closed loop;
+- ``estep``: the NumPy smoother (what EM runs), the symbolic smoother (MX, SX, and the SX graph
+  compiled to C) and pykalman on the same closed loop;
 - ``mstep``: IPOPT with the exact Hessian against SciPy's conjugate gradients on
   finite-difference gradients (the authors' scripts) to the same objective;
-- ``em``: the covariance update, one Newton Hessian two ways, one whole EM iteration of each
-  step rule;
+- ``em``: the covariance update, one Newton Hessian three ways and the eigensystem a Newton step
+  solves beside it, one whole EM iteration of each step rule;
 - ``pipeline``: a dynamics fit, environment steps, one policy training, ``emgps reproduce --quick``;
 - ``scaling``: E-step, M-step, fit and Newton Hessian against the horizon K and the rollouts N.
 """
@@ -37,6 +37,7 @@ from ..dynamics.identification import _solver as identification_solver, naive_fi
 from ..dynamics.likelihood import pack_identification_data, pack_theta, theta_lower_bounds
 from ..em import EMSettings, mstep_solver
 from ..em.mstep import MStepSolver
+from ..em.steps import _scaled_system as scaled_newton_system
 from ..inference import closed_loop, expected_loglik, expected_moments, kalman_filter, kalman_smoother
 from ..inference.filter_hessian import FilterHessian
 from ..inference.graphs import SymbolicInference
@@ -44,6 +45,7 @@ from ..policy import PolicyLearner, PolicySettings, targets_from_controllers
 from ..rollouts import Trajectories, sample_rollouts
 from ..tasks import system_of
 from ..evaluation.yardsticks import _OracleNLP
+from ..compiled_kernels import compiled
 from ..files import git_revision
 from .problems import em_problem
 from .timing import Figure, measure, once
@@ -64,8 +66,10 @@ def machine() -> dict:
             versions[name] = None
     from ..compiled_kernels import compile_mode, compiler
 
-    return {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
-            "versions": versions, "kernels": "interpreted" if compile_mode() == "off" or compiler() is None else "compiled"}
+    from ..platform_info import platform_summary
+
+    return {"python": platform.python_version(), **platform_summary(), "versions": versions,
+            "kernels": "interpreted" if compile_mode() == "off" or compiler() is None else "compiled"}
 
 
 # -- builds --------------------------------------------------------------------------------------
@@ -131,9 +135,17 @@ def estep_figures(repeat: int, K: int = 30) -> list[Figure]:
     t_sym, *_ = measure(lambda: si.smoother(*args), repeat)
     si_sx = SymbolicInference(K, pm.nx, pm.nu, pm.ny, N=1, construction="sx")
     t_sx, *_ = measure(lambda: si_sx.smoother(*args), repeat)
+    # the whole unrolled SX graph as C (compiled once per machine and shape, then loaded from the kernel
+    # cache): what compilation buys where the interpreter is not the cost, the graph's size is
+    sx_compiled = compiled(si_sx.smoother)
+    t_sxc, *_ = measure(lambda: sx_compiled(*args), repeat)
+    how = "compiled" if sx_compiled is not si_sx.smoother else "interpreted (no compiler)"
     out = [Figure("estep.numpy", "smoother, NumPy (N = 1)", t_np, repeat, 1),
            Figure("estep.symbolic", "smoother, symbolic MX (N = 1)", t_sym, repeat, 1),
-           Figure("estep.symbolic_sx", "smoother, symbolic SX (N = 1)", t_sx, repeat, 1)]
+           Figure("estep.symbolic_sx", "smoother, symbolic SX (N = 1)", t_sx, repeat, 1,
+                  f"{si_sx.smoother.n_instructions():,} instructions"),
+           Figure("estep.symbolic_sx_compiled", f"smoother, symbolic SX {how} (N = 1)", t_sxc, repeat, 1,
+                  f"{t_sx / t_sxc:.1f}× the interpreted SX")]
     try:
         import pykalman
     except ImportError:
@@ -145,7 +157,7 @@ def estep_figures(repeat: int, K: int = 30) -> list[Figure]:
             observation_covariance=lg.R, transition_offsets=lg.b[:-1], observation_offsets=lg.d,
             initial_state_mean=m1, initial_state_covariance=P1)
         t_pk, *_ = measure(lambda: kf.smooth(y1), repeat)
-        best = min(t_sym, t_sx)
+        best = min(t_sym, t_sx, t_sxc)
         out.append(Figure("estep.pykalman", "smoother, pykalman (N = 1)", t_pk, repeat, 1,
                           f"{t_pk / best:.0f}× the symbolic, {t_pk / t_np:.0f}× the NumPy smoother"))
     t_e, *_ = measure(lambda: _numpy_estep(prob), repeat)
@@ -220,6 +232,9 @@ def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
     # the same adjoint with its per-step kernels in casadi's virtual machine (not compiled)
     fh_vm = FilterHessian(K, pm.nx, pm.nu, pm.ny, compile="never")
     t_vm, *_ = measure(lambda: fh_vm(prob.controller, pm, Y, m1, P1, index=index), repeat)
+    # what a Newton step does with its Hessian besides computing it: the Jacobi-scaled eigensystem
+    _, g, H = fh(prob.controller, pm, Y, m1, P1, index=index)
+    t_eig, *_ = measure(lambda: scaled_newton_system(g, H, None), repeat)
     si = SymbolicInference(K, pm.nx, pm.nu, pm.ny, N=Y.shape[0])
     args = si.inputs(prob.controller, pm, Y, m1, P1)
     t_b, _ = once(lambda: si.loglik_hess_mean)
@@ -230,7 +245,9 @@ def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
             Figure("em.newton_hessian_interpreted", "Newton Hessian, second-order adjoint, kernels interpreted", t_vm,
                    repeat, 1),
             Figure("em.newton_hessian_casadi", "Newton Hessian, casadi forward-over-reverse", t_ad, max(3, repeat // 2),
-                   1, f"graph built in {t_b:.2f} s")]
+                   1, f"graph built in {t_b:.2f} s"),
+            Figure("em.newton_system", f"Newton step's scaled eigensystem [{index.size}²]", t_eig, repeat, 1,
+                   f"once per Newton step, beside its Hessian ({t_eig / t_fh:.1f}× it)")]
     # the likelihood alone, as the Newton step's candidates need it: one compiled pass against NumPy's filter
     t_ll, *_ = measure(lambda: fh.loglik(prob.controller, pm, Y, m1, P1), repeat)
     t_np, *_ = measure(lambda: kalman_filter(closed_loop(pm, prob.controller), Y, m1, P1), repeat)
