@@ -70,9 +70,6 @@ _POINT_MASS_GUARD = (
     "they finished: the figures are those of the stamped revision, EM unguarded on the point mass (the guard "
     "changes a run only where it takes a step back; docs/point_mass_step_guard.md measures where it does)")
 KNOWN_STALE: dict[str, str] = {
-    "docs/em_process_noise_prior.md": _POINT_MASS_GUARD,
-    "docs/em_observation_modes.md": _POINT_MASS_GUARD,
-    "docs/tested_action.md": _POINT_MASS_GUARD,
     "docs/gps_baselines.md": _POINT_MASS_GUARD,
     "docs/point_mass_step_guard.md": (
         "its script now compares the shipped (guarded) point mass with an unguarded one instead of registering a "
