@@ -70,7 +70,6 @@ _POINT_MASS_GUARD = (
     "they finished: the figures are those of the stamped revision, EM unguarded on the point mass (the guard "
     "changes a run only where it takes a step back; docs/point_mass_step_guard.md measures where it does)")
 KNOWN_STALE: dict[str, str] = {
-    "docs/gps_baselines.md": _POINT_MASS_GUARD,
     "docs/point_mass_step_guard.md": (
         "its script now compares the shipped (guarded) point mass with an unguarded one instead of registering a "
         "guarded one (60fa708), and the EM settings come from EMSettings.for_task (4c68685): it compares the same "
