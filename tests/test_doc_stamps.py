@@ -64,17 +64,11 @@ _SAME_REACHER_SETTINGS = (
     "Reacher's study cells build is the same as before, field for field (54: both Reacher task files and the point "
     "mass, full and quick, every EM-GPS row, compared at c062838 and 4c68685), and reacher_em.py already used "
     "for_task, whose result did not change: the runs are the same")
-_POINT_MASS_GUARD = (
-    "the point mass turned EM's step guard on (60fa708, its em_defaults) and EM's settings for a task come from "
-    "EMSettings.for_task (4c68685); the re-runs at the guarded revision were cut off by machine shutdowns before "
-    "they finished: the figures are those of the stamped revision, EM unguarded on the point mass (the guard "
-    "changes a run only where it takes a step back; docs/point_mass_step_guard.md measures where it does)")
 KNOWN_STALE: dict[str, str] = {
     "docs/point_mass_step_guard.md": (
         "its script now compares the shipped (guarded) point mass with an unguarded one instead of registering a "
         "guarded one (60fa708), and the EM settings come from EMSettings.for_task (4c68685): it compares the same "
         "two settings as at its revision; the re-run was cut off by a machine shutdown"),
-    "docs/study/report.md": _POINT_MASS_GUARD,
     "docs/performance/bench.md": (
         "its stages build their EM settings themselves (EMSettings(), EMSettings.paper()), unchanged; only its "
         "`emgps reproduce --quick` row runs a task's settings, now with the point mass's step guard on (GPS:MD and "
