@@ -51,9 +51,6 @@ DOCS = {
     "docs/reacher_yardsticks.md": ("examples/reacher_yardsticks.py",) + REACHER,
     "docs/reacher_em.md": ("examples/reacher_em.py",) + CORE + REACHER,
     "docs/reacher_ring.md": ("examples/reacher_ring.py",) + CORE + REACHER + GPS,
-    "docs/point_mass_step_guard.md": ("examples/point_mass_step_guard.py",) + CORE + POINT_MASS + GPS + STUDY,
-    "docs/study/report.md": CORE + POINT_MASS + GPS + STUDY,
-    "docs/reacher_study/report.md": CORE + REACHER + GPS + STUDY,
     "docs/performance/bench.md": ("emgps_casadi/bench",) + CORE + POINT_MASS + GPS,
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
