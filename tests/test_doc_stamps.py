@@ -51,6 +51,9 @@ DOCS = {
     "docs/reacher_yardsticks.md": ("examples/reacher_yardsticks.py",) + REACHER,
     "docs/reacher_em.md": ("examples/reacher_em.py",) + CORE + REACHER,
     "docs/reacher_ring.md": ("examples/reacher_ring.py",) + CORE + REACHER + GPS,
+    "docs/point_mass_step_guard.md": ("examples/point_mass_step_guard.py",) + CORE + POINT_MASS + GPS + STUDY,
+    "docs/study/report.md": CORE + POINT_MASS + GPS + STUDY,
+    "docs/reacher_study/report.md": CORE + REACHER + GPS + STUDY,
     "docs/performance/bench.md": ("emgps_casadi/bench",) + CORE + POINT_MASS + GPS,
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
@@ -62,10 +65,6 @@ _SAME_REACHER_SETTINGS = (
     "mass, full and quick, every EM-GPS row, compared at c062838 and 4c68685), and reacher_em.py already used "
     "for_task, whose result did not change: the runs are the same")
 KNOWN_STALE: dict[str, str] = {
-    "docs/point_mass_step_guard.md": (
-        "its script now compares the shipped (guarded) point mass with an unguarded one instead of registering a "
-        "guarded one (60fa708), and the EM settings come from EMSettings.for_task (4c68685): it compares the same "
-        "two settings as at its revision; the re-run was cut off by a machine shutdown"),
     "docs/performance/bench.md": (
         "its stages build their EM settings themselves (EMSettings(), EMSettings.paper()), unchanged; only its "
         "`emgps reproduce --quick` row runs a task's settings, now with the point mass's step guard on (GPS:MD and "
