@@ -65,11 +65,6 @@ _SAME_REACHER_SETTINGS = (
     "mass, full and quick, every EM-GPS row, compared at c062838 and 4c68685), and reacher_em.py already used "
     "for_task, whose result did not change: the runs are the same")
 KNOWN_STALE: dict[str, str] = {
-    "docs/performance/bench.md": (
-        "its stages build their EM settings themselves (EMSettings(), EMSettings.paper()), unchanged; only its "
-        "`emgps reproduce --quick` row runs a task's settings, now with the point mass's step guard on (GPS:MD and "
-        "EM-GPS:MD, where the guard never reverts); a timing run needs the machine to itself, and the re-run was "
-        "cut off by a machine shutdown: the timings are those of its revision"),
     "docs/reacher_em.md": _SAME_REACHER_SETTINGS,
     "docs/reacher_ring.md": _SAME_REACHER_SETTINGS,
     "docs/reacher_study/report.md": _SAME_REACHER_SETTINGS,
