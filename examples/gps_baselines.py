@@ -226,6 +226,7 @@ def main(argv=None) -> int:
     (out / "gps_baselines.md").write_text(markdown(table, seeds, seconds))
     figure(table).savefig(out / "gps_baselines.png", dpi=110)
     if args.doc:
+        Path(args.doc).mkdir(parents=True, exist_ok=True)  # a new folder, not a traceback after the run
         for name in ("gps_baselines.md", "gps_baselines.png"):
             shutil.copyfile(out / name, Path(args.doc) / name)
     print((out / "gps_baselines.md").read_text())
