@@ -65,9 +65,6 @@ _SAME_REACHER_SETTINGS = (
     "mass, full and quick, every EM-GPS row, compared at c062838 and 4c68685), and reacher_em.py already used "
     "for_task, whose result did not change: the runs are the same")
 KNOWN_STALE: dict[str, str] = {
-    "docs/gps_baselines.md": (
-        "examples/gps_baselines.py now creates its --doc folder (it failed with a traceback after the whole run); "
-        "the runs are the same, the re-run is pending"),
     "docs/reacher_em.md": _SAME_REACHER_SETTINGS,
     "docs/reacher_ring.md": _SAME_REACHER_SETTINGS,
     "docs/reacher_study/report.md": _SAME_REACHER_SETTINGS,
