@@ -65,9 +65,7 @@ _SAME_REACHER_SETTINGS = (
     "mass, full and quick, every EM-GPS row, compared at c062838 and 4c68685), and reacher_em.py already used "
     "for_task, whose result did not change: the runs are the same")
 KNOWN_STALE: dict[str, str] = {
-    "docs/reacher_em.md": _SAME_REACHER_SETTINGS,
     "docs/reacher_ring.md": _SAME_REACHER_SETTINGS,
-    "docs/reacher_study/report.md": _SAME_REACHER_SETTINGS,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
