@@ -63,7 +63,8 @@ _SAME_REACHER_SETTINGS = (
     "task (EMSettings.for_task replaced with_task_defaults, so an explicit value wins); every EMSettings the "
     "Reacher's study cells build is the same as before, field for field (54: both Reacher task files and the point "
     "mass, full and quick, every EM-GPS row, compared at c062838 and 4c68685), and reacher_em.py already used "
-    "for_task, whose result did not change: the runs are the same")
+    "for_task, whose result did not change: the runs are the same (docs/reacher_em.md, re-run at 58d860c, came out "
+    "the same to every digit; reacher_ring.py's 33 cells, about 25 min alone on 2 cores, were not re-run)")
 KNOWN_STALE: dict[str, str] = {
     "docs/reacher_ring.md": _SAME_REACHER_SETTINGS,
 }
