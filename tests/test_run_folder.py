@@ -68,7 +68,6 @@ def test_emgps_in_memory_equals_emgps_from_its_folder_and_after_a_resume(tmp_pat
     folder = run_emgps(task, [ctl0, ctl0], settings, iterations=2, out_dir=tmp_path / "whole")
     assert [p["true_cost"] for p in memory.policy_records] == [p["true_cost"] for p in folder.policy_records]
     # EM's settings are used as given: the point mass's own step guard does not override them
-    import json
     recorded = json.loads((tmp_path / "whole" / "history.json").read_text())["settings"]["em"]
     assert recorded["revert_on_rise"] is False and recorded["rollouts_per_condition"] == 4
     np.testing.assert_array_equal(memory.controllers[0].F, folder.controllers[0].F)
