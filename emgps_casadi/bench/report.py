@@ -17,7 +17,8 @@ TARGETS = {
 }
 """The performance targets the table shows beside the figures they apply to."""
 
-SUMMARY = ("em.newton_hessian", "em.newton_hessian_interpreted", "em.loglik_compiled", "em.iteration_newton",
+SUMMARY = ("em.newton_hessian", "em.newton_hessian_interpreted", "em.stage_model", "em.riccati_step",
+           "em.loglik_compiled", "em.iteration_newton", "em.iteration_newton_stagewise",
            "em.iteration_paper", "mstep.ipopt", "mstep.scipy_fd", "estep.symbolic_sx", "estep.symbolic_sx_compiled",
            "estep.numpy", "estep.pykalman",
            "build.mstep", "build.filter_hessian", "build.filter_hessian_cached", "build.smoother_warm", "pipeline.fit",
@@ -56,13 +57,17 @@ def markdown(results: dict) -> str:
     rows = results["scaling"]
     if rows:
         lines += ["**scaling** (one condition; the fit is a fresh fit, its NLP built beforehand)", "",
-                  "| K | N | E-step | M-step | fit | Newton Hessian |", "|---:|---:|---:|---:|---:|---:|"]
+                  "| K | N | E-step | M-step | fit | Newton Hessian | stage-wise Newton step |",
+                  "|---:|---:|---:|---:|---:|---:|---:|"]
         for r in rows:
             lines.append(f"| {r['K']} | {r['N']} | {fmt_seconds(r['estep'])} | {fmt_seconds(r['mstep'])} | "
-                         f"{fmt_seconds(r['fit'])} | {fmt_seconds(r['newton_hessian'])} |")
+                         f"{fmt_seconds(r['fit'])} | {fmt_seconds(r['newton_hessian'])} | "
+                         f"{fmt_seconds(r['newton_stagewise']) if 'newton_stagewise' in r else '–'} |")
         lines += ["", growth_note(rows) + " In the default quadratic mode EM observes one pseudo-observation "
                   "sequence, so E-step, M-step and Newton Hessian depend on N only through the fitted model; "
-                  "the Newton Hessian is dense, (K·p)², and its assembly costs K³."]
+                  "the Newton Hessian is dense, (K·p)², and its assembly costs K³; the stage-wise step "
+                  "(`EMSettings.newton_solver = \"stagewise\"`: its model, Jacobi scale and one Riccati pass) "
+                  "never forms it."]
     return "\n".join(lines) + "\n"
 
 
@@ -81,7 +86,9 @@ def growth(rows: list[dict], along: str, stage: str) -> float | None:
 def growth_note(rows: list[dict]) -> str:
     """Return one line per stage saying how its time grows with K and N (an exponent of 1 is linear)."""
     parts = []
-    for stage in ("estep", "mstep", "fit", "newton_hessian"):
+    for stage in ("estep", "mstep", "fit", "newton_hessian", "newton_stagewise"):
+        if not all(stage in r for r in rows):
+            continue
         bk, bn = growth(rows, "K", stage), growth(rows, "N", stage)
         parts.append(f"{stage} ∝ K^{bk:.2f} N^{bn:.2f}" if bk is not None and bn is not None else stage)
     return "Growth (log-log slopes): " + "; ".join(parts) + "."
@@ -96,7 +103,9 @@ def plot_scaling(rows: list[dict], path) -> None:
     from matplotlib.ticker import NullFormatter
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
-    labels = {"estep": "E-step", "mstep": "M-step", "fit": "dynamics fit", "newton_hessian": "Newton Hessian"}
+    labels = {"estep": "E-step", "mstep": "M-step", "fit": "dynamics fit", "newton_hessian": "Newton Hessian",
+              "newton_stagewise": "stage-wise Newton step"}
+    labels = {k: v for k, v in labels.items() if all(k in r for r in rows)}
     for ax, along in zip(axes, ("K", "N")):
         other = "N" if along == "K" else "K"
         base = rows[0][other]

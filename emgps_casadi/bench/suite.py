@@ -37,6 +37,7 @@ from ..dynamics.identification import _solver as identification_solver, naive_fi
 from ..dynamics.likelihood import pack_identification_data, pack_theta, theta_lower_bounds
 from ..em import EMSettings, mstep_solver
 from ..em.mstep import MStepSolver
+from ..em.stagewise import diagonal_blocks, riccati_step
 from ..em.steps import _scaled_system as scaled_newton_system
 from ..inference import closed_loop, expected_loglik, expected_moments, kalman_filter, kalman_smoother
 from ..inference.filter_hessian import FilterHessian
@@ -248,6 +249,16 @@ def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
                    1, f"graph built in {t_b:.2f} s"),
             Figure("em.newton_system", f"Newton step's scaled eigensystem [{index.size}²]", t_eig, repeat, 1,
                    f"once per Newton step, beside its Hessian ({t_eig / t_fh:.1f}× it)")]
+    # the same step in O(K): the stage-wise model, its diagonal blocks (the Jacobi scale) and one Riccati pass
+    local = index[index < fh.p]
+    t_sm, _, _, sm = measure(lambda: fh.stage_model(prob.controller, pm, Y, m1, P1, local=local), repeat)
+    D2 = np.abs(np.diagonal(diagonal_blocks(sm), axis1=1, axis2=2))
+    t_ric, *_ = measure(lambda: riccati_step(sm, D2), repeat)
+    out += [Figure("em.stage_model", f"Newton step, stage-wise model (K = {K}), {how}", t_sm, repeat, 1,
+                   f"{t_fh / t_sm:.1f}× faster than the dense Hessian"),
+            Figure("em.riccati_step", "Newton step, stage-wise: one Riccati pass", t_ric, repeat, 1,
+                   f"once per try; dense Hessian + eigensystem / stage-wise model + one pass: "
+                   f"{(t_fh + t_eig) / (t_sm + t_ric):.1f}×")]
     # the likelihood alone, as the Newton step's candidates need it: one compiled pass against NumPy's filter
     t_ll, *_ = measure(lambda: fh.loglik(prob.controller, pm, Y, m1, P1), repeat)
     t_np, *_ = measure(lambda: kalman_filter(closed_loop(pm, prob.controller), Y, m1, P1), repeat)
@@ -255,7 +266,8 @@ def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
     out += [Figure("em.loglik_compiled", f"L_θ(Y), one pass of the filter's {how}", t_ll, repeat, 1,
                    f"{t_np / t_ll:.1f}× NumPy's filter"),
             Figure("em.loglik_numpy", "L_θ(Y), NumPy's filter (closed loop built and checked)", t_np, repeat, 1)]
-    for rule, settings in (("newton", EMSettings()), ("paper", EMSettings.paper())):
+    for rule, settings in (("newton", EMSettings()), ("newton_stagewise", EMSettings(newton_solver="stagewise")),
+                           ("paper", EMSettings.paper())):
         p = em_problem(K, N, settings=settings)
         p.optimizer.iterate(p.problem, p.controller, m1, P1, p.model)  # builds the graphs once
         parts = {"estep": [], "mstep": [], "covariance": []}
@@ -271,8 +283,10 @@ def em_figures(repeat: int, K: int = 30, N: int = 10) -> list[Figure]:
         if rule == "paper":
             out.append(Figure("em.covariance_update", "covariance update (information matrix)", med["covariance"],
                               repeat, 1))
-        out.append(Figure(f"em.iteration_{rule}", f"one EM iteration, step rule {rule!r}",
-                          float(np.median(totals)), repeat, 1, detail))
+        label = ("one EM iteration, step rule 'newton', stage-wise solver" if rule == "newton_stagewise"
+                 else f"one EM iteration, step rule {rule!r}")
+        out.append(Figure(f"em.iteration_{rule}", label, float(np.median(totals)), repeat, 1,
+                          detail + (f", {rec.newton['hessians']} models, {rec.newton['tries']} tries" if rec.newton else "")))
     return out
 
 
@@ -360,7 +374,14 @@ def scaling_rows(horizons, rollouts, repeat: int) -> list[dict]:
         index = np.setdiff1d(np.arange(theta0.size), solver.sigma_index)
         fh = FilterHessian(K, pm.nx, pm.nu, pm.ny, compile="now")
         t_h, *_ = measure(lambda: fh(prob.controller, pm, Y, m1, P1, index=index), 1, min_time=0.0)
-        rows.append({"K": K, "N": N, "estep": t_e, "mstep": t_m, "fit": t_f, "newton_hessian": t_h})
+        local = index[index < fh.p]
+
+        def stagewise():  # what one stage-wise Newton step needs: the model, its scale, one Riccati pass
+            sm = fh.stage_model(prob.controller, pm, Y, m1, P1, local=local)
+            return riccati_step(sm, np.abs(np.diagonal(diagonal_blocks(sm), axis1=1, axis2=2)))
+        t_s, *_ = measure(stagewise, max(1, repeat // 2), min_time=0.0)
+        rows.append({"K": K, "N": N, "estep": t_e, "mstep": t_m, "fit": t_f, "newton_hessian": t_h,
+                     "newton_stagewise": t_s})
     return rows
 
 

@@ -25,7 +25,8 @@ from .information import information_update
 from .mstep import mstep_solver
 from .observations import ObservationProblem, make_observations, resample
 from .settings import EMSettings
-from .steps import levenberg_marquardt, mean_centred_coordinates
+from .stagewise import stagewise_levenberg_marquardt
+from .steps import levenberg_marquardt, mean_centred_blocks, mean_centred_coordinates
 from ..errors import UsageError
 
 log = logging.getLogger(__name__)
@@ -329,13 +330,26 @@ class EMTrajectoryOptimizer:
                 raise RuntimeError(f"Newton step (Hessian of L_θ(Y)) failed at K={pm.K}: {err}") from err
             return L + solver.log_prior(theta), g, H
 
+        def stage_model(theta):
+            try:
+                sm = hess.stage_model(theta, pm, Y, m1, P1, local=index[index < hess.p])
+            except RuntimeError as err:
+                raise RuntimeError(f"Newton step (stage-wise model of L_θ(Y)) failed at K={pm.K}: {err}") from err
+            return sm._replace(L=sm.L + solver.log_prior(theta))
+
+        stagewise = s.newton_solver == "stagewise"
         coordinates = (None,)
         if s.newton_coordinates != "raw":
-            centred = mean_centred_coordinates(pm.Ad, pm.Bd, pm.cd, m1, pm.nx, pm.nu)
+            centre = mean_centred_blocks if stagewise else mean_centred_coordinates
+            centred = centre(pm.Ad, pm.Bd, pm.cd, m1, pm.nx, pm.nu)
             coordinates = (centred,) if s.newton_coordinates == "mean-centred" else (centred, None)
         t0 = time.perf_counter()
-        res = levenberg_marquardt(theta_i, index, grad_hess, L, state.get("mu", s.newton_damping), s.newton_steps,
-                                  coordinates=coordinates, grad_tol=s.newton_gradient_tol)
+        if stagewise:  # O(K) by the Riccati recursion (em/stagewise.py)
+            res = stagewise_levenberg_marquardt(theta_i, index, stage_model, L, state.get("mu", s.newton_damping),
+                                                s.newton_steps, coordinates=coordinates, grad_tol=s.newton_gradient_tol)
+        else:
+            res = levenberg_marquardt(theta_i, index, grad_hess, L, state.get("mu", s.newton_damping), s.newton_steps,
+                                      coordinates=coordinates, grad_tol=s.newton_gradient_tol)
         if res.stopped == "no-rise":
             # converged (no rise left): the next iteration starts from the initial damping again
             res = res._replace(mu=s.newton_damping)

@@ -31,6 +31,12 @@ NEWTON_COORDINATES = ("both", "mean-centred", "raw")
 ``"raw"`` (the stored ``(F, e)``), or ``"both"`` (each try takes the step in both and keeps the
 one that raises ``L`` more)."""
 
+NEWTON_SOLVERS = ("dense", "stagewise")
+"""How the Newton step is computed (SPEC §7b): ``"dense"`` (default: the ``(K·q)²`` Hessian and its
+eigensystem, the saddle-free step of :mod:`~emgps_casadi.em.steps`, O(K³)) or ``"stagewise"`` (a
+Riccati recursion on the filter's stages, O(K), damped until the local model is concave instead of
+saddle-free; :mod:`~emgps_casadi.em.stagewise`)."""
+
 LATENTS = ("state", "state-action")
 """Which auxiliary function the M-step maximises: ``"state"`` (SPEC §5, actions marginalised
 into the closed loop) or ``"state-action"`` (actions latent too, soc-em-math-notes §3; it has a
@@ -99,6 +105,9 @@ class EMSettings(Settings):
 
     newton_coordinates: str = "mean-centred"
     """``"newton"``: see :data:`NEWTON_COORDINATES`."""
+
+    newton_solver: str = "dense"
+    """``"newton"``: see :data:`NEWTON_SOLVERS`."""
 
     newton_gradient_tol: float = 0.0
     """``"newton"``: stop the iteration once the Jacobi-scaled gradient's norm is at most this (0: only
@@ -186,7 +195,7 @@ class EMSettings(Settings):
 
     def __post_init__(self):
         for name, options in (("step_rule", STEP_RULES), ("mode", OBSERVATION_MODES), ("covariance_update", COVARIANCE_UPDATES), ("latent", LATENTS),
-                              ("newton_coordinates", NEWTON_COORDINATES)):
+                              ("newton_coordinates", NEWTON_COORDINATES), ("newton_solver", NEWTON_SOLVERS)):
             if getattr(self, name) not in options:
                 raise UsageError(f"{name}: unknown value {getattr(self, name)!r} (choose from {', '.join(options)})")
         if (self.covariance_update == "shrink") != (self.step_rule == "newton"):

@@ -109,14 +109,32 @@ def levenberg_marquardt(
     grad_tol : the iteration also stops once the Jacobi-scaled gradient's norm in the first
         coordinates is at most this, before another step is tried
     """
+    def local_model(theta):
+        L, g, H = loglik_grad_hess(theta)
+        return L, [_DenseStep(_scaled_system(g, H, None if c is None else c(theta))) for c in coordinates]
+
+    return damped_newton(theta0, index, local_model, loglik, mu0, len(coordinates), max_steps, tol, max_tries, grad_tol)
+
+
+def damped_newton(theta0, index, local_model, loglik, mu0, n_systems: int, max_steps: int, tol: float = 1e-10,
+                  max_tries: int = 12, grad_tol: float = 0.0) -> NewtonResult:
+    """The Levenberg–Marquardt iteration shared by the dense and the stage-wise step.
+
+    ``local_model(θ) -> (L, systems)``: one local model per coordinate system, each with ``where``
+    (its step's diagnostics, ``grad_norm`` among them) and ``step(μ) -> (δθ[index], predicted rise)``,
+    or ``None`` where the damped model has no maximum (a failed try). The rest is as
+    :func:`levenberg_marquardt` says.
+    """
     theta = np.array(theta0, dtype=float)
-    mus = np.clip(np.broadcast_to(np.asarray(mu0, float), (len(coordinates),)), MU_MIN, MU_MAX).copy()
-    L, g, H = loglik_grad_hess(theta)
+    mus = np.clip(np.broadcast_to(np.asarray(mu0, float), (n_systems,)), MU_MIN, MU_MAX).copy()
+    L, systems = local_model(theta)
     n_hess = 1
     log: list[dict] = []
     stopped, grad_norm = "steps", float("nan")
     for step in range(max_steps):
-        systems = [_scaled_system(g, H, None if c is None else c(theta)) for c in coordinates]
+        if step:
+            L, systems = local_model(theta)
+            n_hess += 1
         grad_norm = systems[0].where["grad_norm"]
         if grad_norm <= grad_tol:
             stopped = "gradient"
@@ -125,13 +143,16 @@ def levenberg_marquardt(
         for _ in range(max_tries):
             tries = []
             for which, sy in enumerate(systems):
-                d = (sy.V @ (sy.gs / (sy.absl + mus[which] * sy.top))) / sy.D
-                pred = float(sy.g @ d - 0.5 * d @ sy.H @ d)
-                cand = theta.copy()
-                cand[index] += d if sy.T is None else sy.T @ d
-                Lc = loglik(cand)
-                rho = (Lc - L) / pred if pred > 0 else -np.inf
-                ok = bool(np.isfinite(Lc) and Lc > L)
+                proposal = sy.step(mus[which])
+                if proposal is None:
+                    Lc, rho, ok, cand = -np.inf, -np.inf, False, None
+                else:
+                    d, pred = proposal
+                    cand = theta.copy()
+                    cand[index] += d
+                    Lc = loglik(cand)
+                    rho = (Lc - L) / pred if pred > 0 else -np.inf
+                    ok = bool(np.isfinite(Lc) and Lc > L)
                 tries.append((Lc if ok else -np.inf, which, cand, rho, ok))
                 log.append({"mu": float(mus[which]), "loglik": float(Lc), "rho": float(rho) if np.isfinite(rho) else None,
                             "accepted": False, "coordinates": which, **sy.where})
@@ -155,10 +176,21 @@ def levenberg_marquardt(
             L = Lc
             stopped = "rise" if rise <= tol * max(1.0, abs(L)) else "steps"
             break
-        L, g, H = loglik_grad_hess(theta)
-        n_hess += 1
     return NewtonResult(theta=theta, loglik=float(L), mu=tuple(float(m) for m in mus), steps=log, hessians=n_hess,
                         stopped=stopped, grad_norm=grad_norm)
+
+
+class _DenseStep:
+    """The saddle-free step of one scaled system: ``δθ = T D⁻¹ V (|Λ| + μ·max|Λ|)⁻¹ Vᵀ D⁻¹ g``."""
+
+    def __init__(self, sy: "_ScaledSystem"):
+        self.sy, self.where = sy, sy.where
+
+    def step(self, mu: float):
+        sy = self.sy
+        d = (sy.V @ (sy.gs / (sy.absl + mu * sy.top))) / sy.D
+        pred = float(sy.g @ d - 0.5 * d @ sy.H @ d)
+        return (d if sy.T is None else sy.T @ d), pred
 
 
 class _ScaledSystem(NamedTuple):
@@ -210,6 +242,22 @@ def mean_centred_coordinates(Ad, Bd, cd, x1_mean, nx: int, nu: int) -> Callable[
     ``T`` acts on the optimised parameters of every step, ``(vec F_k, e_k)`` in ``θ``'s order
     (:func:`~emgps_casadi.controllers.theta_step_layout`, ``vec`` column-major).
     """
+    K, m = np.shape(Ad)[0], nx * nu + nu
+    blocks = mean_centred_blocks(Ad, Bd, cd, x1_mean, nx, nu)
+
+    def T_of(theta):
+        Tk = blocks(theta)
+        T = np.zeros((K * m, K * m))
+        for k in range(K):
+            T[k * m:(k + 1) * m, k * m:(k + 1) * m] = Tk[k]
+        return T
+
+    return T_of
+
+
+def mean_centred_blocks(Ad, Bd, cd, x1_mean, nx: int, nu: int) -> Callable[[np.ndarray], np.ndarray]:
+    """Return ``θ -> T [K, m, m]``: the diagonal blocks of :func:`mean_centred_coordinates`'s ``T``
+    (the change acts within each step, so ``T`` is block-diagonal; the stage-wise step takes it so)."""
     Ad, Bd, cd = (np.asarray(a, float) for a in (Ad, Bd, cd))
     K = Ad.shape[0]
     lay = theta_step_layout(nx, nu)
@@ -218,15 +266,15 @@ def mean_centred_coordinates(Ad, Bd, cd, x1_mean, nx: int, nu: int) -> Callable[
     cols = np.tile(np.arange(nx), nu) * nu + rows  # vec F's column-major position of F[i, j]
     js = np.tile(np.arange(nx), nu)
 
-    def T_of(theta):
+    def blocks(theta):
         steps = np.asarray(theta, float).reshape(K, lay.size)
         F = steps[:, lay.F].reshape(K, nx, nu).transpose(0, 2, 1)
         e = steps[:, lay.e]
-        T = np.eye(K * m)
+        T = np.broadcast_to(np.eye(m), (K, m, m)).copy()
         mean = np.asarray(x1_mean, float)
         for k in range(K):
-            T[k * m + n_f + rows, k * m + cols] = -mean[js]
+            T[k, n_f + rows, cols] = -mean[js]
             mean = Ad[k] @ mean + Bd[k] @ (F[k] @ mean + e[k]) + cd[k]
         return T
 
-    return T_of
+    return blocks

@@ -26,6 +26,7 @@ closed loop of :func:`.kernels.closed_loop_sx`), so the result equals the graphs
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -52,6 +53,53 @@ a cold test suite compiled the kernels of 7 shapes)."""
 _BLOCK_ROWS = 256
 """Rows of ``Z`` (steps × per-step rows) per matrix product of the assembly: large enough for the
 product to run at BLAS speed, small enough to keep two blocks of ``n`` columns in cache-sized memory."""
+
+
+class _Stages(NamedTuple):
+    """What :meth:`FilterHessian._stages` computes, per step ``k`` and sequence ``n``."""
+
+    L: float
+    grad: np.ndarray
+    """[K, p]: ``∇_{θ_k} L``."""
+    M: np.ndarray
+    """[K, nx, N]: the predicted means ``m_k``."""
+    Pv: np.ndarray
+    """[K, nx²]: ``vec P_k``."""
+    Jm: np.ndarray
+    """[K, N, nx, nx + nx² + p]: ``∂m_{k+1}/∂(m_k, vec P_k, θ_k)``."""
+    gl: np.ndarray
+    """[K, N, nx + nx² + p]: ``∇ℓ_k`` in ``(m_k, vec P_k, θ_k)``."""
+    JP: np.ndarray
+    """[K, nx², nx² + p]: ``∂ vec P_{k+1}/∂(vec P_k, θ_k)``."""
+    Ws: np.ndarray
+    """[K, N, nz, nz]: the Hessian of ``ℓ_k + λ_mᵀ m_{k+1}`` in one sequence's ``(m_k, vec P_k, θ_k)``."""
+    Wc: np.ndarray
+    """[K, nx² + p, nx² + p]: the Hessian of ``λ_Pᵀ vec P_{k+1}`` in ``(vec P_k, θ_k)``."""
+
+
+class StageModel(NamedTuple):
+    """The second-order model of ``L_θ(Y)`` stage by stage (:meth:`FilterHessian.stage_model`).
+
+    ``q`` parameters move per step, ``ns = N·nx + nx²`` is the joint filter state's size.
+    """
+
+    L: float
+    grad: np.ndarray
+    """[K, q]: ``∇_{θ_k} L`` (the reduced gradient)."""
+    A: np.ndarray
+    """[K, ns, ns]: ``∂s_{k+1}/∂s_k``."""
+    B: np.ndarray
+    """[K, ns, q]: ``∂s_{k+1}/∂θ_k``."""
+    Wss: np.ndarray
+    """[K, ns, ns]: the stage Lagrangian's Hessian in ``s_k``."""
+    Wst: np.ndarray
+    """[K, ns, q]: … in ``(s_k, θ_k)``."""
+    Wtt: np.ndarray
+    """[K, q, q]: … in ``θ_k``."""
+    ls: np.ndarray
+    """[K, ns]: ``∇_s ℓ_k``."""
+    lt: np.ndarray
+    """[K, q]: ``∇_θ ℓ_k``."""
 
 
 class FilterHessian:
@@ -179,24 +227,10 @@ class FilterHessian:
         P1 = np.asarray(model.x1_cov if P1 is None else P1, float)
         return theta, Y, Y.shape[1] // K, theta.reshape(K, p).T, pack_model(model), m1, P1
 
-    def __call__(self, theta, model: TVLGModel, y, m1=None, P1=None, index=None):
-        """Return ``(L, ∇L, ∇²L)`` of the closed-loop filter likelihood (summed over the sequences).
-
-        Parameters
-        ----------
-        theta : [K·p] or a controller
-        model : TVLGModel of this shape
-        y : [K, ny] or [N, K, ny] measurement sequences
-        m1, P1 : initial mean and covariance (default: the model's)
-        index : positions in ``θ`` of the parameters to differentiate in (default: all); the
-            gradient is ``∇L[index]`` and the Hessian the principal block ``∇²L[index][:, index]``.
-            Only these directions are propagated, so a smaller block is cheaper.
-        """
+    def _stages(self, Theta, Mod, Y, N, m1, P1) -> "_Stages":
+        """The filter's forward pass with each step's first derivatives, the adjoints, the gradient
+        and every step's Lagrangian Hessian (the parts of the reduced Hessian that are linear in K)."""
         K, nx, p = self.K, self.nx, self.p
-        theta, Y, N, Theta, Mod, m1, P1 = self._inputs(theta, model, y, m1, P1)
-        self._count_call()
-        index = np.arange(K * p) if index is None else np.asarray(index, dtype=int)
-
         # -- forward: the states, the first derivatives (each step one mapped call over N) ------
         seq, cov = self._mapped("_seq", N, shared=(1, 2, 3)), self._mapped("_cov", 1)
         M = np.empty((K, nx, N))
@@ -229,7 +263,6 @@ class FilterHessian:
             lam_m[k] = back[:, sm]
             lam_P[k] = back[:, sP].sum(0) + JP[k][:, :nP].T @ lP1
             grad[k] = back[:, sth].sum(0) + JP[k][:, nP:].T @ lP1
-        grad = grad.reshape(-1)[index]
 
         # -- second order: the stage Lagrangians' Hessians, all (k, n) in one call --------------
         cols = lambda A: np.ascontiguousarray(A)  # noqa: E731
@@ -241,6 +274,73 @@ class FilterHessian:
         Ws = Hs.reshape(nz, K, N, nz).transpose(1, 2, 0, 3)  # [K, N, nz, nz]
         Hc = self._mapped("_cov_hess", K)(cols(Pv.T), Theta, Mod, cols(lam_P[1:].T))[0]
         Wc = Hc.reshape(nP + p, K, nP + p).transpose(1, 0, 2)  # [K, nP+p, nP+p]
+        return _Stages(L, grad, M, Pv, Jm, gl, JP, Ws, Wc)
+
+    def stage_model(self, theta, model: TVLGModel, y, m1=None, P1=None, local=None) -> "StageModel":
+        """Return the stage-wise second-order model of ``L_θ(Y)`` around ``θ``, in time linear in K.
+
+        The filter is the recursion ``s_{k+1} = A_k s_k + …`` on the joint state ``s_k = (m_k^1..m_k^N,
+        vec P_k)``. Its reduced Hessian ``∇²L = Σ_k Z_kᵀ W_k Z_k`` (see the module docstring) is the
+        Hessian of the equality-constrained quadratic program over ``(δs_k, δθ_k)`` with the
+        linearised recursion ``δs_{k+1} = A_k δs_k + B_k δθ_k`` (``δs_1 = 0``), the stage gradients
+        ``ℓ`` and the stage Lagrangians' Hessians ``W_k``: Newton's step on ``L`` is that program's
+        solution, which a Riccati recursion finds in O(K) (Dunn and Bertsekas 1989;
+        :mod:`~emgps_casadi.em.stagewise`). ``local`` picks the positions inside each ``θ_k``
+        that move (default: all).
+        """
+        K, nx, p = self.K, self.nx, self.p
+        theta, Y, N, Theta, Mod, m1, P1 = self._inputs(theta, model, y, m1, P1)
+        self._count_call()
+        loc = np.arange(p) if local is None else np.asarray(local, dtype=int)
+        st = self._stages(Theta, Mod, Y, N, m1, P1)
+        nm, nP, q = nx, nx * nx, loc.size
+        sm, sP, sth = slice(0, nm), slice(nm, nm + nP), nm + nP + loc
+        cth = nP + loc  # the covariance step's θ columns
+        ns = N * nx + nP
+        rows = np.arange(N)[:, None] * nx + np.arange(nx)  # the rows of each sequence's mean in s
+        A = np.zeros((K, ns, ns))
+        B = np.empty((K, ns, q))
+        Wss = np.zeros((K, ns, ns))
+        Wst = np.empty((K, ns, q))
+        for n in range(N):
+            r = rows[n]
+            A[:, r[:, None], r[None, :]] = st.Jm[:, n][:, :, sm]
+            A[:, r, N * nx:] = st.Jm[:, n][:, :, sP]
+            B[:, r] = st.Jm[:, n][:, :, sth]
+            Wss[:, r[:, None], r[None, :]] = st.Ws[:, n][:, sm, sm]
+            Wss[:, r, N * nx:] = st.Ws[:, n][:, sm, sP]
+            Wss[:, N * nx:, r] = st.Ws[:, n][:, sP, sm]
+            Wst[:, r] = st.Ws[:, n][:, sm][:, :, sth]
+        A[:, N * nx:, N * nx:] = st.JP[:, :, :nP]
+        B[:, N * nx:] = st.JP[:, :, cth]
+        Wss[:, N * nx:, N * nx:] = st.Ws[:, :, sP, sP].sum(1) + st.Wc[:, :nP, :nP]
+        Wst[:, N * nx:] = st.Ws[:, :, sP][:, :, :, sth].sum(1) + st.Wc[:, :nP][:, :, cth]
+        Wtt = st.Ws[:, :, sth][:, :, :, sth].sum(1) + st.Wc[:, cth][:, :, cth]
+        ls = np.concatenate([st.gl[:, :, sm].reshape(K, N * nx), st.gl[:, :, sP].sum(1)], axis=1)
+        lt = st.gl[:, :, sth].sum(1)
+        return StageModel(L=st.L, grad=st.grad[:, loc], A=A, B=B, Wss=Wss, Wst=Wst, Wtt=Wtt, ls=ls, lt=lt)
+
+    def __call__(self, theta, model: TVLGModel, y, m1=None, P1=None, index=None):
+        """Return ``(L, ∇L, ∇²L)`` of the closed-loop filter likelihood (summed over the sequences).
+
+        Parameters
+        ----------
+        theta : [K·p] or a controller
+        model : TVLGModel of this shape
+        y : [K, ny] or [N, K, ny] measurement sequences
+        m1, P1 : initial mean and covariance (default: the model's)
+        index : positions in ``θ`` of the parameters to differentiate in (default: all); the
+            gradient is ``∇L[index]`` and the Hessian the principal block ``∇²L[index][:, index]``.
+            Only these directions are propagated, so a smaller block is cheaper.
+        """
+        K, nx, p = self.K, self.nx, self.p
+        theta, Y, N, Theta, Mod, m1, P1 = self._inputs(theta, model, y, m1, P1)
+        self._count_call()
+        index = np.arange(K * p) if index is None else np.asarray(index, dtype=int)
+        L, grad, M, Pv, Jm, _, JP, Ws, Wc = self._stages(Theta, Mod, Y, N, m1, P1)
+        grad = grad.reshape(-1)[index]
+        nm, nP = nx, nx * nx
+        sm = slice(0, nm)
 
         # -- the reduced Hessian: forward sensitivities T_k, assembled in blocks of steps ----------
         # Z_k = [T_k; E_k] has a row per sequence state entry, per entry of P and per θ_k entry; its
