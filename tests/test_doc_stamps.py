@@ -28,7 +28,7 @@ CORE = ("emgps_casadi/em/optimizer.py", "emgps_casadi/em/steps.py", "emgps_casad
         "emgps_casadi/dynamics", "emgps_casadi/inference", "emgps_casadi/learning_loop/skeleton.py",
         "emgps_casadi/evaluation/fresh_rollouts.py", "emgps_casadi/rollouts.py", "emgps_casadi/controllers.py",
         "emgps_casadi/costs.py", "emgps_casadi/casadi_cost.py", "emgps_casadi/evaluation/success_probability.py",
-        "emgps_casadi/tasks/protocol.py", "emgps_casadi/compiled_kernels.py")
+        "emgps_casadi/tasks/protocol.py", "emgps_casadi/compiled_kernels.py", "emgps_casadi/em/stagewise.py")
 """The modules every EM run's figures depend on."""
 
 POINT_MASS = ("emgps_casadi/envs/pointmass.py", "emgps_casadi/tasks/pointmass.py", "emgps_casadi/evaluation/yardsticks.py",
@@ -43,6 +43,8 @@ DOCS = {
     "docs/em_optimum.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
     # examples/em_optimum.py --coordinates both --skip-exact --process-noise-prior 3000 (its em_optimum.md)
     "docs/em_process_noise_prior.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
+    # examples/em_optimum.py --coordinates both --newton-solver stagewise (its em_optimum.md and .png)
+    "docs/em_stagewise/em_optimum.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
     "docs/em_observation_modes.md": ("examples/em_observation_modes.py",) + CORE + POINT_MASS,
     "docs/tested_action.md": ("examples/tested_action.py",) + CORE + POINT_MASS,
     "docs/success_ridge.md": ("examples/success_ridge.py",) + POINT_MASS + ("emgps_casadi/evaluation/success_probability.py",),
@@ -65,8 +67,24 @@ _SAME_REACHER_SETTINGS = (
     "mass, full and quick, every EM-GPS row, compared at c062838 and 4c68685), and reacher_em.py already used "
     "for_task, whose result did not change: the runs are the same (docs/reacher_em.md, re-run at 58d860c, came out "
     "the same to every digit; reacher_ring.py's 33 cells, about 25 min alone on 2 cores, were not re-run)")
+_OPT_IN_STAGEWISE_STEP = (
+    "c48afea added the stage-wise Newton step as an option that no run of these documents takes "
+    "(EMSettings.newton_solver, default \"dense\"): em/stagewise.py is new; inference/filter_hessian.py moved the "
+    "dense Hessian's forward, adjoint and stage-Hessian code unchanged into FilterHessian._stages and added "
+    "stage_model; em/steps.py moved the Levenberg-Marquardt loop unchanged into damped_newton and builds the "
+    "mean-centred T from its diagonal blocks (the same entries); em/optimizer.py dispatches on the new field, "
+    "examples/em_optimum.py passes its new --newton-solver (default dense) through. The "
+    "dense path computes the same numbers in the same order: docs/em_optimum.md, docs/em_observation_modes.md and "
+    "docs/tested_action.md, re-run after it, came out the same to every digit. These documents' runs take "
+    "about 90 min alone on 2 cores and were not re-run")
 KNOWN_STALE: dict[str, str] = {
-    "docs/reacher_ring.md": _SAME_REACHER_SETTINGS,
+    "docs/reacher_ring.md": _SAME_REACHER_SETTINGS + "; and then " + _OPT_IN_STAGEWISE_STEP,
+    "docs/em_process_noise_prior.md": _OPT_IN_STAGEWISE_STEP,
+    "docs/gps_baselines.md": _OPT_IN_STAGEWISE_STEP,
+    "docs/point_mass_step_guard.md": _OPT_IN_STAGEWISE_STEP,
+    "docs/reacher_em.md": _OPT_IN_STAGEWISE_STEP,
+    "docs/reacher_study/report.md": _OPT_IN_STAGEWISE_STEP,
+    "docs/study/report.md": _OPT_IN_STAGEWISE_STEP,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 

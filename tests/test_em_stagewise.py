@@ -111,3 +111,40 @@ def test_the_iteration_raises_the_likelihood_and_keeps_sigma():
 def test_unknown_solver_is_named():
     with pytest.raises(UsageError, match="newton_solver"):
         EMSettings(newton_solver="sparse")
+
+
+def test_the_hybrid_takes_the_dense_step_exactly_where_the_model_is_not_concave():
+    from emgps_casadi.em.stagewise import hybrid_levenberg_marquardt
+    from emgps_casadi.em.steps import levenberg_marquardt
+
+    K, nx, nu, ny, N = 5, 3, 2, 1, 2
+    model, ctrl, y, (L, g, H), sm, index = dense_and_stagewise(5, K, nx, nu, ny, N)
+    fh = filter_hessian(K, nx, nu, ny)
+    local = index[index < fh.p]
+    assert np.linalg.eigvalsh(-H).min() < 0  # indefinite at the start
+    stage = lambda th: fh.stage_model(th, model, y, local=local)  # noqa: E731
+    loglik = lambda th: fh.loglik(th, model, y)  # noqa: E731
+    # the dense Hessian from the stage model's own stages is the dense Hessian
+    Ld, gd, Hd = fh.dense_from(sm, index)
+    assert Ld == L
+    np.testing.assert_array_equal(gd, g)
+    np.testing.assert_array_equal(Hd, H)
+    hyb = hybrid_levenberg_marquardt(ctrl.to_theta(), index, stage, lambda m: fh.dense_from(m, index), loglik, 1e-3, 1)
+    dense = levenberg_marquardt(ctrl.to_theta(), index, lambda th: fh(th, model, y, index=index), loglik, 1e-3, 1)
+    assert hyb.steps[0]["solver"] == "dense"
+    np.testing.assert_array_equal(hyb.theta, dense.theta)  # the same step, try for try
+    # at a concave point (the point mass's noise-blind LQR on its fitted model) it takes the stage-wise step
+    from emgps_casadi.bench.problems import em_problem
+
+    prob = em_problem(30, 10)
+    pm, Y = prob.problem.model, prob.problem.y
+    fh = filter_hessian(pm.K, pm.nx, pm.nu, pm.ny)
+    lay = theta_step_layout(pm.nx, pm.nu)
+    local = np.arange(lay.e.stop)
+    index = (np.arange(pm.K)[:, None] * lay.size + local).ravel()
+    theta = prob.controller.to_theta()
+    _, _, Hc = fh(theta, pm, Y, index=index)
+    assert np.linalg.eigvalsh(-Hc).min() > 0
+    res = hybrid_levenberg_marquardt(theta, index, lambda th: fh.stage_model(th, pm, Y, local=local),
+                                     lambda m: fh.dense_from(m, index), lambda th: fh.loglik(th, pm, Y), 1e-3, 1)
+    assert res.steps[0]["solver"] == "stagewise"
