@@ -25,7 +25,7 @@ from .information import information_update
 from .mstep import mstep_solver
 from .observations import ObservationProblem, make_observations, resample
 from .settings import EMSettings
-from .stagewise import hybrid_levenberg_marquardt, stagewise_levenberg_marquardt
+from .stagewise import stagewise_levenberg_marquardt
 from .steps import levenberg_marquardt, mean_centred_blocks, mean_centred_coordinates
 from ..errors import UsageError
 
@@ -337,20 +337,16 @@ class EMTrajectoryOptimizer:
                 raise RuntimeError(f"Newton step (stage-wise model of L_θ(Y)) failed at K={pm.K}: {err}") from err
             return sm._replace(L=sm.L + solver.log_prior(theta))
 
-        stagewise = s.newton_solver != "dense"  # the stage-wise solvers take T by its diagonal blocks
+        stagewise = s.newton_solver == "stagewise"
         coordinates = (None,)
         if s.newton_coordinates != "raw":
             centre = mean_centred_blocks if stagewise else mean_centred_coordinates
             centred = centre(pm.Ad, pm.Bd, pm.cd, m1, pm.nx, pm.nu)
             coordinates = (centred,) if s.newton_coordinates == "mean-centred" else (centred, None)
         t0 = time.perf_counter()
-        if s.newton_solver == "stagewise":  # O(K) by the Riccati recursion (em/stagewise.py)
+        if stagewise:  # O(K) by the Riccati recursion (em/stagewise.py)
             res = stagewise_levenberg_marquardt(theta_i, index, stage_model, L, state.get("mu", s.newton_damping),
                                                 s.newton_steps, coordinates=coordinates, grad_tol=s.newton_gradient_tol)
-        elif s.newton_solver == "hybrid":  # stage-wise where concave, dense where not
-            res = hybrid_levenberg_marquardt(theta_i, index, stage_model, lambda sm: hess.dense_from(sm, index), L,
-                                             state.get("mu", s.newton_damping), s.newton_steps, coordinates=coordinates,
-                                             grad_tol=s.newton_gradient_tol)
         else:
             res = levenberg_marquardt(theta_i, index, grad_hess, L, state.get("mu", s.newton_damping), s.newton_steps,
                                       coordinates=coordinates, grad_tol=s.newton_gradient_tol)
@@ -371,8 +367,6 @@ class EMTrajectoryOptimizer:
                 "stopped": res.stopped, "final_grad_norm": res.grad_norm,
                 # per accepted step, the coordinates it was taken in (0: the first of ``coordinates``)
                 "coordinates": [st["coordinates"] for st in res.steps if st["accepted"]],
-                # per accepted step, "dense" or "stagewise" (EMSettings.newton_solver)
-                "solvers": [st.get("solver", s.newton_solver) for st in res.steps if st["accepted"]],
                 # per Hessian: the scaled gradient's norm and the scaled Hessian's condition (the flat directions)
                 "grad_norm": list(dict.fromkeys(st["grad_norm"] for st in res.steps)),
                 "condition": list(dict.fromkeys(st["condition"] for st in res.steps)),

@@ -31,12 +31,11 @@ NEWTON_COORDINATES = ("both", "mean-centred", "raw")
 ``"raw"`` (the stored ``(F, e)``), or ``"both"`` (each try takes the step in both and keeps the
 one that raises ``L`` more)."""
 
-NEWTON_SOLVERS = ("dense", "stagewise", "hybrid")
+NEWTON_SOLVERS = ("dense", "stagewise")
 """How the Newton step is computed (SPEC §7b): ``"dense"`` (default: the ``(K·q)²`` Hessian and its
 eigensystem, the saddle-free step of :mod:`~emgps_casadi.em.steps`, O(K³)) or ``"stagewise"`` (a
 Riccati recursion on the filter's stages, O(K), damped until the local model is concave instead of
-saddle-free; :mod:`~emgps_casadi.em.stagewise`) or ``"hybrid"`` (the stage-wise step where ``L``'s local model
-is concave, the dense one where it is not)."""
+saddle-free; :mod:`~emgps_casadi.em.stagewise`)."""
 
 LATENTS = ("state", "state-action")
 """Which auxiliary function the M-step maximises: ``"state"`` (SPEC §5, actions marginalised

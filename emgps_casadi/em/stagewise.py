@@ -27,7 +27,15 @@ step; from the weak drift start on the exact point mass the damped one is slower
 optimum after 15 iterations against +0.02 %). Taking the absolute eigenvalues of each stage's
 indefinite pivot instead (a stage-wise saddle-free step) was slower still there (+6.7 %).
 ``μ`` is relative to the unit scaled diagonal (the dense step's is relative to the largest scaled
-eigenvalue, which would need the eigensystem).
+eigenvalue, which would need the eigensystem; scaling it by the largest eigenvalue of the diagonal
+blocks instead made the drift start slower still).
+
+Also tried and dropped: a hybrid that takes this step where one undamped Riccati pass finds the
+model concave and the dense saddle-free step elsewhere. It matched the dense step's results on the
+true point mass (6 of 6 seed-conditions within 1 % of the optimum from both starts, 3 seeds), but
+the fitted models' ``∇²L`` is indefinite at the smallest damping at most iterates, even from the
+LQR start (54 of 270 accepted steps were stage-wise from there, 41 of 450 from the drift start),
+so it paid for both models and saved nothing at K = 30.
 """
 
 from __future__ import annotations
@@ -145,60 +153,3 @@ class _StagewiseStep:
             return None
         d, pred = res
         return (d if self.T is None else np.einsum("kij,kj->ki", self.T, d)).reshape(-1), pred
-
-
-def hybrid_levenberg_marquardt(
-    theta0: np.ndarray,
-    index: np.ndarray,
-    stage_model: Callable[[np.ndarray], StageModel],
-    dense_from: Callable[[StageModel], tuple[float, np.ndarray, np.ndarray]],
-    loglik: Callable[[np.ndarray], float],
-    mu0,
-    max_steps: int,
-    tol: float = 1e-10,
-    max_tries: int = 12,
-    coordinates: Sequence[Callable[[np.ndarray], np.ndarray] | None] = (None,),
-    grad_tol: float = 0.0,
-) -> NewtonResult:
-    """Newton steps that are stage-wise where ``L``'s local model is concave, dense and saddle-free where not.
-
-    Why. Near the optimum ``−∇²L`` is positive definite and the stage-wise step is the damped Newton
-    step in O(K); far from it (the weak drift start on the point mass) only the saddle-free step of
-    :mod:`.steps` makes progress (stage-wise alone: 0 of 6 seed-conditions within 1 % of the optimum
-    after 15 iterations, ``docs/em_stagewise/em_optimum.md``). At every model evaluation and in each
-    coordinate system (blocks ``T [K, q, q]``, as :func:`stagewise_levenberg_marquardt`) one
-    undamped Riccati pass decides: where every pivot is positive definite the stage-wise step is
-    taken, else the dense Hessian is assembled from the same stages (``dense_from(model) -> (L, ∇L, ∇²L)``,
-    once, shared by the coordinate systems that need it) and the dense step is. The steps' ``where``
-    says which (``"solver"``).
-    """
-    from .steps import MU_MIN, _DenseStep, _scaled_system
-
-    def local_model(theta):
-        sm = stage_model(theta)
-        dense, systems = None, []
-        for c in coordinates:
-            T = None if c is None else np.asarray(c(theta), float)
-            step = _StagewiseStep(in_coordinates(sm, T), T)
-            if riccati_step(step.sm, MU_MIN * step.D2) is not None:
-                step.where = {**step.where, "solver": "stagewise"}
-                systems.append(step)
-                continue
-            if dense is None:
-                dense = dense_from(sm)
-            _, g, H = dense
-            full = None if T is None else _block_diagonal(T)
-            step = _DenseStep(_scaled_system(g, H, full))
-            step.where = {**step.where, "solver": "dense"}
-            systems.append(step)
-        return sm.L, systems
-
-    return damped_newton(theta0, index, local_model, loglik, mu0, len(coordinates), max_steps, tol, max_tries, grad_tol)
-
-
-def _block_diagonal(T: np.ndarray) -> np.ndarray:
-    K, q, _ = T.shape
-    out = np.zeros((K * q, K * q))
-    for k in range(K):
-        out[k * q:(k + 1) * q, k * q:(k + 1) * q] = T[k]
-    return out

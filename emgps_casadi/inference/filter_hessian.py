@@ -100,8 +100,6 @@ class StageModel(NamedTuple):
     """[K, ns]: ``∇_s ℓ_k``."""
     lt: np.ndarray
     """[K, q]: ``∇_θ ℓ_k``."""
-    stages: "_Stages"
-    """What the model was built from (:meth:`FilterHessian.dense_from` assembles the dense Hessian from it)."""
 
 
 class FilterHessian:
@@ -320,7 +318,7 @@ class FilterHessian:
         Wtt = st.Ws[:, :, sth][:, :, :, sth].sum(1) + st.Wc[:, cth][:, :, cth]
         ls = np.concatenate([st.gl[:, :, sm].reshape(K, N * nx), st.gl[:, :, sP].sum(1)], axis=1)
         lt = st.gl[:, :, sth].sum(1)
-        return StageModel(L=st.L, grad=st.grad[:, loc], A=A, B=B, Wss=Wss, Wst=Wst, Wtt=Wtt, ls=ls, lt=lt, stages=st)
+        return StageModel(L=st.L, grad=st.grad[:, loc], A=A, B=B, Wss=Wss, Wst=Wst, Wtt=Wtt, ls=ls, lt=lt)
 
     def __call__(self, theta, model: TVLGModel, y, m1=None, P1=None, index=None):
         """Return ``(L, ∇L, ∇²L)`` of the closed-loop filter likelihood (summed over the sequences).
@@ -338,19 +336,8 @@ class FilterHessian:
         K, nx, p = self.K, self.nx, self.p
         theta, Y, N, Theta, Mod, m1, P1 = self._inputs(theta, model, y, m1, P1)
         self._count_call()
-        return self._reduced(self._stages(Theta, Mod, Y, N, m1, P1), index)
-
-    def dense_from(self, sm: "StageModel", index=None):
-        """Return :meth:`__call__`'s ``(L, ∇L, ∇²L)`` from the stages a :meth:`stage_model` was built on
-        (no second pass of the kernels)."""
-        return self._reduced(sm.stages, index)
-
-    def _reduced(self, st: "_Stages", index=None):
-        """``(L, ∇L[index], ∇²L[index][:, index])`` from the stages: the reduced Hessian's assembly."""
-        K, nx, p = self.K, self.nx, self.p
         index = np.arange(K * p) if index is None else np.asarray(index, dtype=int)
-        L, grad, M, Pv, Jm, _, JP, Ws, Wc = st
-        N = M.shape[2]
+        L, grad, M, Pv, Jm, _, JP, Ws, Wc = self._stages(Theta, Mod, Y, N, m1, P1)
         grad = grad.reshape(-1)[index]
         nm, nP = nx, nx * nx
         sm = slice(0, nm)
