@@ -180,6 +180,7 @@ def main(argv=None) -> int:
     text = markdown(res)
     (out / "gps_fidelity.md").write_text(text)
     if args.doc:
+        Path(args.doc).parent.mkdir(parents=True, exist_ok=True)  # a missing folder is not a traceback after the run
         Path(args.doc).write_text(text)
     print(text)
     return 0

@@ -153,6 +153,7 @@ def main(argv=None) -> int:
     text = markdown(res)
     (out / "reacher_yardsticks.md").write_text(text)
     if args.doc:
+        Path(args.doc).parent.mkdir(parents=True, exist_ok=True)  # a missing folder is not a traceback after the run
         Path(args.doc).write_text(text)
     print(text)
     return 0
