@@ -25,6 +25,7 @@ BLOCKS = {
     "performance": "docs/performance/bench.md",
     "reacher-ring": "docs/reacher_ring.md",
     "em-optimum": "docs/em_optimum.md",
+    "em-stagewise": "docs/em_stagewise/em_optimum.md",
 }
 """Each block's name and the document its table is copied from (relative to the repository)."""
 
