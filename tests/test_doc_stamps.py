@@ -77,14 +77,16 @@ _OPT_IN_STAGEWISE_STEP = (
     "dense path computes the same numbers in the same order: docs/em_optimum.md, docs/em_observation_modes.md and "
     "docs/tested_action.md, re-run after it, came out the same to every digit. These documents' runs take "
     "about 90 min alone on 2 cores and were not re-run")
+_DOC_FOLDER_ONLY = (
+    "f1773ce changed examples/reacher_yardsticks.py only to create the --doc file's folder before writing it "
+    "(a missing folder was a traceback after the run); nothing it measures or writes changed, as the same change "
+    "to examples/gps_fidelity.py showed (its document, re-run at f1773ce, came out the same to every digit)")
 KNOWN_STALE: dict[str, str] = {
+    "docs/reacher_yardsticks.md": _DOC_FOLDER_ONLY,
     "docs/reacher_ring.md": _SAME_REACHER_SETTINGS + "; and then " + _OPT_IN_STAGEWISE_STEP,
     "docs/em_process_noise_prior.md": _OPT_IN_STAGEWISE_STEP,
-    "docs/gps_baselines.md": _OPT_IN_STAGEWISE_STEP,
-    "docs/point_mass_step_guard.md": _OPT_IN_STAGEWISE_STEP,
     "docs/reacher_em.md": _OPT_IN_STAGEWISE_STEP,
     "docs/reacher_study/report.md": _OPT_IN_STAGEWISE_STEP,
-    "docs/study/report.md": _OPT_IN_STAGEWISE_STEP,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
