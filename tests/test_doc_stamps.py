@@ -74,9 +74,12 @@ _OPT_IN_STAGEWISE_STEP = (
     "stage_model; em/steps.py moved the Levenberg-Marquardt loop unchanged into damped_newton and builds the "
     "mean-centred T from its diagonal blocks (the same entries); em/optimizer.py dispatches on the new field, "
     "examples/em_optimum.py passes its new --newton-solver (default dense) through. The "
-    "dense path computes the same numbers in the same order: docs/em_optimum.md, docs/em_observation_modes.md and "
-    "docs/tested_action.md, re-run after it, came out the same to every digit. These documents' runs take "
-    "about 90 min alone on 2 cores and were not re-run")
+    "dense path computes the same numbers in the same order (its Hessian equals c22ac8f's to the bit, and so do "
+    "10 EM iterations from the drift start). Every other document re-run at HEAD's code came out with the same "
+    "figures but where the run turns on the machine's rounding: one exact-model table of em_optimum.md, "
+    "em_observation_modes.md (c22ac8f's code run beside HEAD's on one machine gave HEAD's figures to the digit in "
+    "both) and one test rollout of the study's paper-step row (which runs no Newton step). This document's run "
+    "was not repeated")
 _DOC_FOLDER_ONLY = (
     "f1773ce changed examples/reacher_yardsticks.py only to create the --doc file's folder before writing it "
     "(a missing folder was a traceback after the run); nothing it measures or writes changed, as the same change "
