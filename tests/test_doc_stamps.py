@@ -87,7 +87,6 @@ _DOC_FOLDER_ONLY = (
 KNOWN_STALE: dict[str, str] = {
     "docs/reacher_yardsticks.md": _DOC_FOLDER_ONLY,
     "docs/reacher_ring.md": _SAME_REACHER_SETTINGS + "; and then " + _OPT_IN_STAGEWISE_STEP,
-    "docs/em_process_noise_prior.md": _OPT_IN_STAGEWISE_STEP,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
