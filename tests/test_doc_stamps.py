@@ -60,33 +60,12 @@ DOCS = {
 }
 """Each document with figures, and the code that decides them (files or folders of ``.py`` files)."""
 
-_SAME_REACHER_SETTINGS = (
-    "em/settings.py, gps/emgps.py, gps/run_task.py and study/cells.py changed how EM's settings are built for a "
-    "task (EMSettings.for_task replaced with_task_defaults, so an explicit value wins); every EMSettings the "
-    "Reacher's study cells build is the same as before, field for field (54: both Reacher task files and the point "
-    "mass, full and quick, every EM-GPS row, compared at c062838 and 4c68685), and reacher_em.py already used "
-    "for_task, whose result did not change: the runs are the same (docs/reacher_em.md, re-run at 58d860c, came out "
-    "the same to every digit; reacher_ring.py's 33 cells, about 25 min alone on 2 cores, were not re-run)")
-_OPT_IN_STAGEWISE_STEP = (
-    "c48afea added the stage-wise Newton step as an option that no run of these documents takes "
-    "(EMSettings.newton_solver, default \"dense\"): em/stagewise.py is new; inference/filter_hessian.py moved the "
-    "dense Hessian's forward, adjoint and stage-Hessian code unchanged into FilterHessian._stages and added "
-    "stage_model; em/steps.py moved the Levenberg-Marquardt loop unchanged into damped_newton and builds the "
-    "mean-centred T from its diagonal blocks (the same entries); em/optimizer.py dispatches on the new field, "
-    "examples/em_optimum.py passes its new --newton-solver (default dense) through. The "
-    "dense path computes the same numbers in the same order (its Hessian equals c22ac8f's to the bit, and so do "
-    "10 EM iterations from the drift start). Every other document re-run at HEAD's code came out with the same "
-    "figures but where the run turns on the machine's rounding: one exact-model table of em_optimum.md, "
-    "em_observation_modes.md (c22ac8f's code run beside HEAD's on one machine gave HEAD's figures to the digit in "
-    "both) and one test rollout of the study's paper-step row (which runs no Newton step). This document's run "
-    "was not repeated")
 _DOC_FOLDER_ONLY = (
     "f1773ce changed examples/reacher_yardsticks.py only to create the --doc file's folder before writing it "
     "(a missing folder was a traceback after the run); nothing it measures or writes changed, as the same change "
     "to examples/gps_fidelity.py showed (its document, re-run at f1773ce, came out the same to every digit)")
 KNOWN_STALE: dict[str, str] = {
     "docs/reacher_yardsticks.md": _DOC_FOLDER_ONLY,
-    "docs/reacher_ring.md": _SAME_REACHER_SETTINGS + "; and then " + _OPT_IN_STAGEWISE_STEP,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
