@@ -55,7 +55,7 @@ def starts(task, condition: int = 0):
     return {"lqr": noise_blind_lqr(task, condition).controller, "drift": drift_controller(task, variance=0.5)}
 
 
-def exact_model_part(task, iterations: dict, n_success: int, coordinates=("both",), solver: str = "dense") -> dict:
+def exact_model_part(task, iterations: dict, n_success: int, coordinates=("both",), em_options=None) -> dict:
     """Return per start and step rule the per-iteration expected cost, success and late gains on the exact model.
 
     The Newton rule runs in each of ``coordinates`` (keys ``start/newton`` for the first, the
@@ -68,7 +68,7 @@ def exact_model_part(task, iterations: dict, n_success: int, coordinates=("both"
                       "success": float(success(sample_rollouts(env, oracle.controller, [0], n_success, seed=99)).mean())}}
     model = exact_model(task, 0)
     for start, ctl0 in starts(task).items():
-        rules = [("newton" if i == 0 else f"newton-{c}", EMSettings(newton_coordinates=c, newton_solver=solver))
+        rules = [("newton" if i == 0 else f"newton-{c}", EMSettings(newton_coordinates=c, **(em_options or {})))
                  for i, c in enumerate(coordinates)] + [("paper", EMSettings.paper())]
         for rule, settings in rules:
             opt = EMTrajectoryOptimizer(task.make_cost(), settings)
@@ -98,14 +98,14 @@ def late_gain_error(ctl, optimum) -> float:
 
 
 def run_cell(task_path: str, coordinates: str, start: str, seed: int, iterations: int, conditions, eval_rollouts: int,
-             dynamics: dict, folder: str, solver: str = "dense") -> dict:
+             dynamics: dict, folder: str, em_options=None) -> dict:
     """One real-loop run (resumable in ``folder``): its records and, per condition, the last controller's late gains."""
     from threadpoolctl import threadpool_limits
 
     task = load_task(task_path)
     # the system's own EM settings (the point mass's step guard), as `emgps em` runs
     settings = EMSettings.for_task(task, seed=seed, evaluation_rollouts=eval_rollouts, newton_coordinates=coordinates,
-                                   newton_solver=solver)
+                                   **(em_options or {}))
     opt = EMTrajectoryOptimizer(task.make_cost(), settings)
     ctl0 = [starts(task, c)[start] for c in conditions]
     t0 = time.perf_counter()
@@ -139,12 +139,12 @@ class _InProcess:
 
 
 def real_loop_part(task_path, iterations: dict, seeds: list[int], out: Path, conditions, eval_rollouts: int,
-                   dynamics, coordinates=("both",), jobs: int = 2, solver: str = "dense") -> dict:
+                   dynamics, coordinates=("both",), jobs: int = 2, em_options=None) -> dict:
     """Return per coordinates and start the runs of every seed (each resumable in its own folder)."""
     cells = [(c, start, seed) for c in coordinates for start in ("lqr", "drift") for seed in seeds]
     runs: dict = {c: {"lqr": [], "drift": []} for c in coordinates}
     args = [(str(task_path), c, start, seed, iterations[start], conditions, eval_rollouts, dynamics.to_dict(),
-             str(out / c / f"{start}_seed{seed}"), solver) for c, start, seed in cells]
+             str(out / c / f"{start}_seed{seed}"), em_options) for c, start, seed in cells]
     # one job runs in this process (a module loaded from its path cannot be sent to workers)
     pool = ProcessPoolExecutor(max_workers=jobs) if jobs > 1 else None
     with pool or _InProcess() as executor:
@@ -283,11 +283,18 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-exact", action="store_true", help="only the true-system part")
     ap.add_argument("--newton-solver", default="dense", choices=NEWTON_SOLVERS,
                     help="how the Newton step is computed (EMSettings.newton_solver)")
+    ap.add_argument("--newton-steps", type=int, default=None,
+                    help="Newton steps per EM iteration (EMSettings.newton_steps; default: EMSettings')")
+    ap.add_argument("--newton-gradient-tol", type=float, default=None,
+                    help="stop the Newton steps at this scaled gradient norm (EMSettings.newton_gradient_tol)")
     ap.add_argument("--exploration-variance", type=float, default=None,
                     help="exploration floor of the rollouts the dynamics are fitted on (default: DynamicsSettings')")
     ap.add_argument("--process-noise-prior", type=float, default=None,
                     help="strength of the inverse-Wishart prior on the fitted process noise "
                          "(DynamicsSettings.process_noise_prior_strength; default: DynamicsSettings')")
+    ap.add_argument("--process-noise-prior-scale", type=float, default=None,
+                    help="the variance that prior shrinks the process noise towards "
+                         "(DynamicsSettings.process_noise_prior_scale; default: DynamicsSettings')")
     ap.add_argument("--doc", default=None, help="also write DIR/em_optimum.md and DIR/em_optimum.png, stamped")
     ap.add_argument("--quick", action="store_true", help="1 seed, 1 condition, 1 iteration, 20 evaluation rollouts")
     args = ap.parse_args(argv)
@@ -304,18 +311,24 @@ def main(argv=None) -> int:
     else:
         iterations, seeds, conditions, n_eval, n_success = {"lqr": 9, "drift": 15}, list(range(args.seeds)), None, 100, 500
     t0 = time.perf_counter()
-    exact = {} if args.skip_exact else exact_model_part(task, iterations, n_success, coordinates, args.newton_solver)
+    em_options = {"newton_solver": args.newton_solver}
+    for name in ("newton_steps", "newton_gradient_tol"):
+        if getattr(args, name) is not None:
+            em_options[name] = getattr(args, name)
+    exact = {} if args.skip_exact else exact_model_part(task, iterations, n_success, coordinates, em_options)
     dynamics = DynamicsSettings.for_task(task)
     if args.exploration_variance is not None:
         dynamics = dynamics.replace(exploration_variance=args.exploration_variance)
     if args.process_noise_prior is not None:
         dynamics = dynamics.replace(process_noise_prior_strength=args.process_noise_prior)
+    if args.process_noise_prior_scale is not None:
+        dynamics = dynamics.replace(process_noise_prior_scale=args.process_noise_prior_scale)
     conditions = conditions or list(range(len(task.conditions)))
     runs = real_loop_part(args.task, iterations, seeds, out, conditions, n_eval, dynamics, coordinates, args.jobs,
-                          args.newton_solver)
+                          em_options)
     ref_success = reference_success(task, conditions, n_success)
     data = {"exact_model": exact, "true_system": runs, "iterations": iterations, "reference_success": ref_success,
-            "dynamics": dynamics.to_dict(), "newton_solver": args.newton_solver, "step_guard": EMSettings.for_task(task).revert_on_rise,
+            "dynamics": dynamics.to_dict(), "newton_solver": args.newton_solver, "em_options": em_options, "step_guard": EMSettings.for_task(task).revert_on_rise,
             "summary": summary(runs, iterations), "git_revision": git_revision(),
             "date": datetime.date.today().isoformat(), "seconds": time.perf_counter() - t0}
     write_json(out / "results.json", data)
@@ -344,10 +357,13 @@ def document(data: dict) -> str:
             "the exact success probability of the local controller on the true linear model). Late gains: "
             "`F₂₅ … F₂₈` (1-based; `F₂₈` acts on the tested action), error `max_k ‖F_k − F*_k‖ / ‖F*_k‖` against "
             "the exact-model optimum `F*`. Coordinates: `EMSettings.newton_coordinates`. The Newton step computed "
-            f"`{data.get('newton_solver', 'dense')}` (`EMSettings.newton_solver`). Prior on the fitted "
-            "process noise: strength "
-            f"{data.get('dynamics', {}).get('process_noise_prior_strength', 0.0):g} "
-            "(`DynamicsSettings.process_noise_prior_strength`; 0: the maximum-likelihood fit). EM's step guard "
+            f"`{data.get('newton_solver', 'dense')}` (`EMSettings.newton_solver`)"
+            + "".join(f", `{k} = {v:g}`" for k, v in data.get("em_options", {}).items() if k != "newton_solver")
+            + " (`EMSettings`' defaults otherwise). Prior on the fitted process noise: strength "
+            f"{data.get('dynamics', {}).get('process_noise_prior_strength', 0.0):g}, scale "
+            f"{data.get('dynamics', {}).get('process_noise_prior_scale', 1e-6):g} "
+            "(`DynamicsSettings.process_noise_prior_strength`, `_scale`; strength 0: the maximum-likelihood fit). "
+            "EM's step guard "
             f"(`EMSettings.revert_on_rise`, the system's default) {'on' if data.get('step_guard') else 'off'} on the true "
             "system.", ""]
     return "\n".join(head) + "\n" + tables(data["exact_model"], data["true_system"], its, data["reference_success"])

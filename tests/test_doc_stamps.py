@@ -64,8 +64,15 @@ _DOC_FOLDER_ONLY = (
     "f1773ce changed examples/reacher_yardsticks.py only to create the --doc file's folder before writing it "
     "(a missing folder was a traceback after the run); nothing it measures or writes changed, as the same change "
     "to examples/gps_fidelity.py showed (its document, re-run at f1773ce, came out the same to every digit)")
+_EM_OPTIMUM_FLAGS = (
+    "examples/em_optimum.py only gained the flags --process-noise-prior-scale, --newton-steps and "
+    "--newton-gradient-tol (and the header that names them); without them it builds the same EMSettings and "
+    "DynamicsSettings as before, so the documents' runs are unchanged")
 KNOWN_STALE: dict[str, str] = {
     "docs/reacher_yardsticks.md": _DOC_FOLDER_ONLY,
+    "docs/em_optimum.md": _EM_OPTIMUM_FLAGS,
+    "docs/em_process_noise_prior.md": _EM_OPTIMUM_FLAGS,
+    "docs/em_stagewise/em_optimum.md": _EM_OPTIMUM_FLAGS,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
