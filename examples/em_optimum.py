@@ -40,6 +40,7 @@ from emgps_casadi.dynamics import DynamicsSettings
 from emgps_casadi.dynamics.exact import exact_model
 from emgps_casadi.em import EMSettings, EMTrajectoryOptimizer
 from emgps_casadi.em.settings import NEWTON_COORDINATES, NEWTON_SOLVERS
+from emgps_casadi.dynamics.settings import FIT_ACTIONS
 from emgps_casadi.envs import PointMass
 from emgps_casadi.evaluation.plots import plot_em_against_references
 from emgps_casadi.files import git_revision, write_json
@@ -295,6 +296,8 @@ def main(argv=None) -> int:
     ap.add_argument("--process-noise-prior-scale", type=float, default=None,
                     help="the variance that prior shrinks the process noise towards "
                          "(DynamicsSettings.process_noise_prior_scale; default: DynamicsSettings')")
+    ap.add_argument("--fit-actions", default=None, choices=FIT_ACTIONS,
+                    help="the actions the dynamics are fitted on (DynamicsSettings.fit_actions; default: the task's)")
     ap.add_argument("--doc", default=None, help="also write DIR/em_optimum.md and DIR/em_optimum.png, stamped")
     ap.add_argument("--quick", action="store_true", help="1 seed, 1 condition, 1 iteration, 20 evaluation rollouts")
     args = ap.parse_args(argv)
@@ -323,12 +326,16 @@ def main(argv=None) -> int:
         dynamics = dynamics.replace(process_noise_prior_strength=args.process_noise_prior)
     if args.process_noise_prior_scale is not None:
         dynamics = dynamics.replace(process_noise_prior_scale=args.process_noise_prior_scale)
+    if args.fit_actions is not None:
+        dynamics = dynamics.replace(fit_actions=args.fit_actions)
     conditions = conditions or list(range(len(task.conditions)))
     runs = real_loop_part(args.task, iterations, seeds, out, conditions, n_eval, dynamics, coordinates, args.jobs,
                           em_options)
     ref_success = reference_success(task, conditions, n_success)
     data = {"exact_model": exact, "true_system": runs, "iterations": iterations, "reference_success": ref_success,
-            "dynamics": dynamics.to_dict(), "newton_solver": args.newton_solver, "em_options": em_options, "step_guard": EMSettings.for_task(task).revert_on_rise,
+            "dynamics": dynamics.to_dict(), "newton_solver": args.newton_solver, "em_options": em_options,
+            "newton": {k: getattr(EMSettings.for_task(task, **em_options), k) for k in ("newton_steps", "newton_gradient_tol")},
+            "step_guard": EMSettings.for_task(task).revert_on_rise,
             "summary": summary(runs, iterations), "git_revision": git_revision(),
             "date": datetime.date.today().isoformat(), "seconds": time.perf_counter() - t0}
     write_json(out / "results.json", data)
@@ -358,11 +365,13 @@ def document(data: dict) -> str:
             "`F₂₅ … F₂₈` (1-based; `F₂₈` acts on the tested action), error `max_k ‖F_k − F*_k‖ / ‖F*_k‖` against "
             "the exact-model optimum `F*`. Coordinates: `EMSettings.newton_coordinates`. The Newton step computed "
             f"`{data.get('newton_solver', 'dense')}` (`EMSettings.newton_solver`)"
-            + "".join(f", `{k} = {v:g}`" for k, v in data.get("em_options", {}).items() if k != "newton_solver")
-            + " (`EMSettings`' defaults otherwise). Prior on the fitted process noise: strength "
+            + "".join(f", `{k} = {v:g}`" for k, v in data.get("newton", {}).items())
+            + " (the system's or these flags'). Prior on the fitted process noise: strength "
             f"{data.get('dynamics', {}).get('process_noise_prior_strength', 0.0):g}, scale "
             f"{data.get('dynamics', {}).get('process_noise_prior_scale', 1e-6):g} "
-            "(`DynamicsSettings.process_noise_prior_strength`, `_scale`; strength 0: the maximum-likelihood fit). "
+            "(`DynamicsSettings.process_noise_prior_strength`, `_scale`; strength 0: the maximum-likelihood fit); "
+            f"the dynamics fitted on the {data.get('dynamics', {}).get('fit_actions', 'planned')} actions "
+            "(`DynamicsSettings.fit_actions`). "
             "EM's step guard "
             f"(`EMSettings.revert_on_rise`, the system's default) {'on' if data.get('step_guard') else 'off'} on the true "
             "system.", ""]

@@ -41,10 +41,13 @@ STUDY = ("emgps_casadi/study", "emgps_casadi/evaluation/protocol.py")
 
 DOCS = {
     "docs/em_optimum.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
-    # examples/em_optimum.py --coordinates both --skip-exact --process-noise-prior 3000 (its em_optimum.md)
+    # examples/em_optimum.py --coordinates both --skip-exact --seeds 10 --fit-actions planned (its em_optimum.md)
     "docs/em_process_noise_prior.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
     # examples/em_optimum.py --coordinates both --newton-solver stagewise (its em_optimum.md and .png)
     "docs/em_stagewise/em_optimum.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
+    # examples/em_optimum.py --coordinates both --skip-exact --seeds 10 --process-noise-prior 0 --fit-actions planned
+    # --newton-steps 5 --newton-gradient-tol 0 (the point mass's earlier defaults; its em_optimum.md and .png)
+    "docs/em_optimum_mle/em_optimum.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
     "docs/em_observation_modes.md": ("examples/em_observation_modes.py",) + CORE + POINT_MASS,
     "docs/tested_action.md": ("examples/tested_action.py",) + CORE + POINT_MASS,
     "docs/success_ridge.md": ("examples/success_ridge.py",) + POINT_MASS + ("emgps_casadi/evaluation/success_probability.py",),

@@ -41,6 +41,7 @@ from emgps_casadi.dynamics.likelihood import (
 from emgps_casadi.envs import PointMass, exact_linear_dynamics, proportional_controller
 from emgps_casadi.inference import kalman_smoother, pack_lgssm, symbolic_lgssm_loglik
 from emgps_casadi.inference.lgssm import LGSSM, TVLGModel
+from emgps_casadi.errors import UsageError
 from emgps_casadi.rollouts import Trajectories, sample_rollouts
 
 BETA = 0.01  # cost-channel scale of the simulated systems (the default of DynamicsSettings)
@@ -670,7 +671,9 @@ def test_a_fit_on_identical_rollouts_survives_and_says_what_happened(method):
     traj = sample_rollouts(env, proportional_controller(task), [0], 1, seed=0)
     same = dataclasses.replace(traj, **{f.name: np.repeat(getattr(traj, f.name), 6, axis=0)
                                         for f in dataclasses.fields(traj)})
-    fitter = DynamicsFitter(DynamicsSettings.for_task(task, method=method)).fit(same)
+    # the maximum-likelihood fit: the point mass's process-noise prior makes even this solve converge
+    mle = {"process_noise_prior_strength": 0.0} if method == "latent-ipopt" else {}
+    fitter = DynamicsFitter(DynamicsSettings.for_task(task, method=method, **mle)).fit(same)
     model = fitter.model_
     for M in (model.Ad, model.Bd, model.cd, model.Sigma_P):
         assert np.all(np.isfinite(M))
@@ -717,3 +720,23 @@ def test_the_gmm_prior_records_its_fallbacks():
     clean = GMMPrior(max_clusters=4, min_samples_per_cluster=10, seed=0).fit(tuples)
     clean.per_step(tuples)
     assert clean.events_ == []
+
+
+def test_the_fit_on_the_applied_actions_recovers_a_clipped_system():
+    """Beyond its bounds the point mass follows the clipped actions, so a linear model holds for those:
+    with exact states (ϖ = 0) least squares on them recovers the closed form of SPEC §1, while the fit on
+    the planned actions (GPS's) cannot (``DynamicsSettings.fit_actions``)."""
+    from emgps_casadi.config import Task
+
+    env = PointMass(Task().replace(physics__action_limit=3.0), noise=0.0)
+    tr = sample_rollouts(env, proportional_controller(env.task, gain=0.2, variance=4.0), [0], 20, seed=3)
+    assert 0.1 < np.mean(tr.applied != tr.actions) < 0.6  # clipped often, not always
+    A0, B0, _ = exact_linear_dynamics(env.task)
+    errors = {}
+    for fit_actions in ("applied", "planned"):
+        model = fit_dynamics(tr, None, DynamicsSettings(0.0, method="naive", regularization=0.0, fit_actions=fit_actions))
+        errors[fit_actions] = max(np.max(np.abs(model.Ad - A0)), np.max(np.abs(model.Bd - B0)))
+    assert errors["applied"] < 1e-10
+    assert errors["planned"] > 0.1
+    with pytest.raises(UsageError, match="fit_actions: unknown value 'clipped'"):
+        DynamicsSettings(0.0, fit_actions="clipped")

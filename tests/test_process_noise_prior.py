@@ -84,3 +84,26 @@ def test_the_prior_belongs_to_the_latent_ipopt_fit_only():
         DynamicsSettings(measurement_variance=0.3, method="latent-em", process_noise_prior_strength=10.0)
     with pytest.raises(UsageError, match="process_noise_prior_strength"):
         DynamicsSettings(measurement_variance=0.3, process_noise_prior_strength=-1.0)
+
+
+def test_a_systems_prior_gives_way_to_another_method():
+    """The point mass's default prior (its ``dynamics_defaults``) is the latent fit's; asking the task's
+    settings for another method drops it instead of refusing a prior nobody asked for."""
+    from emgps_casadi.config import Task
+    from emgps_casadi.gps import GPSSettings
+    from emgps_casadi.gps.loop import dynamics_settings_for
+    from emgps_casadi.tasks.pointmass import PointMassSystem
+
+    task = Task()
+    latent = DynamicsSettings.for_task(task)
+    assert latent.method == "latent-ipopt"
+    assert latent.process_noise_prior_strength == PointMassSystem.dynamics_defaults["process_noise_prior_strength"] > 0
+    assert latent.process_noise_prior_scale == PointMassSystem.dynamics_defaults["process_noise_prior_scale"]
+    naive = DynamicsSettings.for_task(task, method="naive")
+    assert naive.method == "naive" and naive.process_noise_prior_strength == 0.0
+    # GPS's own regression, as GPS fits it: on the measured states and the planned actions
+    gps = dynamics_settings_for(task, GPSSettings(identification="gps"))
+    assert (gps.method, gps.fit_actions, gps.process_noise_prior_strength) == ("naive", "planned", 0.0)
+    # what the caller sets is still checked
+    with pytest.raises(UsageError, match="process_noise_prior_strength: only the latent-ipopt"):
+        DynamicsSettings.for_task(task, method="naive", process_noise_prior_strength=10.0)

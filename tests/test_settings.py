@@ -75,4 +75,6 @@ def test_a_task_default_gives_way_to_an_explicit_value_also_one_equal_to_the_pac
     # the paper's iteration keeps its own fields over the system's, and an explicit value over both
     paper = EMSettings.for_task(task, paper=True, cost_weight=0.01)
     assert (paper.step_rule, paper.noise_aware, paper.cost_weight, paper.revert_on_rise) == ("paper", False, 0.01, True)
-    assert EMSettings.for_task(task, paper=True) == EMSettings.paper(revert_on_rise=True)
+    from emgps_casadi.tasks.pointmass import PointMassSystem
+
+    assert EMSettings.for_task(task, paper=True) == EMSettings.paper(**PointMassSystem.em_defaults)

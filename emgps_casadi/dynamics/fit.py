@@ -223,9 +223,11 @@ def fit_dynamics(
             raise UsageError(f"history[{i}] has (K, nx, nu) = {(h.K, h.nx, h.nu)}, expected {(K, nx, nu)}")
         check_trajectories(h, f"history[{i}]", need_costs=False)
     obs = trajectories.observations
-    act = trajectories.actions
+    # the planned actions (GPS) or the ones the system applied, clipped to its bounds (SPEC §2.5 fill)
+    actions_of = (lambda t: t.applied) if s.fit_actions == "applied" else (lambda t: t.actions)
+    act = actions_of(trajectories)
     pooled_obs = np.concatenate([h.observations for h in history] + [obs])
-    pooled_act = np.concatenate([h.actions for h in history] + [act])
+    pooled_act = np.concatenate([actions_of(h) for h in history] + [act])
 
     ident = identify(pooled_obs, pooled_act, s, init)
     events = list(ident.events)

@@ -22,6 +22,10 @@ bias-compensated least squares, and the plain regression on the measured states.
 CONDITIONING_MEANS = ("empirical", "posterior")
 """Which mean the NIW posterior is conditioned at (SPEC §2.2)."""
 
+FIT_ACTIONS = ("planned", "applied")
+"""Which actions the model is fitted on: the ones the controller asked for, or the ones the system
+received (clipped to its action bounds; :attr:`Trajectories.applied`)."""
+
 
 @dataclass(frozen=True)
 class DynamicsSettings(Settings):
@@ -137,6 +141,13 @@ class DynamicsSettings(Settings):
     process_noise_prior_scale: float = 1e-6
     """``ψ``: the per-dimension variance the process-noise prior shrinks ``Q`` towards."""
 
+    fit_actions: str = "planned"
+    """The actions the dynamics are fitted on (:data:`FIT_ACTIONS`; SPEC §2.5 fill [departure from GPS,
+    opt-in]). ``"planned"`` (default, as GPS): the controller's actions. ``"applied"``: the actions as
+    the system applied them, clipped to its bounds, which a linear model can explain: beyond the bounds
+    the planned ones cannot be followed, and the fit absorbs the difference as process noise, or, where
+    a prior keeps ``Q`` small, fails (``docs/em_applied_actions/em_optimum.md``)."""
+
     seed: int | None = 0
     """Seed of the GMM's initialisation (scikit-learn's ``random_state``)."""
 
@@ -144,6 +155,8 @@ class DynamicsSettings(Settings):
         if self.method not in METHODS:
             raise UsageError(f"method: unknown value {self.method!r} (choose from {', '.join(METHODS)})")
         check_cost_channel(self.cost_channel)
+        if self.fit_actions not in FIT_ACTIONS:
+            raise UsageError(f"fit_actions: unknown value {self.fit_actions!r} (choose from {', '.join(FIT_ACTIONS)})")
         if self.conditioning_mean not in CONDITIONING_MEANS:
             raise UsageError(
                 f"conditioning_mean: unknown value {self.conditioning_mean!r} "
@@ -204,5 +217,9 @@ class DynamicsSettings(Settings):
 
         noise = task.noise
         measurement_variance = noise.variance if noise.mode == "measurement" else 0.0
-        defaults = system_class(task.system).dynamics_defaults
+        defaults = dict(system_class(task.system).dynamics_defaults)
+        if overrides.get("method", defaults.get("method", cls.method)) != "latent-ipopt":
+            # a system's prior on the latent fit's process noise means nothing to the other methods
+            for name in ("process_noise_prior_strength", "process_noise_prior_scale"):
+                defaults.pop(name, None)
         return cls(measurement_variance=measurement_variance).replace(**{**defaults, **overrides})

@@ -82,9 +82,11 @@ class GPSResult(NamedTuple):
 
 
 def dynamics_settings_for(task: Task, settings: GPSSettings) -> DynamicsSettings:
-    """Return the dynamics fit of the baseline: GPS's regression on the measured states, or the noise-aware one."""
-    dyn = DynamicsSettings.for_task(task)
-    return dyn.replace(method="naive") if settings.identification == "gps" else dyn
+    """Return the dynamics fit of the baseline: GPS's regression on the measured states and the planned
+    actions, or the noise-aware one with the task's own defaults."""
+    if settings.identification == "gps":
+        return DynamicsSettings.for_task(task, method="naive", fit_actions="planned")
+    return DynamicsSettings.for_task(task)
 
 
 def resolved(settings: GPSSettings, task: Task, name: str):
