@@ -41,7 +41,8 @@ STUDY = ("emgps_casadi/study", "emgps_casadi/evaluation/protocol.py")
 
 DOCS = {
     "docs/em_optimum.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
-    # examples/em_optimum.py --coordinates both --skip-exact --seeds 10 --fit-actions planned (its em_optimum.md)
+    # examples/em_optimum.py --coordinates both --skip-exact --seeds 10 --fit-actions planned --newton-steps 5
+    # --newton-gradient-tol 0 (its em_optimum.md)
     "docs/em_process_noise_prior.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
     # examples/em_optimum.py --coordinates both --newton-solver stagewise (its em_optimum.md and .png)
     "docs/em_stagewise/em_optimum.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
@@ -73,8 +74,6 @@ _EM_OPTIMUM_FLAGS = (
     "DynamicsSettings as before, so the documents' runs are unchanged")
 KNOWN_STALE: dict[str, str] = {
     "docs/reacher_yardsticks.md": _DOC_FOLDER_ONLY,
-    "docs/em_optimum.md": _EM_OPTIMUM_FLAGS,
-    "docs/em_process_noise_prior.md": _EM_OPTIMUM_FLAGS,
     "docs/em_stagewise/em_optimum.md": _EM_OPTIMUM_FLAGS,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""

@@ -146,7 +146,8 @@ class DynamicsSettings(Settings):
     opt-in]). ``"planned"`` (default, as GPS): the controller's actions. ``"applied"``: the actions as
     the system applied them, clipped to its bounds, which a linear model can explain: beyond the bounds
     the planned ones cannot be followed, and the fit absorbs the difference as process noise, or, where
-    a prior keeps ``Q`` small, fails (``docs/em_applied_actions/em_optimum.md``)."""
+    a prior keeps ``Q`` small, fails (``docs/em_process_noise_prior.md``). The point mass fits on the
+    applied ones (its ``dynamics_defaults``)."""
 
     seed: int | None = 0
     """Seed of the GMM's initialisation (scikit-learn's ``random_state``)."""

@@ -15,9 +15,10 @@ class PointMassSystem(System):
     name = "pointmass"
     nx, nu = 4, 2
     em_defaults = {"revert_on_rise": True, "newton_steps": 20, "newton_gradient_tol": 1e-4}
-    """Newton's iteration run to a scaled gradient of 1e-4 (at most 20 steps; 6–11 on the fitted models
-    from the LQR start), which with the prior below brings the late gains from the LQR start closer to the
-    optimum's than five steps (``docs/em_optimum.md`` against ``docs/em_process_noise_prior.md``).
+    """Newton's iteration run to a scaled gradient of 1e-4 (at most 20 steps): with the small process
+    noise below, five steps an iteration leave the late gains short of the optimum's from the LQR start,
+    and from the drift start a step can ask for actions beyond the bounds (``docs/em_optimum.md``
+    against ``docs/em_process_noise_prior.md``).
     EM's step guard (:attr:`EMSettings.revert_on_rise`), as on the Reacher: the point mass is linear only
     inside its action bounds, and a step that asks for more (from a far-off start, or with the
     tested-action penalty) has its actions clipped, its next fit absorbs them as process noise, and
@@ -29,9 +30,9 @@ class PointMassSystem(System):
     """The latent fit's process noise shrunk towards 3e-5 by an inverse-Wishart prior, on the applied
     actions (SPEC §2.5 fill). The point mass has no process noise, yet the maximum-likelihood fit finds
     ``Q_pos`` of 1e-4 … 1e-3, and the planned late gains, which the success test hinges on, grow with it.
-    A small ``Q`` alone lets a step whose actions go beyond the bounds break the fit: the planned
-    actions, clipped, are not what the system followed, IPOPT's identification stops at its iteration
-    cap, and EM stalls far above the optimum (2 of 20 seed-conditions from the drift start,
+    A small ``Q`` lets a step whose actions go beyond the bounds break the fit on the planned actions:
+    clipped, they are not what the system followed, IPOPT's identification runs to hundreds of
+    iterations, and EM stalls far above the optimum (with five Newton steps,
     ``docs/em_process_noise_prior.md``); on the applied actions the linear model holds again. Ten seeds,
     both starts: ``docs/em_optimum.md`` (these defaults) and ``docs/em_optimum_mle/em_optimum.md``
     (the maximum-likelihood fit on the planned actions, five Newton steps)."""
