@@ -296,6 +296,9 @@ def main(argv=None) -> int:
     ap.add_argument("--process-noise-prior-scale", type=float, default=None,
                     help="the variance that prior shrinks the process noise towards "
                          "(DynamicsSettings.process_noise_prior_scale; default: DynamicsSettings')")
+    ap.add_argument("--buffer-length", type=int, default=None,
+                    help="iterations whose rollouts the dynamics fit pools (DynamicsSettings.buffer_length; "
+                         "default: the task's)")
     ap.add_argument("--fit-actions", default=None, choices=FIT_ACTIONS,
                     help="the actions the dynamics are fitted on (DynamicsSettings.fit_actions; default: the task's)")
     ap.add_argument("--doc", default=None, help="also write DIR/em_optimum.md and DIR/em_optimum.png, stamped")
@@ -328,6 +331,8 @@ def main(argv=None) -> int:
         dynamics = dynamics.replace(process_noise_prior_scale=args.process_noise_prior_scale)
     if args.fit_actions is not None:
         dynamics = dynamics.replace(fit_actions=args.fit_actions)
+    if args.buffer_length is not None:
+        dynamics = dynamics.replace(buffer_length=args.buffer_length)
     conditions = conditions or list(range(len(task.conditions)))
     runs = real_loop_part(args.task, iterations, seeds, out, conditions, n_eval, dynamics, coordinates, args.jobs,
                           em_options)
@@ -371,7 +376,8 @@ def document(data: dict) -> str:
             f"{data.get('dynamics', {}).get('process_noise_prior_scale', 1e-6):g} "
             "(`DynamicsSettings.process_noise_prior_strength`, `_scale`; strength 0: the maximum-likelihood fit); "
             f"the dynamics fitted on the {data.get('dynamics', {}).get('fit_actions', 'planned')} actions "
-            "(`DynamicsSettings.fit_actions`). "
+            "(`DynamicsSettings.fit_actions`) of the last "
+            f"{data.get('dynamics', {}).get('buffer_length', 5)} iterations (`DynamicsSettings.buffer_length`). "
             "EM's step guard "
             f"(`EMSettings.revert_on_rise`, the system's default) {'on' if data.get('step_guard') else 'off'} on the true "
             "system.", ""]

@@ -101,9 +101,11 @@ def test_a_systems_prior_gives_way_to_another_method():
     assert latent.process_noise_prior_scale == PointMassSystem.dynamics_defaults["process_noise_prior_scale"]
     naive = DynamicsSettings.for_task(task, method="naive")
     assert naive.method == "naive" and naive.process_noise_prior_strength == 0.0
-    # GPS's own regression, as GPS fits it: on the measured states and the planned actions
+    # GPS's own regression, as GPS fits it: on the measured states and the planned actions of GPS's buffer
     gps = dynamics_settings_for(task, GPSSettings(identification="gps"))
     assert (gps.method, gps.fit_actions, gps.process_noise_prior_strength) == ("naive", "planned", 0.0)
+    assert latent.buffer_length == PointMassSystem.dynamics_defaults["buffer_length"] != gps.buffer_length
+    assert gps.buffer_length == DynamicsSettings.buffer_length
     # what the caller sets is still checked
     with pytest.raises(UsageError, match="process_noise_prior_strength: only the latent-ipopt"):
         DynamicsSettings.for_task(task, method="naive", process_noise_prior_strength=10.0)

@@ -85,7 +85,9 @@ def dynamics_settings_for(task: Task, settings: GPSSettings) -> DynamicsSettings
     """Return the dynamics fit of the baseline: GPS's regression on the measured states and the planned
     actions, or the noise-aware one with the task's own defaults."""
     if settings.identification == "gps":
-        return DynamicsSettings.for_task(task, method="naive", fit_actions="planned")
+        # GPS's regression as GPS runs it: none of a system's defaults for the noise-aware fit
+        return DynamicsSettings.for_task(task, method="naive", fit_actions="planned",
+                                         buffer_length=DynamicsSettings.buffer_length)
     return DynamicsSettings.for_task(task)
 
 

@@ -26,7 +26,7 @@ class PointMassSystem(System):
     GPS:MD, ten seeds (``docs/point_mass_step_guard.md``): from GPS:MD it never reverts (the runs are
     identical), from GPS:PI it keeps one condition of most seeds from diverging."""
     dynamics_defaults = {"process_noise_prior_strength": 300.0, "process_noise_prior_scale": 3e-5,
-                         "fit_actions": "applied"}
+                         "fit_actions": "applied", "buffer_length": 15}
     """The latent fit's process noise shrunk towards 3e-5 by an inverse-Wishart prior, on the applied
     actions (SPEC §2.5 fill). The point mass has no process noise, yet the maximum-likelihood fit finds
     ``Q_pos`` of 1e-4 … 1e-3, and the planned late gains, which the success test hinges on, grow with it.
@@ -35,7 +35,11 @@ class PointMassSystem(System):
     iterations, and EM stalls far above the optimum (with five Newton steps,
     ``docs/em_process_noise_prior.md``); on the applied actions the linear model holds again. Ten seeds,
     both starts: ``docs/em_optimum.md`` (these defaults) and ``docs/em_optimum_mle/em_optimum.md``
-    (the maximum-likelihood fit on the planned actions, five Newton steps)."""
+    (the maximum-likelihood fit on the planned actions, five Newton steps, five iterations pooled).
+    The fit pools the rollouts of the last 15 iterations (every iteration of the drift start's 15),
+    not GPS's five: the truth is linear and time-invariant and the fit is on the applied actions, so
+    an old rollout tells as much as a new one, and what is left between EM's late gains and the
+    optimum's once ``Q`` is small is the fitted ``A``, ``B``, whose error falls with the data."""
 
     def make_env(self):
         return envs.PointMass(self.task)
