@@ -27,6 +27,7 @@ BLOCKS = {
     "em-optimum": "docs/em_optimum.md",
     "em-stagewise": "docs/em_stagewise/em_optimum.md",
     "em-optimum-mle": "docs/em_optimum_mle/em_optimum.md",
+    "em-optimum-buffer5": "docs/em_optimum_buffer5/em_optimum.md",
     "em-process-noise-prior": "docs/em_process_noise_prior.md",
 }
 """Each block's name and the document its table is copied from (relative to the repository)."""

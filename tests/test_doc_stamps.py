@@ -42,13 +42,17 @@ STUDY = ("emgps_casadi/study", "emgps_casadi/evaluation/protocol.py")
 DOCS = {
     "docs/em_optimum.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
     # examples/em_optimum.py --coordinates both --skip-exact --seeds 10 --fit-actions planned --newton-steps 5
-    # --newton-gradient-tol 0 (its em_optimum.md)
+    # --newton-gradient-tol 0 --buffer-length 5 (its em_optimum.md)
     "docs/em_process_noise_prior.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
     # examples/em_optimum.py --coordinates both --newton-solver stagewise (its em_optimum.md and .png)
     "docs/em_stagewise/em_optimum.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
     # examples/em_optimum.py --coordinates both --skip-exact --seeds 10 --process-noise-prior 0 --fit-actions planned
-    # --newton-steps 5 --newton-gradient-tol 0 (the point mass's earlier defaults; its em_optimum.md and .png)
+    # --newton-steps 5 --newton-gradient-tol 0 --buffer-length 5 (the point mass's earlier defaults; its
+    # em_optimum.md and .png)
     "docs/em_optimum_mle/em_optimum.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
+    # examples/em_optimum.py --seeds 10 --buffer-length 5 (the point mass's defaults but GPS's buffer; its
+    # em_optimum.md and .png)
+    "docs/em_optimum_buffer5/em_optimum.md": ("examples/em_optimum.py",) + CORE + POINT_MASS,
     "docs/em_observation_modes.md": ("examples/em_observation_modes.py",) + CORE + POINT_MASS,
     "docs/tested_action.md": ("examples/tested_action.py",) + CORE + POINT_MASS,
     "docs/success_ridge.md": ("examples/success_ridge.py",) + POINT_MASS + ("emgps_casadi/evaluation/success_probability.py",),
@@ -72,9 +76,24 @@ _EM_OPTIMUM_FLAGS = (
     "examples/em_optimum.py only gained the flags --process-noise-prior-scale, --newton-steps and "
     "--newton-gradient-tol (and the header that names them); without them it builds the same EMSettings and "
     "DynamicsSettings as before, so the documents' runs are unchanged")
+_BUFFER_FLAG = (
+    "982c9e6 made the point mass's dynamics fit pool 15 iterations (PointMassSystem.dynamics_defaults) and gave "
+    "examples/em_optimum.py the flag --buffer-length (and the header words that name it); these documents were run "
+    "at 835e235 with the five iterations that were the default then, which is what their commands above, with "
+    "--buffer-length 5, run now: the same DynamicsSettings and EMSettings as their runs")
+_REACHER_FIT_UNCHANGED = (
+    "835e235 gave the dynamics fit two settings (DynamicsSettings.fit_actions, and process-noise prior defaults per "
+    "system) and 982c9e6 a per-system buffer_length; the Reacher sets none of them, and at the package defaults "
+    "(the planned actions, no prior, five iterations) its fit is the one before, GPS's regression included: "
+    "docs/reacher_em.md, re-run at 982c9e6, came out the same to every digit")
 KNOWN_STALE: dict[str, str] = {
     "docs/reacher_yardsticks.md": _DOC_FOLDER_ONLY,
     "docs/em_stagewise/em_optimum.md": _EM_OPTIMUM_FLAGS,
+    "docs/em_optimum_mle/em_optimum.md": _BUFFER_FLAG,
+    "docs/em_process_noise_prior.md": _BUFFER_FLAG,
+    "docs/em_optimum_buffer5/em_optimum.md": _BUFFER_FLAG,
+    "docs/reacher_ring.md": _REACHER_FIT_UNCHANGED,
+    "docs/reacher_study/report.md": _REACHER_FIT_UNCHANGED,
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 

@@ -39,7 +39,8 @@ class PointMassSystem(System):
     The fit pools the rollouts of the last 15 iterations (every iteration of the drift start's 15),
     not GPS's five: the truth is linear and time-invariant and the fit is on the applied actions, so
     an old rollout tells as much as a new one, and what is left between EM's late gains and the
-    optimum's once ``Q`` is small is the fitted ``A``, ``B``, whose error falls with the data."""
+    optimum's once ``Q`` is small is the fitted ``A``, ``B``, whose error falls with the data
+    (``docs/em_optimum_buffer5/em_optimum.md``: the same ten seeds with five iterations pooled)."""
 
     def make_env(self):
         return envs.PointMass(self.task)
