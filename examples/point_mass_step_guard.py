@@ -49,7 +49,8 @@ class UnguardedPointMass(PointMassSystem):
     """The point mass with EM's step guard off (EM's own default), nothing else changed."""
 
     name = "pointmass-unguarded"
-    em_defaults = {}
+    # only the guard: the point mass's Newton settings stay as they are
+    em_defaults = {**PointMassSystem.em_defaults, "revert_on_rise": False}
 
 
 def cell_facts(folder: Path) -> dict:

@@ -142,13 +142,18 @@ def test_point_mass_step_guard_quick(tmp_path):
     study = load("point_mass_step_guard")
     assert study.main(["--quick", "--out", str(tmp_path), "--doc", str(tmp_path)]) == 0
     results = json.loads((tmp_path / "results.json").read_text())
+    em_settings = {}
     for run, guard in (("unguarded", False), ("guarded", True)):
         for name in study.ROWS:  # the two runs differ in the guard, and only there
             cell = study.cell_folder(tmp_path / run, name, 0)
-            settings = json.loads((cell / "history.json").read_text())["settings"]["em"]
-            assert settings["revert_on_rise"] is guard, (run, name)
+            settings = json.loads((cell / "history.json").read_text())["settings"]
+            assert settings["em"]["revert_on_rise"] is guard, (run, name)
+            em_settings.setdefault(name, []).append({k: v for k, v in settings.items() if k != "em"}
+                                                    | {"em": settings["em"] | {"revert_on_rise": None}})
             events = [e for r in json.loads((cell / "history.json").read_text())["em_records"] for e in r["events"]]
             assert results["rows"][run][name]["reverts"] == [sum(e.startswith("step-reverted") for e in events)]
+    for name, (unguarded, guarded) in em_settings.items():
+        assert unguarded == guarded, name
     for name in study.BASELINES:  # shared, not re-run
         assert results["rows"]["unguarded"][name] == results["rows"]["guarded"][name]
     doc = (tmp_path / "point_mass_step_guard.md").read_text()
