@@ -72,10 +72,6 @@ _DOC_FOLDER_ONLY = (
     "f1773ce changed examples/reacher_yardsticks.py only to create the --doc file's folder before writing it "
     "(a missing folder was a traceback after the run); nothing it measures or writes changed, as the same change "
     "to examples/gps_fidelity.py showed (its document, re-run at f1773ce, came out the same to every digit)")
-_EM_OPTIMUM_FLAGS = (
-    "examples/em_optimum.py only gained the flags --process-noise-prior-scale, --newton-steps and "
-    "--newton-gradient-tol (and the header that names them); without them it builds the same EMSettings and "
-    "DynamicsSettings as before, so the documents' runs are unchanged")
 _BUFFER_FLAG = (
     "982c9e6 made the point mass's dynamics fit pool 15 iterations (PointMassSystem.dynamics_defaults) and gave "
     "examples/em_optimum.py the flag --buffer-length (and the header words that name it); these documents were run "
@@ -88,7 +84,6 @@ _REACHER_FIT_UNCHANGED = (
     "docs/reacher_em.md, re-run at 982c9e6, came out the same to every digit")
 KNOWN_STALE: dict[str, str] = {
     "docs/reacher_yardsticks.md": _DOC_FOLDER_ONLY,
-    "docs/em_stagewise/em_optimum.md": _EM_OPTIMUM_FLAGS,
     "docs/em_optimum_mle/em_optimum.md": _BUFFER_FLAG,
     "docs/em_process_noise_prior.md": _BUFFER_FLAG,
     "docs/em_optimum_buffer5/em_optimum.md": _BUFFER_FLAG,
