@@ -23,8 +23,9 @@ class PointMassSystem(System):
     inside its action bounds, and a step that asks for more (from a far-off start, or with the
     tested-action penalty) has its actions clipped, its next fit absorbs them as process noise, and
     EM can go on from a model that no longer holds. Measured on the study's rows from GPS:PI and
-    GPS:MD, ten seeds (``docs/point_mass_step_guard.md``): from GPS:MD it never reverts (the runs are
-    identical), from GPS:PI it keeps one condition of most seeds from diverging."""
+    GPS:MD, ten seeds (``docs/point_mass_step_guard.md``): with the fit below, on the applied actions,
+    it seldom reverts and changes no row by more than its interval; with the fit on the planned
+    actions it kept one condition of most seeds from GPS:PI from diverging."""
     dynamics_defaults = {"process_noise_prior_strength": 300.0, "process_noise_prior_scale": 3e-5,
                          "fit_actions": "applied", "buffer_length": 15}
     """The latent fit's process noise shrunk towards 3e-5 by an inverse-Wishart prior, on the applied
