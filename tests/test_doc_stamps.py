@@ -72,11 +72,6 @@ _DOC_FOLDER_ONLY = (
     "f1773ce changed examples/reacher_yardsticks.py only to create the --doc file's folder before writing it "
     "(a missing folder was a traceback after the run); nothing it measures or writes changed, as the same change "
     "to examples/gps_fidelity.py showed (its document, re-run at f1773ce, came out the same to every digit)")
-_BUFFER_FLAG = (
-    "982c9e6 made the point mass's dynamics fit pool 15 iterations (PointMassSystem.dynamics_defaults) and gave "
-    "examples/em_optimum.py the flag --buffer-length (and the header words that name it); this document was run "
-    "at 835e235 with the five iterations that were the default then, which is what its command above runs now: the same DynamicsSettings and EMSettings as its run (docs/em_process_noise_prior.md and "
-    "docs/em_optimum_mle/em_optimum.md, re-run so at a1428d9, came out the same to every digit)")
 _REACHER_FIT_UNCHANGED = (
     "835e235 gave the dynamics fit two settings (DynamicsSettings.fit_actions, and process-noise prior defaults per "
     "system) and 982c9e6 a per-system buffer_length; the Reacher sets none of them, and at the package defaults "
@@ -84,7 +79,6 @@ _REACHER_FIT_UNCHANGED = (
     "docs/reacher_em.md, re-run at 982c9e6, came out the same to every digit")
 KNOWN_STALE: dict[str, str] = {
     "docs/reacher_yardsticks.md": _DOC_FOLDER_ONLY,
-    "docs/em_optimum_buffer5/em_optimum.md": _BUFFER_FLAG,
     "docs/reacher_ring.md": _REACHER_FIT_UNCHANGED,
     "docs/reacher_study/report.md": _REACHER_FIT_UNCHANGED,
 }
