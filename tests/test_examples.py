@@ -96,6 +96,18 @@ def test_reacher_em_quick(tmp_path):
     assert results["git_revision"] in (tmp_path / "reacher_em.md").read_text()
 
 
+def test_reacher_action_bounds_quick(tmp_path):
+    study = load("reacher_action_bounds")
+    assert study.main(["--quick", "--out", str(tmp_path), "--doc", str(tmp_path)]) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert set(results["results"]) == {"planned", "applied", "applied+clamped"}
+    for name, seeds in results["results"].items():
+        (row,) = seeds[0]["rows"]
+        assert 0.0 <= row["success"] <= 1.0 and row["true_cost"] > 0 and row["oracle"] > 0, name
+        assert row["distance_misses"] + row["torque_misses"] >= 1.0 - row["success"] - 1e-12, name
+    assert results["git_revision"] in (tmp_path / "reacher_action_bounds.md").read_text()
+
+
 def test_success_ridge_quick(tmp_path):
     study = load("success_ridge")
     assert study.main(["--quick", "--out", str(tmp_path), "--doc", str(tmp_path)]) == 0

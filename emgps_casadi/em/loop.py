@@ -23,11 +23,13 @@ import time
 from dataclasses import dataclass, field
 from typing import Sequence
 
+import gymnasium as gym
 import numpy as np
 
 from ..config import UsageError, to_dict
 from ..controllers import LinearGaussianController, load_controllers, save_controllers, with_exploration
 from ..dynamics import DynamicsFitter, DynamicsSettings, cost_channel_values
+from .action_box import clamp_to_action_bounds
 from ..learning_loop import (EVALUATION_KEYS, as_saved, check_iterations, evaluate_controller, in_condition,
                              reference_costs, run_loop)
 from ..learning_loop import run_folder
@@ -128,6 +130,11 @@ class EMStep:
         self.fraction = [1.0] * len(conditions)
         self.records: list[LoopRecord] = []
         self.refs = reference_costs(task, conditions) or {}
+        if s.clamp_to_action_bounds:
+            space = getattr(env, "action_space", None)
+            if not isinstance(space, gym.spaces.Box):
+                raise UsageError(f"clamp_to_action_bounds: the environment's action space must be a Box, got {space!r}")
+            self.action_bounds = (np.asarray(space.low, float).reshape(-1), np.asarray(space.high, float).reshape(-1))
 
     # --- the folder --------------------------------------------------------------------------
     def resume_files(self, out, start):
@@ -217,6 +224,10 @@ class EMStep:
                     # half steps after a reverted one: F and e part of the way, Σ the EM solution's
                     f = self.fraction[j]
                     new = new.with_params(F=ctl.F + f * (new.F - ctl.F), e=ctl.e + f * (new.e - ctl.e))
+                if s.clamp_to_action_bounds:
+                    new, clamped = clamp_to_action_bounds(new, fitted.model_, *self.action_bounds)
+                    if clamped:
+                        events.append(f"clamped: {clamped} (step, action component) pairs held at the action bounds")
                 self.controllers[j] = new
                 em_dicts = hist.to_dicts()
                 seconds = {"sampling": t_sample, "fit": t_fit}

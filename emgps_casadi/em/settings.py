@@ -178,6 +178,13 @@ class EMSettings(Settings):
     guard evaluates every iteration on the same random numbers, so its per-iteration evaluations
     differ from an unguarded run's even where it never reverts; its controllers do not."""
 
+    clamp_to_action_bounds: bool = False
+    """After each EM step in :meth:`run`, hold every component of the controller's mean action that the
+    fitted model's mean trajectory takes beyond the environment's action bounds at the bound, its row
+    of ``F_k`` zeroed (box-constrained DDP's clamped dimensions; :mod:`~emgps_casadi.em.action_box`,
+    SPEC §12 [departure]). Off by default: the paper's EM knows no bounds. Measured on the Reacher from
+    the PD start with the fit on the applied actions (``docs/reacher_action_bounds.md``)."""
+
     seed: int | None = 0
     """Seed of the sampling in :meth:`run` and of the ``simulated`` mode."""
 
@@ -208,7 +215,7 @@ class EMSettings(Settings):
             raise UsageError(f"seed: must be a non-negative integer or None, got {self.seed!r}")
         for name in ("cost_weight", "chol_floor", "iw_prior_scale", "ipopt_tolerance", "newton_fallback_tol", "newton_damping"):
             check_positive(name, getattr(self, name))
-        for name in ("noise_aware", "revert_on_rise"):
+        for name in ("noise_aware", "revert_on_rise", "clamp_to_action_bounds"):
             if not isinstance(getattr(self, name), bool):
                 raise UsageError(f"{name}: expected True or False, got {getattr(self, name)!r}")
         check_nonnegative("newton_gradient_tol", self.newton_gradient_tol)
