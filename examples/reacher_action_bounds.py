@@ -70,6 +70,7 @@ def run_seed(task, configuration: str, seed: int, iterations: int, rollouts: int
     path = Path(out) / configuration / f"seed{seed}.json"
     if path.exists():
         return json.loads(path.read_text())
+    t0 = time.perf_counter()
     system, env = system_of(task), system_of(task).make_env()
     em_changes, dyn_changes = CONFIGURATIONS[configuration]
     settings = EMSettings.for_task(task, seed=seed, rollouts_per_condition=rollouts, **em_changes)
@@ -93,7 +94,7 @@ def run_seed(task, configuration: str, seed: int, iterations: int, rollouts: int
                                           for r in step.records if r.condition == c),
                      "clipped_share": clipped[c], "velocity_process_noise": velocity_noise,
                      **judge(system, env, step.controllers[j], c, DIAGNOSTIC_ROLLOUTS, 10_000 + seed)})
-    data = {"configuration": configuration, "seed": seed, "rows": rows}
+    data = {"configuration": configuration, "seed": seed, "rows": rows, "seconds": time.perf_counter() - t0}
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json(path, data)
     return data
@@ -119,6 +120,25 @@ def write_doc(doc: Path, data: dict) -> Path:
              "misses by cause (a rollout can miss on both), the mean tested torque ‖u_(K−2)‖ and the gain "
              "‖F_(K−2)‖; *clipped*: the share of the last iteration's learning actions the environment clipped; "
              "*Q_vel*: the last fit's process-noise variance on the joint velocities (the median over the steps).", "",
+             "| configuration | cost vs iLQG (range) | success (mean, lowest) | share of the misses on the tested torque | "
+             "‖F_(K−2)‖ (range) | clipped (mean) | Q_vel (median) | reverted / clamped steps |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, seeds in data["results"].items():
+        rows = [r for s in seeds for r in s["rows"]]
+        gaps = [100 * (r["true_cost"] / r["oracle"] - 1) for r in rows]
+        succ = [100 * r["success"] for r in rows]
+        missed = sum(1 - r["success"] for r in rows)
+        torque = f"{100 * sum(r['torque_misses'] for r in rows) / missed:.0f} %" if missed > 1e-12 else "– (no miss)"
+        gains = [r["tested_gain_norm"] for r in rows]
+        lines.append(f"| {name} | {min(gaps):+.1f} % to {max(gaps):+.1f} % | {np.mean(succ):.0f} %, {min(succ):.0f} % | "
+                     f"{torque} | {min(gains):.2f}–{max(gains):.2f} | {100 * np.mean([r['clipped_share'] for r in rows]):.0f} % | "
+                     f"{np.median([r['velocity_process_noise'] for r in rows]):.3g} | "
+                     f"{sum(r['reverted_steps'] for r in rows)} / {sum(r['clamped_steps'] for r in rows)} |")
+    ys = data["yardstick"]
+    lines.append(f"| noise-aware iLQG | – | {100 * np.mean([y['success'] for y in ys]):.0f} %, "
+                 f"{100 * min(y['success'] for y in ys):.0f} % | – | "
+                 f"{min(y['tested_gain_norm'] for y in ys):.2f}–{max(y['tested_gain_norm'] for y in ys):.2f} | – | – | – |")
+    lines += ["", "Per target and seed:", "",
              "| fit | target | seed | cost vs iLQG | success | misses: distance / torque | ‖u_(K−2)‖ | ‖F_(K−2)‖ | "
              "clipped | Q_vel | reverted / clamped steps |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -133,21 +153,17 @@ def write_doc(doc: Path, data: dict) -> Path:
                      f"{100 * y['distance_misses']:.0f} % / {100 * y['torque_misses']:.0f} % | {y['tested_action_norm']:.3f} | "
                      f"{y['tested_gain_norm']:.2f} | – | – | – |")
     lines += ["", "Findings (computed from the results):", ""]
-    for name, seeds in data["results"].items():
-        rows = [r for s in seeds for r in s["rows"]]
-        gaps = [100 * (r["true_cost"] / r["oracle"] - 1) for r in rows]
-        succ = [100 * r["success"] for r in rows]
-        torque = sum(r["torque_misses"] for r in rows) / max(sum(1 - r["success"] for r in rows), 1e-12)
-        lines.append(f"- **{name}**: cost {min(gaps):+.1f} % to {max(gaps):+.1f} % from the noise-aware iLQG's "
-                     f"({'within' if max(gaps) <= 5 else 'not within'} 5 % on every seed and target), success "
-                     f"{min(succ):.0f}–{max(succ):.0f} % (mean {np.mean(succ):.0f} %)"
-                     + (f", the tested torque in {100 * min(torque, 1):.0f} % of the misses" if min(succ) < 100 else "")
-                     + f"; ‖F_(K−2)‖ {min(r['tested_gain_norm'] for r in rows):.2f}–{max(r['tested_gain_norm'] for r in rows):.2f}, "
-                     f"Q_vel {min(r['velocity_process_noise'] for r in rows):.2g}–{max(r['velocity_process_noise'] for r in rows):.2g}.")
-    ys = data["yardstick"]
-    lines += [f"- The noise-aware iLQG: success {', '.join('%.0f %%' % (100 * y['success']) for y in ys)}, "
-              f"‖F_(K−2)‖ {', '.join('%.2f' % y['tested_gain_norm'] for y in ys)}.",
-              f"- Wall time {data['seconds'] / 60:.1f} min on this machine.", ""]
+    summary = {name: {"worst_gap": max(100 * (r["true_cost"] / r["oracle"] - 1) for s in seeds for r in s["rows"]),
+                      "mean_success": 100 * np.mean([r["success"] for s in seeds for r in s["rows"]]),
+                      "lowest_success": 100 * min(r["success"] for s in seeds for r in s["rows"])}
+               for name, seeds in data["results"].items()}
+    for name, v in summary.items():
+        lines.append(f"- **{name}**: {'within' if v['worst_gap'] <= 5 else 'not within'} 5 % of the noise-aware iLQG's "
+                     f"cost on every seed and target (worst {v['worst_gap']:+.1f} %); success {v['mean_success']:.0f} % "
+                     f"on average, {v['lowest_success']:.0f} % at worst.")
+    lines += [f"- The noise-aware iLQG succeeds in at least {100 * min(y['success'] for y in ys):.0f} % of its rollouts on every target.",
+              f"- The {sum(len(v) for v in data['results'].values())} EM runs took "
+              f"{sum(s['seconds'] for v in data['results'].values() for s in v) / 60:.1f} min in all on this machine.", ""]
     doc.mkdir(parents=True, exist_ok=True)
     path = doc / "reacher_action_bounds.md"
     path.write_text("\n".join(lines))

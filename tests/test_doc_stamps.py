@@ -28,7 +28,8 @@ CORE = ("emgps_casadi/em/optimizer.py", "emgps_casadi/em/steps.py", "emgps_casad
         "emgps_casadi/dynamics", "emgps_casadi/inference", "emgps_casadi/learning_loop/skeleton.py",
         "emgps_casadi/evaluation/fresh_rollouts.py", "emgps_casadi/rollouts.py", "emgps_casadi/controllers.py",
         "emgps_casadi/costs.py", "emgps_casadi/casadi_cost.py", "emgps_casadi/evaluation/success_probability.py",
-        "emgps_casadi/tasks/protocol.py", "emgps_casadi/compiled_kernels.py", "emgps_casadi/em/stagewise.py")
+        "emgps_casadi/tasks/protocol.py", "emgps_casadi/compiled_kernels.py", "emgps_casadi/em/stagewise.py",
+        "emgps_casadi/em/action_box.py")
 """The modules every EM run's figures depend on."""
 
 POINT_MASS = ("emgps_casadi/envs/pointmass.py", "emgps_casadi/tasks/pointmass.py", "emgps_casadi/evaluation/yardsticks.py",
@@ -84,6 +85,15 @@ KNOWN_STALE: dict[str, str] = {
 }
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
+OPT_IN_CHANGES: dict[str, str] = {
+    "561beea": "adds EMSettings.clamp_to_action_bounds, off by default: EMStep's new lines run only with it on "
+               "(one `if` in EMStep.__init__, one in EMStep.iterate) and em/action_box.py is new; docs/reacher_em.md, "
+               "re-run at 561beea, came out the same to every digit",
+}
+"""Commits that only add what runs behind a setting that is off by default. A document whose code changed
+since its stamp by one of them alone (its code at the stamp the same as before the commit, and the same
+since the commit) is fresh; with anything else changed it is stale as before."""
+
 
 def git(*args) -> str:
     return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout
@@ -118,22 +128,43 @@ def code_of(source: str) -> str:
     return ast.dump(tree, annotate_fields=False)
 
 
+def source_at(revision: str | None, name: str) -> str | None:
+    """A file's text at ``revision`` (``None``: the working tree); ``None`` where it does not exist."""
+    if revision is None:
+        path = ROOT / name
+        return path.read_text() if path.exists() else None
+    try:
+        return git("show", f"{revision}:{name}")
+    except subprocess.CalledProcessError:
+        return None
+
+
 @lru_cache(maxsize=None)
-def changed_code(revision: str, paths: tuple) -> tuple[str, ...]:
-    """The ``.py`` files under ``paths`` whose code differs between ``revision`` and the working tree."""
-    names = git("diff", "--name-only", revision, "--", *paths).split()
+def changed_code(revision: str, paths: tuple, until: str | None = None) -> tuple[str, ...]:
+    """The ``.py`` files under ``paths`` whose code differs between ``revision`` and ``until`` (default:
+    the working tree)."""
+    names = git("diff", "--name-only", revision, *([until] if until else []), "--", *paths).split()
     out = []
     for name in names:
         if not name.endswith(".py"):
             continue
-        now = ROOT / name
-        try:
-            then = git("show", f"{revision}:{name}")
-        except subprocess.CalledProcessError:
-            then = None  # the file is new since the stamp
-        if then is None or not now.exists() or code_of(then) != code_of(now.read_text()):
+        then, now = source_at(revision, name), source_at(until, name)
+        if then is None or now is None or code_of(then) != code_of(now):
             out.append(name)
     return tuple(out)
+
+
+def is_ancestor(old: str, new: str) -> bool:
+    return subprocess.run(["git", "merge-base", "--is-ancestor", old, new], cwd=ROOT).returncode == 0
+
+
+def only_opt_in_changes(revision: str, paths: tuple) -> str | None:
+    """The declared opt-in commit that is the only change of ``paths``' code since ``revision``, if one is."""
+    for commit in OPT_IN_CHANGES:
+        if (is_ancestor(revision, f"{commit}^") and not changed_code(revision, paths, f"{commit}^")
+                and not changed_code(commit, paths)):
+            return commit
+    return None
 
 
 def staleness(doc: str) -> str | None:
@@ -146,7 +177,9 @@ def staleness(doc: str) -> str | None:
     except subprocess.CalledProcessError:
         return f"its revision {rev} is not in the history"
     changed = changed_code(rev, DOCS[doc])
-    return f"code changed since {rev[:7]}: {', '.join(changed)}" if changed else None
+    if not changed or only_opt_in_changes(rev, DOCS[doc]):
+        return None
+    return f"code changed since {rev[:7]}: {', '.join(changed)}"
 
 
 @pytest.mark.parametrize("doc", sorted(DOCS))
@@ -157,6 +190,23 @@ def test_a_document_is_fresh_or_declared_stale(doc):
         assert why is not None, f"{doc} is fresh now: remove it from KNOWN_STALE"
     else:
         assert why is None, f"{doc} is stale ({why}): re-run its script, or declare it in KNOWN_STALE with why not"
+
+
+@pytest.mark.parametrize("commit", sorted(OPT_IN_CHANGES))
+def test_a_declared_opt_in_commit_changed_code_that_documents_depend_on(commit):
+    """A declaration that changes nothing would hide nothing; one that does must be a commit of this history."""
+    assert is_ancestor(commit, "HEAD"), commit
+    assert changed_code(f"{commit}^", CORE, commit), commit
+
+
+def test_an_opt_in_commit_does_not_excuse_other_changes():
+    """The exemption covers the declared commit's change only: a document stamped before the change's parent
+    with other code changed in between stays stale."""
+    commit = next(iter(OPT_IN_CHANGES))
+    older = git("rev-list", "-n", "1", f"{commit}^", "--", "emgps_casadi/em/loop.py").strip()  # the previous loop change
+    before = git("rev-list", "-n", "1", f"{older}^").strip()
+    assert changed_code(before, CORE, f"{commit}^")  # something else changed between before and the commit
+    assert only_opt_in_changes(before, CORE) is None
 
 
 def test_every_document_with_figures_is_checked():
