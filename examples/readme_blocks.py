@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BLOCKS = {
     "study": "docs/study/report.md",
     "reacher-em": "docs/reacher_em.md",
+    "reacher-action-bounds": "docs/reacher_action_bounds.md",
     "reacher-study": "docs/reacher_study/report.md",
     "performance": "docs/performance/bench.md",
     "reacher-ring": "docs/reacher_ring.md",

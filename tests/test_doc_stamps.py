@@ -62,6 +62,7 @@ DOCS = {
     "docs/reacher_yardsticks.md": ("examples/reacher_yardsticks.py",) + REACHER,
     "docs/reacher_em.md": ("examples/reacher_em.py",) + CORE + REACHER,
     "docs/reacher_ring.md": ("examples/reacher_ring.py",) + CORE + REACHER + GPS,
+    "docs/reacher_action_bounds.md": ("examples/reacher_action_bounds.py",) + CORE + REACHER,
     "docs/point_mass_step_guard.md": ("examples/point_mass_step_guard.py",) + CORE + POINT_MASS + GPS + STUDY,
     "docs/study/report.md": CORE + POINT_MASS + GPS + STUDY,
     "docs/reacher_study/report.md": CORE + REACHER + GPS + STUDY,
