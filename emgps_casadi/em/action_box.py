@@ -1,8 +1,8 @@
 """Keep EM's planned mean actions inside the system's action bounds (SPEC §12 [departure, opt-in]).
 
 Why. EM's controllers and models are linear-Gaussian and know no bounds, while the Reacher's
-torques are clipped to ``[−1, 1]``, where its noise-aware optimum sits for the first steps. Fitted
-on the planned actions, the model explains the clipped ones as process noise (about 0.3 (rad/s)²
+torques are clipped to ``[−1, 1]`` and EM's planned mean goes beyond them in the first steps. Fitted
+on the planned actions, the model explains the clipped ones as process noise (0.2–0.3 (rad/s)²
 per step on the joint velocities, against none in the simulator); feedback then looks worth its
 noise, EM keeps late gains near the PD start's and its misses are the tested torque. Fitted on
 the applied actions, the model holds inside the bounds but EM plans beyond them, and the step
