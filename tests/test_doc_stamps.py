@@ -87,9 +87,9 @@ KNOWN_STALE: dict[str, str] = {
 """Documents allowed to be stale, each with why it was not re-run (a test checks every entry is still stale)."""
 
 OPT_IN_CHANGES: dict[str, str] = {
-    "561beea": "adds EMSettings.clamp_to_action_bounds, off by default: EMStep's new lines run only with it on "
-               "(one `if` in EMStep.__init__, one in EMStep.iterate) and em/action_box.py is new; docs/reacher_em.md, "
-               "re-run at 561beea, came out the same to every digit",
+    "561beea": "adds EMSettings.clamp_to_action_bounds, off by default: besides two imports, EMStep's new lines run "
+               "only with it on (one `if` in EMStep.__init__, one in EMStep.iterate) and em/action_box.py is new; "
+               "docs/reacher_em.md, re-run at 561beea, came out the same to every digit",
 }
 """Commits that only add what runs behind a setting that is off by default. A document whose code changed
 since its stamp by one of them alone (its code at the stamp the same as before the commit, and the same
