@@ -178,6 +178,8 @@ def copy_run(em_run, tmp_path):
     (["--variance", "0.4"], "a different initial_controllers (--start, --variance);"),
     (["--start", "lqr"], "a different initial_controllers (--start, --variance);"),
     (["--dynamics", "naive"], "a different dynamics.method (--dynamics);"),
+    (["--fit-actions", "planned"], "a different dynamics.fit_actions (--fit-actions);"),  # the point mass's: applied
+    (["--clamp-to-action-bounds"], "a different settings.clamp_to_action_bounds (--clamp-to-action-bounds);"),
     (["--seed", "1"], "a different settings.seed (--seed);"),
 ])
 def test_em_refuses_to_resume_with_other_settings(em_run, tmp_path, capsys, change, named):

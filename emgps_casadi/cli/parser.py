@@ -32,11 +32,15 @@ EM_SETTINGS = (
     ("--inner-iterations", "inner_iterations", int, None),
     ("--newton-steps", "newton_steps", int, None),
     ("--tested-action-weight", "tested_action_weight", float, None),
+    ("--clamp-to-action-bounds", "clamp_to_action_bounds", bool,
+     "hold the planned mean action inside the environment's action bounds after each EM step"),
     ("--rollouts", "rollouts_per_condition", int, "rollouts per condition and iteration"),
     ("--eval-rollouts", "evaluation_rollouts", int, "fresh rollouts per evaluation"),
     ("--seed", "seed", int, "random seed"),
 )
-DYNAMICS_SETTINGS = (("--dynamics", "method", "METHODS", "identification method (SPEC §2.5)"),)
+DYNAMICS_SETTINGS = (("--dynamics", "method", "METHODS", "identification method (SPEC §2.5)"),
+                     ("--fit-actions", "fit_actions", "FIT_ACTIONS",
+                      "the actions the dynamics are fitted on: planned (as GPS) or applied (clipped to the bounds)"))
 GPS_SETTINGS = (
     ("--identification", "identification", "IDENTIFICATIONS",
      "dynamics fit: gps (regression on the measured states) or noise-aware"),
@@ -120,7 +124,8 @@ def _em_flags(p) -> None:
         return f"{a}" if a == b or name == "step_rule" else f"{a} with --step-rule newton, {b} with paper"
 
     _settings_flags(p, "em", EMSettings, EM_SETTINGS, by_step_rule)
-    _settings_flags(p, "dynamics", DynamicsSettings, DYNAMICS_SETTINGS)
+    _settings_flags(p, "dynamics", DynamicsSettings, DYNAMICS_SETTINGS,
+                    lambda field: f"{field_default(DynamicsSettings, field)} unless the task's system sets it")
     p.add_argument("--start", choices=("drift", "lqr"), default="drift",
                    help="initial controller: drift (no feedback, reaches the target at the end) or exact-model lqr")
     p.add_argument("--variance", type=float, default=None,
